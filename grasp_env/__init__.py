@@ -1,0 +1,1 @@
+"""Grasping environment: a Franka Panda grasping simdata objects from estimated poses."""
