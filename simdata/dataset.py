@@ -1,0 +1,435 @@
+"""Torch dataset over NOCS-layout data: our generated scenes and the public CAMERA25 / REAL275.
+
+One sample is one object instance of one frame (the sample dict of ../notes/contracts.md):
+observed points back-projected from the (optionally perturbed) instance mask, their NOCS targets
+in SPD's convention, inlier labels, the ground-truth pose and size, the symmetry type, the category
+prior and the instance's model points.
+
+Expected root layout (SPD's prepared data, which our generator writes too)::
+
+    ROOT/{source}/{split}_list.txt             lines like train/00000/0000
+    ROOT/{source}/{split}/{scene}/{frame}_{color,depth,mask,coord}.png, _meta.txt, _label.pkl
+    ROOT/obj_models/{camera|real}_{split}.pkl  model id -> (1024, 3) points
+    ROOT/obj_models/mug_meta.pkl               model id -> [T0, s0] (needed when mugs occur)
+    ROOT/meta.json                             optional; "intrinsics" overrides the defaults
+
+Differences from SPD's reader (data/pose_dataset.py), by design: every instance of a frame is a
+sample (SPD draws one at random per frame); points come from the whole mask, not from a square
+crop of it; symmetric categories keep their ground-truth rotation (SPD maps bottle, bowl and can
+to a canonical rotation about y: losses here use ``sym_type`` instead); sampling with
+replacement when too few points (SPD wrap-pads).
+"""
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+from torch.utils.data import ConcatDataset, Dataset, Sampler, default_collate
+
+from simdata import categories
+from simdata import nocs_io
+from simdata.camera import CAMERA25_K, REAL275_K, backproject_pixels, check_intrinsics
+
+SOURCES = ("CAMERA", "Real")
+SPLITS = ("train", "val", "test")
+#: Pixels around an instance's box that the mask perturbation / morphology may reach.
+_MIN_CROP_MARGIN_PX = 8
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """FS-Net-style geometric augmentation of one sample; each part can be switched off.
+
+    rotation: a random rotation of up to ``rotation_deg`` (random axis) about the object centre t,
+        applied to the points, R (R <- dR R), t unchanged.
+    translation: a shift of up to ``translation_m`` per axis of the points and t.
+    box_scaling: per-axis factors in ``scale_range`` applied in the object frame about t to the
+        points; NOCS targets, model points, scale and size follow so that p = s R c + t still
+        holds and NOCS stays box-normalised.
+    jitter: Gaussian point noise (std ``jitter_std_m``, clipped at ``jitter_clip_m``).
+    mask_morph: with probability ``mask_morph_prob`` erode or dilate the observed mask by
+        1..``mask_morph_max_px`` pixels before sampling.
+    """
+
+    rotation: bool = True
+    rotation_deg: float = 15.0
+    translation: bool = True
+    translation_m: float = 0.02
+    box_scaling: bool = True
+    scale_range: tuple[float, float] = (0.8, 1.2)
+    jitter: bool = True
+    jitter_std_m: float = 0.001
+    jitter_clip_m: float = 0.005
+    mask_morph: bool = True
+    mask_morph_prob: float = 0.5
+    mask_morph_max_px: int = 3
+
+    def __post_init__(self):
+        lo, hi = self.scale_range
+        if not (0 < lo <= hi):
+            raise ValueError(f"AugmentConfig.scale_range must satisfy 0 < lo <= hi, got {self.scale_range}")
+        for name in ("rotation_deg", "translation_m", "jitter_std_m", "jitter_clip_m"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"AugmentConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.mask_morph_prob <= 1 or self.mask_morph_max_px < 1:
+            raise ValueError("AugmentConfig.mask_morph_prob must be in [0, 1] and "
+                             "mask_morph_max_px >= 1")
+
+
+def _load_intrinsics(root: Path, source: str, intrinsics) -> np.ndarray:
+    """Explicit argument > ROOT/meta.json "intrinsics" (3x3 or {fx, fy, cx, cy}) > per-source default."""
+    if intrinsics is not None:
+        return check_intrinsics(intrinsics, "intrinsics")
+    meta_path = root / "meta.json"
+    if meta_path.is_file():
+        try:
+            meta = json.loads(meta_path.read_text())
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{meta_path}: not valid JSON ({e})") from e
+        k = meta.get("intrinsics", meta.get("K")) if isinstance(meta, dict) else None
+        if isinstance(k, dict):
+            try:
+                k = [[k["fx"], 0.0, k["cx"]], [0.0, k["fy"], k["cy"]], [0.0, 0.0, 1.0]]
+            except KeyError as e:
+                raise ValueError(f"{meta_path}: intrinsics lack {e}") from None
+        if k is not None:
+            return check_intrinsics(k, f"{meta_path} intrinsics")
+    return np.array(CAMERA25_K if source == "CAMERA" else REAL275_K)
+
+
+def _rotation_matrix(rng: np.random.Generator, max_deg: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    angle = np.deg2rad(rng.uniform(-max_deg, max_deg))
+    return Rotation.from_rotvec(axis * angle).as_matrix()
+
+
+class PoseDataset(Dataset):
+    """One object instance of one NOCS frame a sample.
+
+    Args:
+        root: dataset root (see the module docstring).
+        source: ``"CAMERA"`` or ``"Real"``.
+        split: ``"train"``, ``"val"`` or ``"test"`` (whichever list file exists).
+        n_points: points a sample (drawn with replacement when the mask has fewer).
+        lambda_pt: inlier threshold (m) on ||p - (s R c + t)||.
+        min_points: instances with fewer GT-mask pixels with depth are skipped (counted in
+            ``self.skipped``). Labels already guarantee SPD's 64, so only a larger value makes the
+            index read every mask and depth image once.
+        augment: an :class:`AugmentConfig`, or None for none.
+        mask_mode: ``"gt"`` or ``"perturbed"`` (detector-like masks from simdata.noise).
+        mask_config: ``simdata.noise.MaskPerturbConfig`` for ``"perturbed"`` (default config).
+        intrinsics: (3, 3) K; default ROOT/meta.json, else CAMERA25 / REAL275 by source.
+        prior: (6, 1024, 3) category priors; default ``simdata.prior.load_prior()``.
+        seed: base seed; sample ``i`` of epoch ``e`` draws from ``default_rng([seed, e, i])``.
+        depth: ``"noisy"`` (``_depth.png``, the sensor image; public data has only this) or
+            ``"clean"`` (``_depth_clean.png``, our generator's noise-free depth).
+
+    Call :meth:`set_epoch` each epoch for new random draws (with DataLoader workers, use
+    ``persistent_workers=False`` so the workers see it).
+    """
+
+    def __init__(self, root, source: str = "CAMERA", split: str = "train", n_points: int = 1024,
+                 lambda_pt: float = 0.1, min_points: int = nocs_io.MIN_LABEL_PIXELS,
+                 augment: AugmentConfig | None = None, mask_mode: str = "gt", mask_config=None,
+                 intrinsics=None, prior: np.ndarray | None = None, seed: int = 0,
+                 depth: str = "noisy"):
+        self.root = Path(root)
+        if source not in SOURCES:
+            raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        if mask_mode not in ("gt", "perturbed"):
+            raise ValueError(f"mask_mode must be 'gt' or 'perturbed', got {mask_mode!r}")
+        if depth not in ("noisy", "clean"):
+            raise ValueError(f"depth must be 'noisy' or 'clean', got {depth!r}")
+        if not n_points >= 1 or not lambda_pt > 0 or not min_points >= 1:
+            raise ValueError(f"need n_points >= 1, lambda_pt > 0, min_points >= 1, got "
+                             f"{n_points}, {lambda_pt}, {min_points}")
+        if augment is not None and not isinstance(augment, AugmentConfig):
+            raise ValueError(f"augment must be an AugmentConfig or None, got {type(augment).__name__}")
+        self.source, self.split = source, split
+        self.n_points, self.lambda_pt, self.min_points = int(n_points), float(lambda_pt), int(min_points)
+        self.augment, self.mask_mode, self.seed, self.epoch = augment, mask_mode, int(seed), 0
+        self._depth_suffix = "_depth.png" if depth == "noisy" else "_depth_clean.png"
+        self.K = _load_intrinsics(self.root, source, intrinsics)
+
+        if mask_mode == "perturbed":
+            from simdata.noise import MaskPerturbConfig, perturb_mask
+            self._perturb = perturb_mask
+            self.mask_config = mask_config if mask_config is not None else MaskPerturbConfig()
+            if not isinstance(self.mask_config, MaskPerturbConfig):
+                raise ValueError(f"mask_config must be a MaskPerturbConfig, got "
+                                 f"{type(self.mask_config).__name__}")
+        else:
+            self.mask_config = None
+        self._margin = self._crop_margin()
+
+        if prior is None:
+            from simdata.prior import load_prior
+            prior = load_prior()
+        prior = np.asarray(prior, dtype=np.float32)
+        if prior.ndim != 3 or prior.shape[0] != categories.NUM_CATEGORIES or prior.shape[2] != 3:
+            raise ValueError(f"prior must be (6, P, 3), got {prior.shape}")
+        self.prior = prior
+
+        list_path = self.root / source / f"{split}_list.txt"
+        self.frames = [f"{source}/{entry}" for entry in nocs_io.read_list(list_path)]
+        models_path = self.root / "obj_models" / f"{'camera' if source == 'CAMERA' else 'real'}_{split}.pkl"
+        self.models = {k: np.asarray(v, dtype=np.float32)
+                       for k, v in nocs_io.read_model_points(models_path).items()}
+        mug_meta_path = self.root / "obj_models" / "mug_meta.pkl"
+        self.mug_meta = nocs_io.read_mug_meta(mug_meta_path) if mug_meta_path.is_file() else {}
+        # One row per sample, as flat arrays (not one dict per frame): a full CAMERA train index
+        # is ~1.4 M instances, and DataLoader workers would otherwise copy millions of objects.
+        self.model_ids = sorted(self.models)
+        model_index = {m: i for i, m in enumerate(self.model_ids)}
+        rows: dict[str, list] = {k: [] for k in ("frame", "instance_id", "class_id", "model", "bbox",
+                                                  "R", "t", "scale", "nocs_size", "handle")}
+        self.skipped = 0
+        for f, rel in enumerate(self.frames):
+            label_path = self.root / f"{rel}_label.pkl"
+            label = nocs_io.read_label(label_path)
+            counts = (self._valid_counts(f, label["instance_ids"])
+                      if self.min_points > nocs_io.MIN_LABEL_PIXELS else None)
+            for k, model_id in enumerate(label["model_list"]):
+                if model_id not in self.models:
+                    raise ValueError(f"{label_path}: model {model_id!r} is not in {models_path}")
+                class_id = int(label["class_ids"][k])
+                if class_id == nocs_io.MUG_CLASS_ID and model_id not in self.mug_meta:
+                    raise ValueError(f"{label_path}: mug model {model_id!r} has no entry in "
+                                     f"{mug_meta_path}")
+                if counts is not None and counts[k] < self.min_points:
+                    self.skipped += 1
+                    continue
+                rows["frame"].append(f)
+                rows["instance_id"].append(int(label["instance_ids"][k]))
+                rows["class_id"].append(class_id)
+                rows["model"].append(model_index[model_id])
+                rows["bbox"].append(np.asarray(label["bboxes"][k]).reshape(4))
+                rows["R"].append(np.asarray(label["rotations"][k]).reshape(3, 3))
+                rows["t"].append(np.asarray(label["translations"][k]).reshape(3))
+                rows["scale"].append(float(np.asarray(label["scales"][k]).reshape(())))
+                # Train labels of the public data have no size: taken from the model points then.
+                rows["nocs_size"].append(np.asarray(label["size"][k]).reshape(3) if "size" in label
+                                         else 2.0 * np.abs(self.models[model_id]).max(axis=0))
+                # SPD's train labels have no handle_visibility; NOCS's evaluation defaults it to 1.
+                rows["handle"].append(bool(label["handle_visibility"][k])
+                                      if "handle_visibility" in label else True)
+        dtypes = dict(frame=np.int64, instance_id=np.int64, class_id=np.int64, model=np.int64,
+                      bbox=np.int64, R=np.float64, t=np.float64, scale=np.float64,
+                      nocs_size=np.float64, handle=bool)
+        shapes = dict(bbox=(4,), R=(3, 3), t=(3,), nocs_size=(3,))
+        #: Per-sample ground truth, arrays of length len(self): frame (index into self.frames),
+        #: instance_id, class_id, model (index into self.model_ids), bbox, R, t, scale,
+        #: nocs_size, handle.
+        self.instances = {k: np.array(v, dtype=dtypes[k]).reshape((len(v),) + shapes.get(k, ()))
+                          for k, v in rows.items()}
+
+    def _crop_margin(self) -> int:
+        """Pixels around the box that mask perturbation and morphology can reach."""
+        m = _MIN_CROP_MARGIN_PX
+        if self.augment is not None and self.augment.mask_morph:
+            m = max(m, 2 * self.augment.mask_morph_max_px)
+        c = self.mask_config
+        if c is not None:
+            m += int(math.ceil(2 * max(c.dilate_radius_px) + c.max_shift_px)) + 2
+        return m
+
+    def _valid_counts(self, f: int, instance_ids) -> list[int]:
+        prefix = self.root / self.frames[f]
+        mask = nocs_io.read_mask(f"{prefix}_mask.png")
+        depth = nocs_io.read_depth(f"{prefix}{self._depth_suffix}")
+        return [int(np.count_nonzero((mask == int(i)) & (depth > 0))) for i in instance_ids]
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.instances["frame"])
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self):
+            raise IndexError(f"index {index} out of range for {len(self)} samples")
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        gt = {k: v[index] for k, v in self.instances.items()}
+        f = int(gt["frame"])
+        prefix = self.root / self.frames[f]
+        inst_id, class_id = int(gt["instance_id"]), int(gt["class_id"])
+        model_id = self.model_ids[int(gt["model"])]
+
+        depth_mm = nocs_io.read_depth(f"{prefix}{self._depth_suffix}")
+        mask_img = nocs_io.read_mask(f"{prefix}_mask.png")
+        h, w = mask_img.shape
+        if depth_mm.shape != (h, w):
+            raise ValueError(f"{prefix}: depth shape {depth_mm.shape} != mask shape {(h, w)}")
+        # Work in the instance's box plus the reach of the mask perturbation: same result, less work.
+        y1, x1, y2, x2 = (int(v) for v in gt["bbox"])
+        y0, x0 = max(y1 - self._margin, 0), max(x1 - self._margin, 0)
+        y3, x3 = min(y2 + self._margin, h), min(x2 + self._margin, w)
+        true_mask = mask_img[y0:y3, x0:x3] == inst_id
+        depth = depth_mm[y0:y3, x0:x3]
+        coord = nocs_io.read_coord(f"{prefix}_coord.png")[y0:y3, x0:x3]
+        # Pixels stored as 0 (no NOCS) read back as (0, 0, 1).
+        has_nocs = true_mask & ~np.all(coord == np.array([0.0, 0.0, 1.0], np.float32), axis=-1)
+
+        obs_mask = true_mask
+        if self.mask_mode == "perturbed":
+            obs_mask = self._perturb(true_mask, rng, self.mask_config)
+        aug = self.augment
+        if aug is not None and aug.mask_morph and rng.random() < aug.mask_morph_prob:
+            r = int(rng.integers(1, aug.mask_morph_max_px + 1))
+            kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+            op = cv2.dilate if rng.random() < 0.5 else cv2.erode
+            morphed = op(obs_mask.astype(np.uint8), kernel).astype(bool)
+            obs_mask = morphed if (morphed & (depth > 0)).any() else obs_mask
+        cand = np.flatnonzero(obs_mask & (depth > 0))
+        if cand.size == 0:  # the perturbation lost every pixel with depth: fall back to the GT mask
+            cand = np.flatnonzero(true_mask & (depth > 0))
+        if cand.size == 0:
+            raise ValueError(f"{prefix}: instance {inst_id} has no mask pixel with depth")
+        choose = cand[rng.choice(cand.size, self.n_points, replace=cand.size < self.n_points)]
+        rows, cols = np.unravel_index(choose, true_mask.shape)
+        points = backproject_pixels(cols + x0, rows + y0, depth[rows, cols] / 1000.0, self.K)
+
+        nocs_valid = has_nocs[rows, cols]
+        nocs = np.where(nocs_valid[:, None], coord[rows, cols].astype(np.float64) - 0.5, 0.0)
+        model = self.models[model_id].astype(np.float64)
+        if class_id == nocs_io.MUG_CLASS_ID:  # SPD's body-centred mug frame
+            T0 = np.asarray(self.mug_meta[model_id][0], dtype=np.float64)
+            s0 = float(self.mug_meta[model_id][1])
+            nocs = np.where(nocs_valid[:, None], s0 * (nocs + T0), 0.0)
+        R, t, scale, nocs_size = gt["R"], gt["t"], float(gt["scale"]), gt["nocs_size"]
+        if not np.all(np.isfinite(nocs_size)) or not np.linalg.norm(nocs_size) > 0:
+            raise ValueError(f"{prefix}: instance {inst_id} (model {model_id!r}) has NOCS size "
+                             f"{nocs_size.tolist()}: check its label 'size' or model points")
+        handle = bool(gt["handle"])
+
+        if aug is not None:
+            points, nocs, model, R, t, scale, nocs_size = self._augment_geometry(
+                rng, aug, points, nocs, model, R, t, scale, nocs_size)
+
+        residual = np.linalg.norm(points - (scale * nocs @ R.T + t), axis=1)
+        inlier = nocs_valid & (residual <= self.lambda_pt)
+        cat = class_id - 1
+        sym = categories.SYMMETRY_TYPES.index(categories.symmetry_type(class_id, handle))
+        return {
+            "points": points.astype(np.float32),
+            "nocs": nocs.astype(np.float32),
+            "nocs_valid": nocs_valid,
+            "inlier": inlier.astype(np.float32),
+            "R": R.astype(np.float32),
+            "t": t.astype(np.float32),
+            "scale": np.asarray(scale, dtype=np.float32),
+            "size": (scale * nocs_size).astype(np.float32),
+            "nocs_size": nocs_size.astype(np.float32),
+            "class_id": np.asarray(class_id, dtype=np.int64),
+            "category": np.asarray(cat, dtype=np.int64),
+            "sym_type": np.asarray(sym, dtype=np.int64),
+            "handle_visible": np.asarray(handle),
+            "prior": self.prior[cat],
+            "model": model.astype(np.float32),
+            "mean_size": categories.MEAN_SIZES_M[cat].astype(np.float32),
+            "instance_id": np.asarray(inst_id, dtype=np.int64),
+            "frame": self.frames[f],
+        }
+
+    @staticmethod
+    def _augment_geometry(rng, aug: AugmentConfig, points, nocs, model, R, t, scale, nocs_size):
+        """Apply rotation, box scaling, translation and jitter; keep p = s R c + t for inliers."""
+        # Fixed number of draws whatever is switched on, so ablations keep the other draws.
+        dR = _rotation_matrix(rng, aug.rotation_deg)
+        k = rng.uniform(*aug.scale_range, size=3)
+        dt = rng.uniform(-aug.translation_m, aug.translation_m, size=3)
+        noise = np.clip(rng.normal(0.0, aug.jitter_std_m, size=points.shape),
+                        -aug.jitter_clip_m, aug.jitter_clip_m)
+        if aug.rotation:
+            points = (points - t) @ dR.T + t
+            R = dR @ R
+        if aug.box_scaling:
+            # Stretch the object by k in its own frame about t. Metric size k * s * e; the new
+            # diagonal scale s' keeps the NOCS size's norm, and c' = (s / s') k c.
+            points = ((points - t) @ R) * k @ R.T + t
+            new_scale = scale * np.linalg.norm(k * nocs_size) / np.linalg.norm(nocs_size)
+            ratio = scale / new_scale
+            nocs = nocs * k * ratio
+            model = model * k * ratio
+            nocs_size = nocs_size * k * ratio
+            scale = new_scale
+        if aug.translation:
+            points = points + dt
+            t = t + dt
+        if aug.jitter:
+            points = points + noise
+        return points, nocs, model, R, t, scale, nocs_size
+
+
+class MixedSampler(Sampler[int]):
+    """Draw from several concatenated datasets at a fixed ratio (e.g. 3 synthetic : 1 real).
+
+    Every block of ``sum(ratio)`` consecutive indices holds exactly ``ratio[i]`` samples of
+    dataset ``i`` (shuffled within the block); each dataset is walked in a fresh random order,
+    reshuffled when used up. Indices are into ``ConcatDataset(datasets)``.
+
+    Args:
+        lengths: dataset lengths, in ConcatDataset order.
+        ratio: positive integers, one per dataset.
+        num_samples: indices per epoch (default: the sum of the lengths).
+        seed: base seed; :meth:`set_epoch` gives each epoch its own order.
+    """
+
+    def __init__(self, lengths: Sequence[int], ratio: Sequence[int] = (3, 1),
+                 num_samples: int | None = None, seed: int = 0):
+        self.lengths = [int(n) for n in lengths]
+        self.ratio = [int(r) for r in ratio]
+        if len(self.lengths) != len(self.ratio) or not self.lengths:
+            raise ValueError(f"need one ratio entry per dataset, got lengths {self.lengths} "
+                             f"and ratio {self.ratio}")
+        if any(n < 1 for n in self.lengths) or any(r < 1 for r in self.ratio):
+            raise ValueError(f"lengths and ratio must be positive, got {self.lengths}, {self.ratio}")
+        self.num_samples = int(num_samples) if num_samples is not None else sum(self.lengths)
+        if self.num_samples < 1:
+            raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+        self.seed, self.epoch = int(seed), 0
+        self.offsets = np.concatenate([[0], np.cumsum(self.lengths)[:-1]])
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.num_samples
+
+    def __iter__(self):
+        rng = np.random.default_rng([self.seed, self.epoch])
+        block = np.repeat(np.arange(len(self.ratio)), self.ratio)
+        n_blocks = -(-self.num_samples // len(block))
+        sources = np.concatenate([rng.permutation(block) for _ in range(n_blocks)])[:self.num_samples]
+        out = np.empty(self.num_samples, dtype=np.int64)
+        for i, n in enumerate(self.lengths):
+            where = np.flatnonzero(sources == i)
+            n_perms = -(-where.size // n)
+            order = np.concatenate([rng.permutation(n) for _ in range(n_perms)]) if n_perms else []
+            out[where] = self.offsets[i] + np.asarray(order[:where.size], dtype=np.int64)
+        return iter(out.tolist())
+
+
+def mixed_dataset(datasets: Sequence[Dataset], ratio: Sequence[int] = (3, 1),
+                  num_samples: int | None = None, seed: int = 0) -> tuple[ConcatDataset, MixedSampler]:
+    """``ConcatDataset(datasets)`` and a :class:`MixedSampler` drawing from them at ``ratio``.
+
+    Pass both to a DataLoader: ``DataLoader(ds, sampler=sampler, batch_size=..., collate_fn=collate)``.
+    """
+    concat = ConcatDataset(list(datasets))
+    return concat, MixedSampler([len(d) for d in datasets], ratio, num_samples, seed)
+
+
+def collate(batch: list[dict]) -> dict:
+    """Stack sample dicts into a batch of tensors (every field is fixed-size; ``frame`` -> list)."""
+    return default_collate(batch)
+
