@@ -1,0 +1,540 @@
+"""Depth-sensor noise and segmentation-boundary outliers for rendered (clean) depth maps.
+
+The rendered depth of a synthetic frame is exact; a real RGB-D camera's is not. The model here
+combines published components, each one switchable and configured in :class:`DepthNoiseConfig`:
+
+* **axial noise** (Nguyen, Izadi & Lovell 2012, "Modeling Kinect sensor noise for improved 3D
+  reconstruction and tracking", Eq. for sigma_z)::
+
+      sigma_z(z, theta) = 0.0012 + 0.0019 (z - 0.4)^2  +  0.0001 / sqrt(z) * theta^2 / (pi/2 - theta)^2   [m]
+
+  z in metres, theta the angle between the surface normal and the viewing ray (the grazing term;
+  Nguyen fit it for 10 deg < theta < 60 deg, so theta is clamped at ``theta_max_deg``);
+* **lateral noise** (same paper): sigma_L = 0.8 + 0.035 theta / (pi/2 - theta) [px]. Implemented as
+  each pixel reading the depth of a pixel displaced by (du, dv) ~ N(0, sigma_L^2) (nearest pixel, so
+  no depths are invented here): silhouettes become ragged, slanted surfaces shift along the ray;
+* **disparity quantisation** of a structured-light / stereo sensor: d = f b / z is measured in
+  1/k pixel steps (simkinect, ankurhanda/simkinect: b = 0.075 m, k = 8), z_q = k f b / round(k d);
+* **missing depth at grazing angles**: the dropout probability ramps linearly from 0 at
+  ``grazing_start_deg`` to ``grazing_max_prob`` at ``grazing_full_deg``;
+* **random holes**: irregular blobs (a thresholded, Gaussian-smoothed white-noise field) covering
+  ``hole_fraction`` of the image (specular patches, IR interference, dark materials);
+* **flying pixels** at depth discontinuities: pixels within ``flying_width_px`` of a jump larger
+  than ``flying_min_jump_m`` take, with probability ``flying_prob``, a foreground/background mixture
+  alpha z_fg + (1 - alpha) z_bg, alpha ~ U(0, 1) (z_fg / z_bg: the nearest / farthest valid depth in
+  the pixel's neighbourhood);
+* **range limits**: depths outside [min_depth_m, max_depth_m] read 0.
+
+The incidence angle theta comes from :func:`estimate_normals` on the clean depth (the geometry the
+sensor sees). Components are applied in sensor order: lateral resampling, flying pixels, axial
+noise, quantisation, dropouts (grazing, holes), range limits. Each component draws from its own
+child generator, so switching one off does not change the noise of the others.
+
+:func:`perturb_mask` turns a perfect instance mask into a detector-like one (Mask R-CNN's 28 x 28
+mask head, dilated into the background, eroded, shifted) so that back-projected points include
+table and background, as in the real pipeline.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+__all__ = [
+    "DepthNoiseConfig",
+    "MaskPerturbConfig",
+    "estimate_normals",
+    "incidence_angle",
+    "axial_sigma_m",
+    "lateral_sigma_px",
+    "add_depth_noise",
+    "perturb_mask",
+]
+
+_DEPTH_COMPONENTS = (
+    "axial_noise",
+    "lateral_jitter",
+    "quantisation",
+    "grazing_dropout",
+    "holes",
+    "flying_pixels",
+    "range_limits",
+)
+
+
+def _from_dict(cls, values: dict):
+    if not isinstance(values, dict):
+        raise ValueError(f"{cls.__name__}.from_dict expects a dict, got {type(values).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown field(s) {unknown}; known: {sorted(names)}")
+    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
+    return cls(**kwargs)
+
+
+def _check_range(name: str, value, lo: float, hi: float, lo_open=False, hi_open=False):
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    ok = ok and np.isfinite(value)
+    if ok:
+        ok = (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
+    if not ok:
+        lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
+        raise ValueError(f"{name} must be a number in {lb}{lo}, {hi}{rb}, got {value!r}")
+
+
+def _check_pair(name: str, value, lo: float, hi: float):
+    if not (isinstance(value, tuple) and len(value) == 2):
+        raise ValueError(f"{name} must be a (min, max) pair, got {value!r}")
+    _check_range(f"{name}[0]", value[0], lo, hi)
+    _check_range(f"{name}[1]", value[1], lo, hi)
+    if value[0] > value[1]:
+        raise ValueError(f"{name} must have min <= max, got {value!r}")
+
+
+@dataclass(frozen=True)
+class DepthNoiseConfig:
+    """Depth-noise model parameters (metres, pixels, degrees). Validated on construction.
+
+    Booleans switch the components; the default values are the published models'.
+    """
+
+    # --- switches
+    axial_noise: bool = True
+    lateral_jitter: bool = True
+    quantisation: bool = True
+    grazing_dropout: bool = True
+    holes: bool = True
+    flying_pixels: bool = True
+    range_limits: bool = True
+    # --- axial noise, Nguyen et al. 2012: base + quad (z - z0)^2 + angle / sqrt(z) th^2/(pi/2-th)^2
+    axial_base_m: float = 0.0012
+    axial_quad_m: float = 0.0019
+    axial_z0_m: float = 0.4
+    axial_angle_m: float = 0.0001
+    axial_scale: float = 1.0  # multiplies sigma_z (a sensor noisier or cleaner than a Kinect)
+    theta_max_deg: float = 80.0  # clamp of theta in both angle terms (they diverge at 90 deg)
+    # --- lateral noise, Nguyen et al. 2012: sigma_L = base + angle * th / (pi/2 - th)  [px]
+    lateral_base_px: float = 0.8
+    lateral_angle_px: float = 0.035
+    # --- disparity quantisation: d = f b / z in steps of 1 / subpixel px (simkinect)
+    baseline_m: float = 0.075
+    subpixel: int = 8
+    # --- missing depth at grazing angles: probability ramps start -> full
+    grazing_start_deg: float = 70.0
+    grazing_full_deg: float = 85.0
+    grazing_max_prob: float = 1.0
+    # --- random holes: fraction of the image, blob size (Gaussian smoothing sigma of the field)
+    hole_fraction: float = 0.01
+    hole_blob_sigma_px: float = 3.0
+    # --- flying pixels at depth jumps
+    flying_min_jump_m: float = 0.04
+    flying_width_px: int = 1
+    flying_prob: float = 0.5
+    # --- range
+    min_depth_m: float = 0.2
+    max_depth_m: float = 5.0
+
+    def __post_init__(self):
+        for name in _DEPTH_COMPONENTS:
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        for name in ("axial_base_m", "axial_quad_m", "axial_angle_m", "axial_scale",
+                     "lateral_base_px", "lateral_angle_px"):
+            _check_range(name, getattr(self, name), 0.0, np.inf, hi_open=True)
+        _check_range("hole_blob_sigma_px", self.hole_blob_sigma_px, 0.0, np.inf, lo_open=True, hi_open=True)
+        _check_range("axial_z0_m", self.axial_z0_m, -np.inf, np.inf, True, True)
+        _check_range("theta_max_deg", self.theta_max_deg, 0.0, 90.0, hi_open=True)
+        _check_range("baseline_m", self.baseline_m, 0.0, np.inf, lo_open=True, hi_open=True)
+        if isinstance(self.subpixel, bool) or not isinstance(self.subpixel, (int, np.integer)) or self.subpixel < 1:
+            raise ValueError(f"subpixel must be an integer >= 1, got {self.subpixel!r}")
+        _check_range("grazing_start_deg", self.grazing_start_deg, 0.0, 90.0)
+        _check_range("grazing_full_deg", self.grazing_full_deg, 0.0, 90.0)
+        if not self.grazing_start_deg < self.grazing_full_deg:
+            raise ValueError(
+                f"grazing_start_deg ({self.grazing_start_deg}) must be < grazing_full_deg ({self.grazing_full_deg})"
+            )
+        _check_range("grazing_max_prob", self.grazing_max_prob, 0.0, 1.0)
+        _check_range("hole_fraction", self.hole_fraction, 0.0, 1.0, hi_open=True)
+        _check_range("flying_min_jump_m", self.flying_min_jump_m, 0.0, np.inf, lo_open=True, hi_open=True)
+        if isinstance(self.flying_width_px, bool) or not isinstance(self.flying_width_px, (int, np.integer)) \
+                or self.flying_width_px < 1:
+            raise ValueError(f"flying_width_px must be an integer >= 1, got {self.flying_width_px!r}")
+        _check_range("flying_prob", self.flying_prob, 0.0, 1.0)
+        _check_range("min_depth_m", self.min_depth_m, 0.0, np.inf, hi_open=True)
+        _check_range("max_depth_m", self.max_depth_m, 0.0, np.inf, lo_open=True, hi_open=True)
+        if not self.min_depth_m < self.max_depth_m:
+            raise ValueError(f"min_depth_m ({self.min_depth_m}) must be < max_depth_m ({self.max_depth_m})")
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "DepthNoiseConfig":
+        """Build from a (YAML) dict; unknown keys raise ValueError naming them."""
+        return _from_dict(cls, values)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def only(cls, *components: str, **overrides) -> "DepthNoiseConfig":
+        """A config with only the named components switched on (e.g. ``only("axial_noise")``)."""
+        bad = sorted(set(components) - set(_DEPTH_COMPONENTS))
+        if bad:
+            raise ValueError(f"unknown component(s) {bad}; known: {list(_DEPTH_COMPONENTS)}")
+        switches = {name: name in components for name in _DEPTH_COMPONENTS}
+        switches.update(overrides)
+        return cls(**switches)
+
+
+def _check_depth_k(depth_m, K):
+    depth = np.asarray(depth_m)
+    if depth.ndim != 2:
+        raise ValueError(f"depth_m must be (H, W), got shape {depth.shape}")
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise ValueError(f"depth_m must be float metres, got dtype {depth.dtype} (convert mm with / 1000)")
+    if not np.all(np.isfinite(depth)):
+        raise ValueError("depth_m contains NaN or inf (use 0 for missing depth)")
+    if np.any(depth < 0):
+        raise ValueError("depth_m contains negative values (use 0 for missing depth)")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"K must be a (3, 3) intrinsic matrix with fx, fy > 0, got {K!r}")
+    return depth.astype(np.float64), K
+
+
+def _rays(shape, K):
+    """(H, W, 3) un-normalised viewing rays ((u - cx)/fx, (v - cy)/fy, 1) of the pixel centres."""
+    h, w = shape
+    u = (np.arange(w) - K[0, 2]) / K[0, 0]
+    v = (np.arange(h) - K[1, 2]) / K[1, 1]
+    uu, vv = np.meshgrid(u, v)
+    return np.stack([uu, vv, np.ones_like(uu)], axis=-1)
+
+
+def _one_sided_diff(points: np.ndarray, valid: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, the forward or backward difference along ``axis`` with the smaller |dz|.
+
+    Taking the smoother side keeps normals correct up to a depth discontinuity instead of
+    mixing foreground and background (a central difference would). Returns (diff, ok).
+    """
+    n = points.shape[axis]
+    fwd = np.zeros_like(points)
+    bwd = np.zeros_like(points)
+    fwd_ok = np.zeros(valid.shape, dtype=bool)
+    bwd_ok = np.zeros(valid.shape, dtype=bool)
+    sl = lambda a, b: tuple(slice(a, b) if i == axis else slice(None) for i in range(2))  # noqa: E731
+    d = points[sl(1, n)] - points[sl(0, n - 1)]
+    ok = valid[sl(1, n)] & valid[sl(0, n - 1)]
+    fwd[sl(0, n - 1)] = d
+    fwd_ok[sl(0, n - 1)] = ok
+    bwd[sl(1, n)] = d
+    bwd_ok[sl(1, n)] = ok
+    fz = np.where(fwd_ok, np.abs(fwd[..., 2]), np.inf)
+    bz = np.where(bwd_ok, np.abs(bwd[..., 2]), np.inf)
+    use_fwd = fz <= bz
+    return np.where(use_fwd[..., None], fwd, bwd), fwd_ok | bwd_ok
+
+
+def _normals(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(normals (H, W, 3), has_normal (H, W), points (H, W, 3)) of validated inputs."""
+    valid = depth > 0
+    points = _rays(depth.shape, K) * depth[..., None]
+    du, ok_u = _one_sided_diff(points, valid, axis=1)
+    dv, ok_v = _one_sided_diff(points, valid, axis=0)
+    # du x dv written out: np.cross is several times slower on (H, W, 3) arrays.
+    n = np.stack([du[..., 1] * dv[..., 2] - du[..., 2] * dv[..., 1],
+                  du[..., 2] * dv[..., 0] - du[..., 0] * dv[..., 2],
+                  du[..., 0] * dv[..., 1] - du[..., 1] * dv[..., 0]], axis=-1)
+    norm = np.sqrt(np.einsum("hwc,hwc->hw", n, n))
+    ok = valid & ok_u & ok_v & (norm > 0)
+    n /= np.where(ok, norm, 1.0)[..., None]
+    n[~ok] = 0.0
+    # Face the camera: n . p < 0.
+    n *= np.where(np.einsum("hwc,hwc->hw", n, points) > 0, -1.0, 1.0)[..., None]
+    return n, ok, points
+
+
+def estimate_normals(depth_m, K) -> np.ndarray:
+    """Surface normals of a depth map, camera frame (x right, y down, z forward).
+
+    Args:
+        depth_m: (H, W) float depth in metres, 0 = missing.
+        K: (3, 3) intrinsics.
+
+    Returns:
+        (H, W, 3) float64 unit normals facing the camera (n . p < 0 for the pixel's point p);
+        zero where the depth or both neighbours along an image axis are missing.
+    """
+    depth, K = _check_depth_k(depth_m, K)
+    return _normals(depth, K)[0]
+
+
+def incidence_angle(depth_m, K) -> np.ndarray:
+    """(H, W) angle in radians between the surface normal and the viewing ray, in [0, pi/2].
+
+    Pixels without a normal get pi/2 (treated as fully grazing).
+    """
+    depth, K = _check_depth_k(depth_m, K)
+    normals, has, points = _normals(depth, K)
+    dist = np.sqrt(np.einsum("hwc,hwc->hw", points, points))
+    cos = np.abs(np.einsum("hwc,hwc->hw", normals, points)) / np.where(dist > 0, dist, 1.0)
+    return np.where(has, np.arccos(np.clip(cos, 0.0, 1.0)), np.pi / 2)
+
+
+def _angle_ratio(theta, config: DepthNoiseConfig):
+    th = np.minimum(theta, np.radians(config.theta_max_deg))
+    return th / (np.pi / 2 - th)
+
+
+def axial_sigma_m(z_m, theta_rad, config: DepthNoiseConfig | None = None) -> np.ndarray:
+    """Nguyen et al.'s axial standard deviation sigma_z(z, theta) in metres (times axial_scale)."""
+    config = config or DepthNoiseConfig()
+    z = np.asarray(z_m, dtype=np.float64)
+    ratio = _angle_ratio(np.asarray(theta_rad, dtype=np.float64), config)
+    sigma = config.axial_base_m + config.axial_quad_m * (z - config.axial_z0_m) ** 2
+    sigma = sigma + config.axial_angle_m / np.sqrt(np.maximum(z, 1e-6)) * ratio**2
+    return config.axial_scale * sigma
+
+
+def lateral_sigma_px(theta_rad, config: DepthNoiseConfig | None = None) -> np.ndarray:
+    """Nguyen et al.'s lateral standard deviation sigma_L(theta) in pixels."""
+    config = config or DepthNoiseConfig()
+    return config.lateral_base_px + config.lateral_angle_px * _angle_ratio(np.asarray(theta_rad, float), config)
+
+
+def _lateral(z, theta, rng, config):
+    h, w = z.shape
+    sigma = lateral_sigma_px(theta, config)
+    vv, uu = np.mgrid[0:h, 0:w]
+    su = np.clip(np.rint(uu + rng.standard_normal((h, w)) * sigma), 0, w - 1).astype(np.intp)
+    sv = np.clip(np.rint(vv + rng.standard_normal((h, w)) * sigma), 0, h - 1).astype(np.intp)
+    return z[sv, su], theta[sv, su]
+
+
+def _jump_mask(z: np.ndarray, min_jump: float) -> np.ndarray:
+    """Pixels with a 4-neighbour (both valid) whose depth differs by more than ``min_jump``."""
+    valid = z > 0
+    jump = np.zeros(z.shape, dtype=bool)
+    for axis in (0, 1):
+        a = [slice(None), slice(None)]
+        b = [slice(None), slice(None)]
+        a[axis], b[axis] = slice(1, None), slice(None, -1)
+        big = (np.abs(z[tuple(a)] - z[tuple(b)]) > min_jump) & valid[tuple(a)] & valid[tuple(b)]
+        jump[tuple(a)] |= big
+        jump[tuple(b)] |= big
+    return jump
+
+
+def _flying(z, rng, config):
+    valid = z > 0
+    jump = _jump_mask(z, config.flying_min_jump_m)
+    w = int(config.flying_width_px)
+    near = ndimage.binary_dilation(jump, iterations=w - 1) if w > 1 else jump
+    size = 2 * w + 1
+    z_fg = ndimage.minimum_filter(np.where(valid, z, np.inf), size=size, mode="nearest")
+    z_bg = ndimage.maximum_filter(np.where(valid, z, -np.inf), size=size, mode="nearest")
+    pick = near & valid & (rng.random(z.shape) < config.flying_prob)
+    alpha = rng.random(z.shape)
+    out = z.copy()
+    out[pick] = alpha[pick] * z_fg[pick] + (1.0 - alpha[pick]) * z_bg[pick]
+    return out
+
+
+def _quantise(z, fx, config):
+    fb = fx * config.baseline_m
+    out = np.zeros_like(z)
+    ok = z > 0
+    steps = np.rint(fb / z[ok] * config.subpixel)  # disparity in 1/k px
+    with np.errstate(divide="ignore"):
+        out[ok] = np.where(steps > 0, fb * config.subpixel / steps, 0.0)
+    return out
+
+
+def _hole_mask(shape, rng, config):
+    if config.hole_fraction <= 0:
+        return np.zeros(shape, dtype=bool)
+    field_ = ndimage.gaussian_filter(rng.standard_normal(shape), config.hole_blob_sigma_px, mode="reflect")
+    return field_ > np.quantile(field_, 1.0 - config.hole_fraction)
+
+
+def add_depth_noise(depth_m, K, rng: np.random.Generator, config: DepthNoiseConfig | None = None) -> np.ndarray:
+    """A clean depth map as a structured-light / stereo RGB-D sensor would measure it.
+
+    Args:
+        depth_m: (H, W) float depth in metres, 0 = missing (not modified).
+        K: (3, 3) intrinsics (fx is the disparity focal length).
+        rng: numpy Generator; the same seed and config give the same output.
+        config: :class:`DepthNoiseConfig` (default: all components, published parameters).
+
+    Returns:
+        (H, W) float32 depth in metres, 0 = missing.
+    """
+    config = config or DepthNoiseConfig()
+    if not isinstance(config, DepthNoiseConfig):
+        raise ValueError(f"config must be a DepthNoiseConfig, got {type(config).__name__}")
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    z, K = _check_depth_k(depth_m, K)
+    # One child stream per component: toggling one leaves the others' draws unchanged.
+    streams = [np.random.default_rng(s) for s in rng.integers(0, 2**63 - 1, size=6)]
+    needs_theta = config.axial_noise or config.lateral_jitter or config.grazing_dropout
+    theta = incidence_angle(z, K) if needs_theta else None
+
+    if config.lateral_jitter:
+        z, theta = _lateral(z, theta, streams[0], config)
+    if config.flying_pixels:
+        z = _flying(z, streams[1], config)
+    if config.axial_noise:
+        valid = z > 0
+        noisy = z + streams[2].standard_normal(z.shape) * axial_sigma_m(z, theta, config)
+        # A Gaussian tail can cross zero near the camera; a sensor reports nothing there.
+        z = np.where(valid & (noisy > 0), noisy, 0.0)
+    if config.quantisation:
+        z = _quantise(z, K[0, 0], config)
+    if config.grazing_dropout:
+        ramp = (np.degrees(theta) - config.grazing_start_deg) / (config.grazing_full_deg - config.grazing_start_deg)
+        p_drop = np.clip(ramp, 0.0, 1.0) * config.grazing_max_prob
+        z = np.where(streams[3].random(z.shape) < p_drop, 0.0, z)
+    if config.holes:
+        z = np.where(_hole_mask(z.shape, streams[4], config), 0.0, z)
+    if config.range_limits:
+        z = np.where((z < config.min_depth_m) | (z > config.max_depth_m), 0.0, z)
+    return z.astype(np.float32)
+
+
+# --------------------------------------------------------------------------- segmentation masks
+
+
+@dataclass(frozen=True)
+class MaskPerturbConfig:
+    """How a perfect instance mask is degraded into a detector-like one.
+
+    Each step happens with its probability (0 switches it off), in this order:
+
+    * ``lowres``: the mask is resampled through a ``lowres_size`` x ``lowres_size`` grid over its
+      box and pasted back with bilinear interpolation and a threshold drawn from
+      ``lowres_threshold`` (Mask R-CNN's 28 x 28 mask head): corners round off, thin parts
+      (handles) thin out or vanish, the boundary moves by up to a box-size / 28;
+    * ``dilate``: grown into the background by a radius drawn from ``dilate_radius_px``; the local
+      radius varies smoothly along the boundary (``boundary_irregularity`` in [0, 1]: 0 = uniform,
+      1 = from 0 to the full radius), so the leak is irregular, never beyond the drawn radius;
+    * ``erode``: shrunk likewise by a radius from ``erode_radius_px`` (never to nothing);
+    * ``shift``: translated by integer pixels, each axis uniform in [-max_shift_px, max_shift_px].
+    """
+
+    lowres_prob: float = 0.5
+    lowres_size: int = 28
+    lowres_threshold: tuple[float, float] = (0.4, 0.6)
+    dilate_prob: float = 0.5
+    dilate_radius_px: tuple[float, float] = (2.0, 8.0)
+    erode_prob: float = 0.2
+    erode_radius_px: tuple[float, float] = (1.0, 3.0)
+    boundary_irregularity: float = 0.7
+    boundary_noise_sigma_px: float = 6.0
+    shift_prob: float = 0.3
+    max_shift_px: int = 3
+
+    def __post_init__(self):
+        for name in ("lowres_prob", "dilate_prob", "erode_prob", "shift_prob", "boundary_irregularity"):
+            _check_range(name, getattr(self, name), 0.0, 1.0)
+        if isinstance(self.lowres_size, bool) or not isinstance(self.lowres_size, (int, np.integer)) \
+                or self.lowres_size < 2:
+            raise ValueError(f"lowres_size must be an integer >= 2, got {self.lowres_size!r}")
+        _check_pair("lowres_threshold", self.lowres_threshold, 0.0, 1.0)
+        if not (0.0 < self.lowres_threshold[0] and self.lowres_threshold[1] < 1.0):
+            raise ValueError(f"lowres_threshold must lie strictly inside (0, 1), got {self.lowres_threshold!r}")
+        _check_pair("dilate_radius_px", self.dilate_radius_px, 0.0, np.inf)
+        _check_pair("erode_radius_px", self.erode_radius_px, 0.0, np.inf)
+        _check_range("boundary_noise_sigma_px", self.boundary_noise_sigma_px, 0.0, np.inf, True, True)
+        if isinstance(self.max_shift_px, bool) or not isinstance(self.max_shift_px, (int, np.integer)) \
+                or self.max_shift_px < 0:
+            raise ValueError(f"max_shift_px must be an integer >= 0, got {self.max_shift_px!r}")
+
+    @classmethod
+    def from_dict(cls, values: dict) -> "MaskPerturbConfig":
+        """Build from a (YAML) dict; unknown keys raise ValueError naming them."""
+        return _from_dict(cls, values)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def _smooth_unit_field(shape, rng, sigma):
+    """A smooth random field rescaled to [0, 1] (the boundary irregularity)."""
+    f = ndimage.gaussian_filter(rng.standard_normal(shape), sigma, mode="reflect")
+    lo, hi = f.min(), f.max()
+    return (f - lo) / (hi - lo) if hi > lo else np.zeros(shape)
+
+
+def _lowres(mask, rng, config):
+    ys, xs = np.nonzero(mask)
+    h, w = mask.shape
+    y1, y2 = max(ys.min() - 1, 0), min(ys.max() + 2, h)
+    x1, x2 = max(xs.min() - 1, 0), min(xs.max() + 2, w)
+    crop = mask[y1:y2, x1:x2].astype(np.float32)
+    s = int(config.lowres_size)
+    small = cv2.resize(crop, (s, s), interpolation=cv2.INTER_AREA)
+    back = cv2.resize(small, (x2 - x1, y2 - y1), interpolation=cv2.INTER_LINEAR)
+    thr = rng.uniform(*config.lowres_threshold)
+    out = np.zeros_like(mask)
+    out[y1:y2, x1:x2] = back > thr
+    return out if out.any() else mask
+
+
+def perturb_mask(mask, rng: np.random.Generator, config: MaskPerturbConfig | None = None) -> np.ndarray:
+    """A detector-like version of a perfect instance mask.
+
+    Args:
+        mask: (H, W) bool (or 0/1 integer) instance mask.
+        rng: numpy Generator (the only randomness).
+        config: :class:`MaskPerturbConfig` (default: typical Mask R-CNN errors).
+
+    Returns:
+        (H, W) bool mask; an empty input returns an empty mask.
+    """
+    config = config or MaskPerturbConfig()
+    if not isinstance(config, MaskPerturbConfig):
+        raise ValueError(f"config must be a MaskPerturbConfig, got {type(config).__name__}")
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    m = np.asarray(mask)
+    if m.ndim != 2:
+        raise ValueError(f"mask must be (H, W), got shape {m.shape}")
+    if m.dtype != bool:
+        if not np.issubdtype(m.dtype, np.integer) or not np.isin(m, (0, 1)).all():
+            raise ValueError(f"mask must be bool or 0/1 integers, got dtype {m.dtype}")
+        m = m.astype(bool)
+    out = m.copy()
+    if not out.any():
+        return out
+    # Fixed number of draws per step whatever is enabled, for reproducible ablations.
+    u = rng.random(4)
+    streams = [np.random.default_rng(s) for s in rng.integers(0, 2**63 - 1, size=4)]
+
+    if u[0] < config.lowres_prob:
+        out = _lowres(out, streams[0], config)
+    if u[1] < config.dilate_prob:
+        radius = streams[1].uniform(*config.dilate_radius_px)
+        local = radius * (1.0 - config.boundary_irregularity
+                          * _smooth_unit_field(out.shape, streams[1], config.boundary_noise_sigma_px))
+        dist_out = ndimage.distance_transform_edt(~out)
+        out = out | (dist_out <= local)
+    if u[2] < config.erode_prob:
+        radius = streams[2].uniform(*config.erode_radius_px)
+        local = radius * (1.0 - config.boundary_irregularity
+                          * _smooth_unit_field(out.shape, streams[2], config.boundary_noise_sigma_px))
+        dist_in = ndimage.distance_transform_edt(out)
+        eroded = out & (dist_in > local)
+        if eroded.any():
+            out = eroded
+    if u[3] < config.shift_prob and config.max_shift_px > 0:
+        dy, dx = streams[3].integers(-config.max_shift_px, config.max_shift_px + 1, size=2)
+        shifted = np.zeros_like(out)
+        h, w = out.shape
+        shifted[max(dy, 0):h + min(dy, 0), max(dx, 0):w + min(dx, 0)] = \
+            out[max(-dy, 0):h + min(-dy, 0), max(-dx, 0):w + min(-dx, 0)]
+        if shifted.any():
+            out = shifted
+    return out
