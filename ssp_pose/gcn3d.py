@@ -1,0 +1,191 @@
+"""3D graph convolution (3D-GCN, Lin et al., CVPR 2020) as used by FS-Net and GPV-Pose.
+
+Every layer looks at a point's k nearest neighbours only through the *unit direction vectors*
+from the point to them, matched against learned support directions (kernels). Directions do not
+change when the cloud is shifted or uniformly scaled, which is why SSP-Pose can run the same
+encoder on the observed cloud (metres, camera frame) and on the shape prior (NOCS units).
+
+Written from the paper and GPV-Pose's ``network/fs_net_repo/gcn3d.py`` (10 neighbours, 7
+supports, pooling by 4 with a 4-neighbour max); differences: neighbour search by
+``torch.cdist`` + ``topk``, and pooling samples deterministically (strided) in eval mode so that
+inference is repeatable.
+
+Shapes: B batch, N points, K neighbours, S supports, C channels.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def get_neighbor_index(vertices: torch.Tensor, neighbor_num: int) -> torch.Tensor:
+    """Indices of each point's ``neighbor_num`` nearest neighbours, itself excluded.
+
+    Args: vertices (B, N, 3). Returns: (B, N, K) int64.
+    """
+    if neighbor_num >= vertices.shape[1]:
+        raise ValueError(f"neighbor_num={neighbor_num} needs more than {vertices.shape[1]} points")
+    dist = torch.cdist(vertices, vertices)  # (B, N, N)
+    # The point itself is at distance 0 and comes first; duplicates may swap with it, harmlessly.
+    return dist.topk(neighbor_num + 1, dim=-1, largest=False).indices[:, :, 1:]
+
+
+def get_nearest_index(target: torch.Tensor, source: torch.Tensor) -> torch.Tensor:
+    """Index of the nearest ``source`` point of every ``target`` point.
+
+    Args: target (B, N1, 3), source (B, N2, 3). Returns: (B, N1, 1) int64.
+    """
+    return torch.cdist(target, source).argmin(dim=-1, keepdim=True)
+
+
+def indexing_neighbor(tensor: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Gather per-point rows: tensor (B, N, C), index (B, M, K) -> (B, M, K, C)."""
+    b = tensor.shape[0]
+    batch = torch.arange(b, device=tensor.device).view(b, 1, 1)
+    return tensor[batch, index]
+
+
+def get_neighbor_direction_norm(vertices: torch.Tensor, neighbor_index: torch.Tensor) -> torch.Tensor:
+    """Unit vectors from each point to its neighbours: (B, N, 3), (B, N, K) -> (B, N, K, 3)."""
+    neighbors = indexing_neighbor(vertices, neighbor_index)
+    return F.normalize(neighbors - vertices.unsqueeze(2), dim=-1, eps=1e-12)
+
+
+class ConvSurface(nn.Module):
+    """First 3D-GCN layer: geometry only, no input features.
+
+    For each of ``kernel_num`` kernels with ``support_num`` learned unit directions, the response
+    is sum over supports of max over neighbours of ReLU(cos(neighbour direction, support)).
+    forward(neighbor_index (B, N, K), vertices (B, N, 3)) -> (B, N, kernel_num).
+    """
+
+    def __init__(self, kernel_num: int, support_num: int):
+        super().__init__()
+        self.kernel_num = kernel_num
+        self.support_num = support_num
+        self.directions = nn.Parameter(torch.empty(3, support_num * kernel_num))
+        stdv = 1.0 / math.sqrt(support_num * kernel_num)
+        nn.init.uniform_(self.directions, -stdv, stdv)
+
+    def forward(self, neighbor_index: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
+        b, n, k = neighbor_index.shape
+        dirs = get_neighbor_direction_norm(vertices, neighbor_index)  # (B, N, K, 3)
+        support = F.normalize(self.directions, dim=0)  # (3, S*C)
+        theta = F.relu(dirs @ support).view(b, n, k, self.support_num, self.kernel_num)
+        return theta.max(dim=2).values.sum(dim=2)
+
+
+class ConvLayer(nn.Module):
+    """3D-GCN graph convolution with learned support directions.
+
+    out = W_c f(p) + sum_s max_k ReLU(cos(dir_k, d_s)) * (W_s f(q_k)), q_k the k-th neighbour.
+    forward(neighbor_index (B, N, K), vertices (B, N, 3), features (B, N, C_in)) -> (B, N, C_out).
+    """
+
+    def __init__(self, in_channel: int, out_channel: int, support_num: int):
+        super().__init__()
+        self.in_channel = in_channel
+        self.out_channel = out_channel
+        self.support_num = support_num
+        self.weights = nn.Parameter(torch.empty(in_channel, (support_num + 1) * out_channel))
+        self.bias = nn.Parameter(torch.empty((support_num + 1) * out_channel))
+        self.directions = nn.Parameter(torch.empty(3, support_num * out_channel))
+        stdv = 1.0 / math.sqrt(out_channel * (support_num + 1))
+        for p in (self.weights, self.bias, self.directions):
+            nn.init.uniform_(p, -stdv, stdv)
+
+    def forward(self, neighbor_index: torch.Tensor, vertices: torch.Tensor,
+                features: torch.Tensor) -> torch.Tensor:
+        b, n, k = neighbor_index.shape
+        dirs = get_neighbor_direction_norm(vertices, neighbor_index)
+        theta = F.relu(dirs @ F.normalize(self.directions, dim=0))  # (B, N, K, S*C_out)
+        out = features @ self.weights + self.bias  # (B, N, (S+1)*C_out)
+        center, support = out[..., :self.out_channel], out[..., self.out_channel:]
+        support = indexing_neighbor(support.contiguous(), neighbor_index)  # (B, N, K, S*C_out)
+        act = (theta * support).view(b, n, k, self.support_num, self.out_channel)
+        return center + act.max(dim=2).values.sum(dim=2)
+
+
+class PoolLayer(nn.Module):
+    """Graph max-pooling: max over each point's ``neighbor_num`` neighbours, then keep
+    1 / ``pooling_rate`` of the points (random in training as 3D-GCN, strided in eval).
+
+    forward(vertices (B, N, 3), features (B, N, C)) -> ((B, N', 3), (B, N', C)), N' = N // rate.
+    """
+
+    def __init__(self, pooling_rate: int = 4, neighbor_num: int = 4):
+        super().__init__()
+        self.pooling_rate = pooling_rate
+        self.neighbor_num = neighbor_num
+
+    def forward(self, vertices: torch.Tensor, features: torch.Tensor):
+        n = vertices.shape[1]
+        idx = get_neighbor_index(vertices, self.neighbor_num)
+        pooled = indexing_neighbor(features, idx).max(dim=2).values
+        keep = n // self.pooling_rate
+        if self.training:
+            sample = torch.randperm(n, device=vertices.device)[:keep]
+        else:
+            sample = torch.arange(0, keep * self.pooling_rate, self.pooling_rate, device=vertices.device)
+        return vertices[:, sample], pooled[:, sample]
+
+
+class GCN3DEncoder(nn.Module):
+    """Shared point-cloud encoder of SSP-Pose (FS-Net / GPV-Pose's 3D-GCN backbone).
+
+    Five layers (surface conv, conv1, pool, conv2, conv3, pool, conv4) with batch norm after
+    conv1-3. Pooled layers' features are brought back to every input point by nearest pooled
+    point; the per-point feature is the concatenation of all five layers' features and the
+    category one-hot; the global feature is the max over points of conv4.
+
+    forward(vertices (B, N, 3), category (B,) int in 0..n_categories-1) ->
+        (per_point (B, N, sum(widths) + n_categories), global (B, widths[4])).
+    """
+
+    def __init__(self, widths=(128, 128, 256, 256, 512), neighbor_num: int = 10,
+                 support_num: int = 7, pool_rate: int = 4, n_categories: int = 6):
+        super().__init__()
+        w0, w1, w2, w3, w4 = widths
+        self.neighbor_num = neighbor_num
+        self.n_categories = n_categories
+        self.conv_0 = ConvSurface(w0, support_num)
+        self.conv_1 = ConvLayer(w0, w1, support_num)
+        self.pool_1 = PoolLayer(pool_rate, 4)
+        self.conv_2 = ConvLayer(w1, w2, support_num)
+        self.conv_3 = ConvLayer(w2, w3, support_num)
+        self.pool_2 = PoolLayer(pool_rate, 4)
+        self.conv_4 = ConvLayer(w3, w4, support_num)
+        self.bn1, self.bn2, self.bn3 = nn.BatchNorm1d(w1), nn.BatchNorm1d(w2), nn.BatchNorm1d(w3)
+        self.point_dim = sum(widths) + n_categories
+        self.global_dim = w4
+
+    @staticmethod
+    def _bn(bn: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
+        return bn(x.transpose(1, 2)).transpose(1, 2)
+
+    def forward(self, vertices: torch.Tensor, category: torch.Tensor):
+        b, n, _ = vertices.shape
+        one_hot = F.one_hot(category.long(), self.n_categories).to(vertices.dtype)
+        idx = get_neighbor_index(vertices, self.neighbor_num)
+        fm_0 = F.relu(self.conv_0(idx, vertices))
+        fm_1 = F.relu(self._bn(self.bn1, self.conv_1(idx, vertices, fm_0)))
+        v1, fp1 = self.pool_1(vertices, fm_1)
+        # FS-Net: fewer neighbours on the pooled graphs when they are small.
+        idx = get_neighbor_index(v1, max(1, min(self.neighbor_num, v1.shape[1] // 8)))
+        fm_2 = F.relu(self._bn(self.bn2, self.conv_2(idx, v1, fp1)))
+        fm_3 = F.relu(self._bn(self.bn3, self.conv_3(idx, v1, fm_2)))
+        v2, fp2 = self.pool_2(v1, fm_3)
+        idx = get_neighbor_index(v2, max(1, min(self.neighbor_num, v2.shape[1] // 8)))
+        fm_4 = self.conv_4(idx, v2, fp2)
+        f_global = fm_4.max(dim=1).values
+
+        near_1 = get_nearest_index(vertices, v1)
+        near_2 = get_nearest_index(vertices, v2)
+        fm_2 = indexing_neighbor(fm_2, near_1).squeeze(2)
+        fm_3 = indexing_neighbor(fm_3, near_1).squeeze(2)
+        fm_4 = indexing_neighbor(fm_4, near_2).squeeze(2)
+        feat = torch.cat([fm_0, fm_1, fm_2, fm_3, fm_4, one_hot[:, None, :].expand(b, n, -1)], dim=2)
+        return feat, f_global

@@ -1,0 +1,179 @@
+"""The four SSP-Pose heads on top of the shared 3D-GCN features (Fig. 2 of the paper).
+
+* :class:`PoseHead` - direct 9-DoF regression (FS-Net / GPV-Pose): r_y and r_x with a
+  confidence each, translation residual to the points' mean, size residual to the category mean.
+* :class:`ReconstructionHead` - per point its mirrored point under the sample's symmetry type
+  (camera frame) and an inlier logit.
+* :class:`DeformationHead` - SPD's deformation field D per prior point.
+* :class:`MatchingHead` - SPD's assignment logits (B, N, M) from observed to deformed prior points.
+
+All take channel-last tensors (B, N, C) and are point-wise 1x1 convolutions (``nn.Conv1d``) as in
+the references. Per-category outputs (SPD: ``n_cat * 3`` / ``n_cat * nv`` channels and an
+``index_select``) are computed with :class:`CategoryConv1d`, which applies only the sample's own
+category slice of the last layer - the same function at 1/6 of the work.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def _mlp(in_dim: int, widths, batch_norm: bool) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for w in widths:
+        layers.append(nn.Conv1d(in_dim, w, 1))
+        if batch_norm:
+            layers.append(nn.BatchNorm1d(w))
+        layers.append(nn.ReLU(inplace=True))
+        in_dim = w
+    return nn.Sequential(*layers)
+
+
+class CategoryConv1d(nn.Module):
+    """Point-wise linear layer with one weight set per category.
+
+    forward(x (B, C_in, N), category (B,)) -> (B, C_out, N), using category ``c``'s weights for
+    each sample. Equal to SPD's ``Conv1d(C_in, n_cat * C_out)`` followed by selecting the
+    sample's ``C_out`` channels.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, n_categories: int, init_std: float | None = None):
+        super().__init__()
+        conv = nn.Conv1d(in_dim, n_categories * out_dim, 1)  # PyTorch's default init, as SPD
+        self.weight = nn.Parameter(conv.weight.detach().view(n_categories, out_dim, in_dim).clone())
+        self.bias = nn.Parameter(conv.bias.detach().view(n_categories, out_dim).clone())
+        if init_std is not None:
+            nn.init.normal_(self.weight, 0.0, init_std)
+
+    def forward(self, x: torch.Tensor, category: torch.Tensor) -> torch.Tensor:
+        c = category.long()
+        return torch.bmm(self.weight[c], x) + self.bias[c][:, :, None]
+
+
+class PoseHead(nn.Module):
+    """Direct pose regression (the only head run at inference).
+
+    Rotation: two GPV-Pose ``RotHead``s (point-wise 1024, 256, max pool, 256, dropout, 4 outputs:
+    confidence logit + 3-vector) for r_y ("green") and r_x ("red"); vectors are normalised and
+    confidences sigmoid-ed. Translation and size: GPV-Pose's ``Pose_Ts`` on the features plus the
+    centred coordinates, 6 outputs: t residual (m) and size residual (m).
+
+    forward(feat (B, N, C), centred (B, N, 3)) -> dict of
+        r_x, r_y (B, 3) unit; conf_x, conf_y (B,) in (0, 1); t_residual (B, 3); size_residual (B, 3).
+    """
+
+    def __init__(self, in_dim: int, widths=(1024, 256, 256), dropout: float = 0.2):
+        super().__init__()
+        w1, w2, w3 = widths
+
+        def branch(d_in: int, d_out: int) -> nn.ModuleDict:
+            return nn.ModuleDict({
+                "local": _mlp(d_in, (w1, w2), batch_norm=True),
+                "global": nn.Sequential(nn.Conv1d(w2, w3, 1), nn.BatchNorm1d(w3), nn.ReLU(inplace=True),
+                                        nn.Dropout(dropout), nn.Conv1d(w3, d_out, 1)),
+            })
+
+        self.rot_y = branch(in_dim, 4)
+        self.rot_x = branch(in_dim, 4)
+        self.ts = branch(in_dim + 3, 6)
+        self._init_weights()
+
+    def _init_weights(self):
+        # GPV-Pose: normal(0, 0.001) convolutions, unit batch norm; keeps early outputs near the
+        # residual means.
+        for m in self.modules():
+            if isinstance(m, nn.Conv1d):
+                nn.init.normal_(m.weight, 0.0, 1e-3)
+                nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.BatchNorm1d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+
+    @staticmethod
+    def _run(branch: nn.ModuleDict, x: torch.Tensor) -> torch.Tensor:
+        h = branch["local"](x).max(dim=2, keepdim=True).values
+        return branch["global"](h).squeeze(2)
+
+    def forward(self, feat: torch.Tensor, centred: torch.Tensor) -> dict[str, torch.Tensor]:
+        x = feat.transpose(1, 2)
+        ry = self._run(self.rot_y, x)
+        rx = self._run(self.rot_x, x)
+        ts = self._run(self.ts, torch.cat([x, centred.transpose(1, 2)], dim=1))
+        return {
+            "r_y": F.normalize(ry[:, 1:], dim=-1, eps=1e-6), "conf_y": torch.sigmoid(ry[:, 0]),
+            "r_x": F.normalize(rx[:, 1:], dim=-1, eps=1e-6), "conf_x": torch.sigmoid(rx[:, 0]),
+            "t_residual": ts[:, :3], "size_residual": ts[:, 3:],
+        }
+
+
+class ReconstructionHead(nn.Module):
+    """Symmetry reconstruction and inlier mask (Sec. III-D, III-C).
+
+    Input: observed per-point features, the global feature, the centred coordinates and the
+    sample's symmetry type S as a one-hot (3: none, rotational, reflection). Output per point:
+    its mirrored point under S as an offset from the points' mean (the model adds the mean back,
+    giving camera-frame metres) and an inlier logit.
+
+    forward(feat (B, N, C), centred (B, N, 3), sym_onehot (B, 3)) ->
+        (mirrored_centred (B, N, 3), inlier_logit (B, N)).
+    """
+
+    def __init__(self, in_dim: int, widths=(512, 256, 128)):
+        super().__init__()
+        self.body = _mlp(in_dim + 3 + 3, widths, batch_norm=True)
+        self.out = nn.Conv1d(widths[-1], 4, 1)
+        # Start from "mirrored point = the points' mean, inlier probability 0.5" rather than
+        # offsets of order 1 m from PyTorch's default init.
+        nn.init.normal_(self.out.weight, 0.0, 1e-3)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, feat, centred, sym_onehot):
+        b, n, _ = feat.shape
+        x = torch.cat([feat, centred, sym_onehot[:, None, :].expand(b, n, 3).to(feat.dtype)], dim=2)
+        y = self.out(self.body(x.transpose(1, 2)))
+        return y[:, :3].transpose(1, 2), y[:, 3]
+
+
+class DeformationHead(nn.Module):
+    """SPD's deformation field: per prior point a displacement (NOCS units).
+
+    Input per prior point: prior features, prior global feature, observed global feature
+    (RBP-Pose / GPV-Pose's shape-prior branch layout; category one-hot is inside the features).
+    The last layer is per category and initialised small (SPD: normal(0, 1e-4)) so that training
+    starts from the undeformed prior.
+
+    forward(prior_feat (B, M, C), prior_global (B, G), obs_global (B, G), category (B,)) -> (B, M, 3).
+    """
+
+    def __init__(self, in_dim: int, widths=(512, 256), n_categories: int = 6):
+        super().__init__()
+        self.body = _mlp(in_dim, widths, batch_norm=False)
+        self.out = CategoryConv1d(widths[-1], 3, n_categories, init_std=1e-4)
+
+    def forward(self, prior_feat, prior_global, obs_global, category):
+        b, m, _ = prior_feat.shape
+        x = torch.cat([prior_feat, prior_global[:, None].expand(b, m, -1),
+                       obs_global[:, None].expand(b, m, -1)], dim=2)
+        return self.out(self.body(x.transpose(1, 2)), category).transpose(1, 2)
+
+
+class MatchingHead(nn.Module):
+    """SPD's assignment matrix: logits (B, N, M), softmax over the M prior points.
+
+    Input per observed point: observed features, observed global feature, prior global feature.
+
+    forward(obs_feat (B, N, C), obs_global (B, G), prior_global (B, G), category (B,)) -> (B, N, M).
+    """
+
+    def __init__(self, in_dim: int, n_prior_points: int, widths=(512, 256), n_categories: int = 6):
+        super().__init__()
+        self.n_prior_points = n_prior_points
+        self.body = _mlp(in_dim, widths, batch_norm=False)
+        self.out = CategoryConv1d(widths[-1], n_prior_points, n_categories)
+
+    def forward(self, obs_feat, obs_global, prior_global, category):
+        b, n, _ = obs_feat.shape
+        x = torch.cat([obs_feat, obs_global[:, None].expand(b, n, -1),
+                       prior_global[:, None].expand(b, n, -1)], dim=2)
+        return self.out(self.body(x.transpose(1, 2)), category).transpose(1, 2)

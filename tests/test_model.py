@@ -1,0 +1,258 @@
+"""SSP-Pose network: rotation recovery, 3D-GCN invariances, every ablation config end to end,
+gradient flow, the inference path, the Umeyama path and input validation (small, CPU)."""
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from simdata import categories
+from ssp_pose.config import Config, LossConfig, ModelConfig
+from ssp_pose.gcn3d import GCN3DEncoder, get_neighbor_index
+from ssp_pose.geometry import rotation_from_axes
+from ssp_pose.losses import ssp_pose_loss
+from ssp_pose.model import SSPPose
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+ROWS = ("A1", "A2", "A3", "B1", "B2", "C", "D")
+N, M = 128, 128
+TINY = dict(n_points=N, n_prior_points=M, gcn_widths=(8, 8, 16, 16, 32), pose_widths=(32, 16, 16),
+            recon_widths=(16, 16), deform_widths=(16, 16), match_widths=(16, 16), dropout=0.0)
+
+
+def tiny(cfg: Config) -> Config:
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **TINY))
+
+
+def random_rotations(b, gen):
+    q = torch.randn(b, 4, generator=gen, dtype=torch.float64)
+    q = q / q.norm(dim=1, keepdim=True)
+    w, x, y, z = q.T
+    return torch.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1).view(b, 3, 3)
+
+
+def make_batch(b=6, n=N, m=M, seed=0, outlier_rate=0.1):
+    """Collated samples as contracts.md: random box-ish instances, posed and observed with noise
+    and outliers; NOCS from the instance model; inlier labels by the 0.1 m rule."""
+    g = torch.Generator().manual_seed(seed)
+    cat = torch.arange(b) % 6
+    ext = torch.tensor(categories.MEAN_SIZES_M, dtype=torch.float32)[cat]
+    ext = ext / ext.norm(dim=1, keepdim=True)
+    model = (torch.rand(b, m, 3, generator=g) - 0.5) * ext[:, None]
+    prior = model * (1 + 0.1 * torch.randn(b, 1, 3, generator=g))
+    nocs = model[torch.arange(b)[:, None], torch.randint(0, m, (b, n), generator=g)]
+    R = random_rotations(b, g).float()
+    t = torch.randn(b, 3, generator=g) * 0.1 + torch.tensor([0.0, 0.0, 0.8])
+    scale = 0.15 + 0.15 * torch.rand(b, generator=g)
+    clean = scale[:, None, None] * nocs @ R.transpose(1, 2) + t[:, None]
+    out = torch.rand(b, n, generator=g) < outlier_rate
+    pts = clean + 0.002 * torch.randn(b, n, 3, generator=g)
+    pts = torch.where(out[..., None], pts + 0.3 * torch.randn(b, n, 3, generator=g), pts)
+    inlier = ((pts - clean).norm(dim=-1) <= 0.1).float()
+    nocs_size = 2 * model.abs().amax(1)
+    sym = torch.tensor([categories.SYMMETRY_TYPES.index(categories.symmetry_type(int(c) + 1, bool(i % 2)))
+                        for i, c in enumerate(cat)])
+    return {"points": pts, "nocs": nocs, "nocs_valid": torch.ones(b, n, dtype=torch.bool), "inlier": inlier,
+            "R": R, "t": t, "scale": scale, "size": scale[:, None] * nocs_size, "nocs_size": nocs_size,
+            "category": cat, "class_id": cat + 1, "sym_type": sym, "prior": prior, "model": model,
+            "clean_points": clean}
+
+
+# ----------------------------------------------------------------------------------------
+def test_rotation_from_axes_orthonormal_and_exact_on_true_axes():
+    g = torch.Generator().manual_seed(0)
+    R = random_rotations(64, g)
+    rec = rotation_from_axes(R[:, :, 0], R[:, :, 1], torch.rand(64, generator=g, dtype=torch.float64),
+                             torch.rand(64, generator=g, dtype=torch.float64))
+    torch.testing.assert_close(rec, R, atol=1e-9, rtol=0)
+    # arbitrary (non-unit, non-perpendicular, even parallel) inputs
+    rx, ry = torch.randn(64, 3, generator=g, dtype=torch.float64), torch.randn(64, 3, generator=g, dtype=torch.float64)
+    rx[:4] = ry[:4] * 2.0
+    sym = torch.arange(64) % 3 == 0
+    out = rotation_from_axes(rx, ry, torch.rand(64, dtype=torch.float64), torch.rand(64, dtype=torch.float64), sym)
+    eye = torch.eye(3, dtype=torch.float64).expand(64, 3, 3)
+    torch.testing.assert_close(out.transpose(1, 2) @ out, eye, atol=1e-9, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(out), torch.ones(64, dtype=torch.float64), atol=1e-9, rtol=0)
+
+
+def test_rotation_from_axes_confidence_weighting():
+    g = torch.Generator().manual_seed(1)
+    R = random_rotations(16, g)
+    # tilt x towards y by 20 degrees in their plane
+    a = math.radians(20)
+    rx = math.cos(a) * R[:, :, 0] + math.sin(a) * R[:, :, 1]
+    ry = R[:, :, 1]
+    one = torch.ones(16, dtype=torch.float64)
+    # equal confidence: both axes move by half the excess, 10 degrees each
+    out = rotation_from_axes(rx, ry, one, one)
+    ang_y = torch.rad2deg(torch.acos((out[:, :, 1] * ry).sum(-1).clamp(-1, 1)))
+    ang_x = torch.rad2deg(torch.acos((out[:, :, 0] * rx).sum(-1).clamp(-1, 1)))
+    torch.testing.assert_close(ang_y, 10 * one, atol=1e-5, rtol=0)
+    torch.testing.assert_close(ang_x, 10 * one, atol=1e-5, rtol=0)
+    # a confident y stays put (only x moves), and vice versa
+    out = rotation_from_axes(rx, ry, 1e-6 * one, one)
+    torch.testing.assert_close(out[:, :, 1], ry, atol=1e-5, rtol=0)
+    out = rotation_from_axes(rx, ry, one, 1e-6 * one)
+    torch.testing.assert_close(out[:, :, 0], rx, atol=1e-5, rtol=0)
+
+
+def test_rotation_for_symmetric_samples_depends_on_r_y_only():
+    g = torch.Generator().manual_seed(2)
+    ry = torch.randn(8, 3, generator=g, dtype=torch.float64)
+    sym = torch.ones(8, dtype=torch.bool)
+    a = rotation_from_axes(torch.randn(8, 3, generator=g, dtype=torch.float64), ry, sym=sym)
+    b = rotation_from_axes(torch.randn(8, 3, generator=g, dtype=torch.float64), ry, torch.rand(8, dtype=torch.float64),
+                           torch.rand(8, dtype=torch.float64), sym=sym)
+    torch.testing.assert_close(a, b, atol=0, rtol=0)
+    torch.testing.assert_close(a[:, :, 1], ry / ry.norm(dim=1, keepdim=True), atol=1e-12, rtol=0)
+    c = rotation_from_axes(torch.randn(8, 3, generator=g, dtype=torch.float64), ry, sym=~sym)
+    assert (c - a).abs().max() > 1e-3  # without symmetry r_x matters
+
+
+def test_neighbor_index_matches_brute_force():
+    g = torch.Generator().manual_seed(3)
+    pts = torch.rand(2, 50, 3, generator=g, dtype=torch.float64)
+    idx = get_neighbor_index(pts, 10)
+    for b in range(2):
+        d = ((pts[b][:, None] - pts[b][None]) ** 2).sum(-1).numpy()
+        for i in range(50):
+            ref = set(np.argsort(d[i])[1:11].tolist())
+            assert set(idx[b, i].tolist()) == ref
+
+
+def test_encoder_is_shift_and_scale_insensitive():
+    torch.manual_seed(0)
+    enc = GCN3DEncoder((8, 8, 16, 16, 32)).double().eval()
+    g = torch.Generator().manual_seed(4)
+    pts = torch.rand(2, 128, 3, generator=g, dtype=torch.float64)
+    cat = torch.tensor([0, 4])
+    f1, g1 = enc(pts, cat)
+    f2, g2 = enc(3.7 * pts + torch.tensor([0.5, -2.0, 1.0], dtype=torch.float64), cat)
+    torch.testing.assert_close(f1, f2, atol=1e-8, rtol=1e-8)
+    torch.testing.assert_close(g1, g2, atol=1e-8, rtol=1e-8)
+    assert f1.shape == (2, 128, enc.point_dim) and g1.shape == (2, 32)
+    # the category one-hot is the last 6 channels
+    torch.testing.assert_close(f1[0, :, -6:], torch.eye(6, dtype=torch.float64)[0].expand(128, 6))
+
+
+# ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("row", ROWS)
+def test_each_ablation_config_builds_runs_forward_and_loss(row):
+    cfg = tiny(Config.from_yaml(CONFIGS / f"{row}.yaml"))
+    assert cfg.name == row
+    torch.manual_seed(0)
+    net = SSPPose(cfg)
+    assert (net.pose_head is not None) == cfg.model.direct
+    assert (net.deform_head is not None) == (net.match_head is not None) == cfg.model.prior
+    assert (net.recon_head is not None) == cfg.model.sym_recon
+    batch = make_batch()
+    out = net(batch)
+    terms = ssp_pose_loss(out, batch, cfg)
+    assert torch.isfinite(terms["total"]) and terms["total"] > 0
+    assert (terms["L_con"] > 0) == (cfg.model.direct and cfg.model.prior)
+    assert (terms["L_mask"] > 0) == cfg.loss.removal
+    assert ("sp_sym_shape" in terms) == cfg.loss.sym_loss
+    terms["total"].backward()
+    net.eval()
+    with torch.no_grad():
+        pose = net.predict(batch["points"], batch["category"], batch["prior"])
+    assert pose["R"].shape == (6, 3, 3) and pose["t"].shape == (6, 3) and pose["size"].shape == (6, 3)
+    torch.testing.assert_close(pose["R"].transpose(1, 2) @ pose["R"], torch.eye(3).expand(6, 3, 3),
+                               atol=1e-5, rtol=0)
+
+
+def test_gradients_reach_every_head_in_config_D():
+    cfg = tiny(Config.from_yaml(CONFIGS / "D.yaml"))
+    torch.manual_seed(0)
+    net = SSPPose(cfg)
+    batch = make_batch()
+    ssp_pose_loss(net(batch), batch, cfg)["total"].backward()
+    for name in ("encoder", "pose_head", "recon_head", "deform_head", "match_head"):
+        module = getattr(net, name)
+        for pname, p in module.named_parameters():
+            assert p.grad is not None, f"{name}.{pname} got no gradient"
+            assert torch.isfinite(p.grad).all(), f"{name}.{pname} has a non-finite gradient"
+            assert p.grad.abs().sum() > 0, f"{name}.{pname} has an all-zero gradient"
+
+
+def test_forward_pose_runs_only_encoder_and_pose_head():
+    cfg = tiny(Config.from_yaml(CONFIGS / "D.yaml"))
+    torch.manual_seed(0)
+    net = SSPPose(cfg).eval()
+    calls = []
+    for name in ("encoder", "pose_head", "recon_head", "deform_head", "match_head"):
+        getattr(net, name).register_forward_hook(lambda m, i, o, name=name: calls.append(name))
+    batch = make_batch()
+    with torch.no_grad():
+        fast = net.forward_pose(batch["points"], batch["category"])
+    assert calls == ["encoder", "pose_head"]  # encoder once: the prior is not encoded
+    calls.clear()
+    with torch.no_grad():
+        full = net(batch)
+    assert sorted(set(calls)) == ["deform_head", "encoder", "match_head", "pose_head", "recon_head"]
+    # same pose as the training forward for non-rotational samples (symmetric ones: r_y agrees)
+    rot = batch["sym_type"] == 1
+    for key in ("t", "size", "r_y"):
+        torch.testing.assert_close(fast[key], full[key])
+    torch.testing.assert_close(fast["R"][~rot & (batch["category"] != 5)], full["R"][~rot & (batch["category"] != 5)])
+
+
+def test_solve_pose_from_nocs_recovers_the_pose_from_exact_nocs():
+    cfg = tiny(Config.from_yaml(CONFIGS / "A2.yaml"))
+    net = SSPPose(cfg)
+    batch = make_batch(outlier_rate=0.0)
+    pose = net.solve_pose_from_nocs(batch["nocs"], batch["clean_points"], batch["model"], np.random.default_rng(0))
+    assert pose["success"].all()
+    torch.testing.assert_close(pose["R"], batch["R"], atol=1e-4, rtol=0)
+    torch.testing.assert_close(pose["t"], batch["t"], atol=1e-4, rtol=0)
+    torch.testing.assert_close(pose["scale"], batch["scale"], atol=1e-4, rtol=0)
+    # SPD's size: 2 max |model| per axis (NOCS) times the scale
+    torch.testing.assert_close(pose["size"], batch["size"], atol=1e-4, rtol=0)
+
+
+def test_bad_inputs_raise_clear_value_errors():
+    cfg = tiny(Config.from_yaml(CONFIGS / "D.yaml"))
+    net = SSPPose(cfg)
+    batch = make_batch()
+    pts = batch["points"].clone()
+    pts[1, 5, 0] = float("nan")
+    with pytest.raises(ValueError, match="points.*NaN"):
+        net(dict(batch, points=pts))
+    with pytest.raises(ValueError, match="points"):
+        net(dict(batch, points=batch["points"][:, :, :2]))
+    with pytest.raises(ValueError, match="category"):
+        net(dict(batch, category=torch.tensor([0, 1, 2, 3, 4, 6])))
+    with pytest.raises(ValueError, match="prior"):
+        net({k: v for k, v in batch.items() if k != "prior"})
+    with pytest.raises(ValueError, match="prior.*points"):
+        net(dict(batch, prior=batch["prior"][:, :64]))
+    with pytest.raises(ValueError, match="no pose head"):
+        SSPPose(tiny(Config.from_yaml(CONFIGS / "A2.yaml"))).forward_pose(batch["points"], batch["category"])
+
+
+def test_config_yaml_round_trip_and_validation(tmp_path):
+    cfg = Config.from_yaml(CONFIGS / "C.yaml")
+    assert (cfg.model.direct, cfg.model.prior, cfg.loss.sym_loss, cfg.model.sym_recon, cfg.loss.removal) == \
+        (True, True, True, True, False)
+    path = tmp_path / "c.yaml"
+    cfg.to_yaml(path)
+    assert Config.from_yaml(path) == cfg
+    assert Config.from_dict(cfg.to_dict()) == cfg
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model:\n  drect: true\n")
+    with pytest.raises(ValueError, match="drect"):
+        Config.from_yaml(bad)
+    with pytest.raises(ValueError, match="removal requires"):
+        Config(model=ModelConfig(sym_recon=False), loss=LossConfig(removal=True))
+    with pytest.raises(ValueError, match="at least one"):
+        ModelConfig(direct=False, prior=False)
+    tr = Config().train
+    assert (tr.batch_size, tr.lr, tr.optimizer, tr.epochs, tr.steps_per_epoch) == (32, 1e-4, "ranger", 150, 1000)
+    total = tr.total_steps
+    assert tr.lr_factor(0) == 1.0 and tr.lr_factor(int(0.72 * total) - 1) == 1.0
+    mid = int(0.72 * total + 0.5 * (0.28 * total))
+    assert abs(tr.lr_factor(mid) - 0.5) < 1e-3 and tr.lr_factor(total) == 0.0
