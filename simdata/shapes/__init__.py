@@ -215,7 +215,7 @@ def _finish(built: Built, name: str, class_id: int, split: str, seed: int, param
     if built.body_axis_x is not None:
         # SPD's mug_meta: shift the NOCS model so the body axis passes through the origin, then
         # rescale so the shifted model's 2*max|p| box has diagonal 1.
-        axis = np.array([built.body_axis_x, centre[1], built.body_axis_z or centre[2]])
+        axis = np.array([built.body_axis_x, centre[1], centre[2] if built.body_axis_z is None else built.body_axis_z])
         body_shift = -(axis - centre) / diag
         body_shift[1] = 0.0
         shifted = nocs.vertices + body_shift
@@ -237,3 +237,24 @@ def _finish(built: Built, name: str, class_id: int, split: str, seed: int, param
         body_scale=body_scale,
         convex_pieces=pieces,
     )
+
+
+def parse_instance_id(instance_id: str) -> tuple[str, str, int]:
+    """(category, split, seed) of an ``instance_id`` made by :func:`generate` / :func:`generate_distractor`."""
+    parts = str(instance_id).split("-")
+    if len(parts) != 4 or parts[1] not in _SPLIT_INDEX or not parts[2].isdigit():
+        raise ValueError(f"{instance_id!r} is not an instance id of simdata.shapes")
+    name, split, seed = parts[0], parts[1], int(parts[2])
+    if name != "distractor":
+        categories.get(name)
+    if hashlib.sha1(f"{name}/{split}/{seed}".encode()).hexdigest()[:8] != parts[3]:
+        raise ValueError(f"{instance_id!r}: checksum does not match")
+    return name, split, seed
+
+
+def from_instance_id(instance_id: str) -> ShapeInstance:
+    """Regenerate the instance named ``instance_id`` (generation is deterministic)."""
+    name, split, seed = parse_instance_id(instance_id)
+    if name == "distractor":
+        return generate_distractor(seed, split)
+    return generate(name, seed, split)

@@ -338,8 +338,25 @@ def lathe_convex_pieces(
             ],
             axis=-1,
         ).reshape(-1, 3)
-        pieces.append(trimesh.convex.convex_hull(ring))
+        pieces.append(_hull(ring))
     return pieces
+
+
+def _hull(points: np.ndarray) -> trimesh.Trimesh:
+    """Convex hull of (N, 3) points with outward faces; cheaper than trimesh's repairing hull."""
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(points)
+    faces = hull.simplices.copy()
+    tri = points[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    # qhull's simplices are unoriented; its facet equations give the outward normal.
+    flip = np.einsum("ij,ij->i", normal, hull.equations[:, :3]) < 0
+    faces[flip] = faces[flip][:, ::-1]
+    used = np.unique(faces)  # drop interior points
+    remap = np.full(len(points), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return trimesh.Trimesh(points[used], remap[faces], process=False)
 
 
 def paint_faces(mesh: trimesh.Trimesh, face_parts: np.ndarray, part_rgba: np.ndarray) -> trimesh.Trimesh:

@@ -75,4 +75,7 @@ def build(p: dict[str, float], rng: np.random.Generator) -> Built:
         face_parts=face_parts,
         part_names=names,
         material={"metallic": float(rng.uniform(0.3, 0.8)), "roughness": float(rng.uniform(0.2, 0.6))},
+        # A can is convex but for its shallow neck and base dome: one hull is an exact-enough
+        # collision shape and saves a V-HACD run (about 1.5 s) per instance.
+        convex_pieces=[mesh.convex_hull],
     )
