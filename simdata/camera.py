@@ -1,0 +1,163 @@
+"""Pinhole camera model of the NOCS data: intrinsics, back-projection, camera poses.
+
+Conventions (../shared/CONVENTIONS.md):
+
+* camera frame x right, y down, z forward (OpenCV); metres;
+* pixel (u, v) = (column, row), pixel centres at integer coordinates, so a 640 x 480 image has its
+  centre at (319.5, 239.5) (CAMERA25's cx, cy);
+* a camera pose is a (4, 4) rigid transform from the OpenCV camera frame to the world frame
+  (``p_world = T @ p_cam``). OpenGL renderers look down -z with y up; :func:`opencv_to_opengl` is
+  the one place that converts.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+WIDTH, HEIGHT = 640, 480
+
+#: CAMERA25 (synthetic) intrinsics, 640 x 480.
+CAMERA25_K = np.array([[577.5, 0.0, 319.5], [0.0, 577.5, 239.5], [0.0, 0.0, 1.0]])
+#: REAL275 intrinsics, 640 x 480.
+REAL275_K = np.array([[591.0125, 0.0, 322.525], [0.0, 590.16775, 244.11084], [0.0, 0.0, 1.0]])
+CAMERA25_K.setflags(write=False)
+REAL275_K.setflags(write=False)
+
+#: Right-multiplying a camera-to-world pose by this flips the camera's y and z axes:
+#: OpenCV (x right, y down, z forward) <-> OpenGL (x right, y up, looking down -z).
+_FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
+    """Return ``K`` as a (3, 3) float64 array; ``ValueError`` if it is not a pinhole matrix."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise ValueError(f"{name} must be a (3, 3) intrinsics matrix, got shape {K.shape}")
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"{name} must have finite, positive focal lengths, got {K.tolist()}")
+    if K[0, 1] != 0 or np.any(K[2] != (0.0, 0.0, 1.0)) or K[1, 0] != 0:
+        raise ValueError(f"{name} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    return K
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float | None = None) -> np.ndarray:
+    """Intrinsics of the same camera with the image resized by (sx, sy).
+
+    Pixel centres sit at integer coordinates, so the principal point maps as
+    ``c' = (c + 0.5) * s - 0.5`` (640 -> 160: 319.5 -> 79.5, the new image centre).
+    """
+    K = check_intrinsics(K)
+    sy = sx if sy is None else sy
+    if not (sx > 0 and sy > 0):
+        raise ValueError(f"scale factors must be positive, got sx={sx!r}, sy={sy!r}")
+    out = K.copy()
+    out[0, 0] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def backproject_pixels(us, vs, zs, K: np.ndarray) -> np.ndarray:
+    """Back-project pixels to camera-frame points.
+
+    Args:
+        us, vs: (N,) pixel column / row coordinates (integer = pixel centre).
+        zs: (N,) z-depth in metres.
+        K: (3, 3) intrinsics.
+
+    Returns:
+        (N, 3) float64 points, OpenCV camera frame: x = (u - cx) z / fx, y = (v - cy) z / fy.
+    """
+    K = check_intrinsics(K)
+    us, vs, zs = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (us, vs, zs))
+    if not (len(us) == len(vs) == len(zs)):
+        raise ValueError(f"us, vs, zs must have equal lengths, got {len(us)}, {len(vs)}, {len(zs)}")
+    x = (us - K[0, 2]) * zs / K[0, 0]
+    y = (vs - K[1, 2]) * zs / K[1, 1]
+    return np.stack([x, y, zs], axis=1)
+
+
+def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Back-project a depth image.
+
+    Args:
+        depth_m: (H, W) z-depth in metres; 0 (or non-finite) = no measurement.
+        K: (3, 3) intrinsics.
+        mask: optional (H, W) bool; only these pixels are used.
+
+    Returns:
+        (N, 3) float64 camera-frame points of the valid pixels, in row-major pixel order.
+    """
+    depth_m = np.asarray(depth_m, dtype=np.float64)
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth_m must be (H, W), got shape {depth_m.shape}")
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != depth_m.shape:
+            raise ValueError(f"mask shape {mask.shape} != depth_m shape {depth_m.shape}")
+        valid &= mask
+    vs, us = np.nonzero(valid)
+    return backproject_pixels(us, vs, depth_m[vs, us], K)
+
+
+def project(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Project (N, 3) camera-frame points (z > 0) to (N, 2) pixel coordinates (u, v)."""
+    K = check_intrinsics(K)
+    pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+    z = pts[:, 2]
+    return np.stack([K[0, 0] * pts[:, 0] / z + K[0, 2], K[1, 1] * pts[:, 1] / z + K[1, 2]], axis=1)
+
+
+def opencv_to_opengl(T_cam_to_world: np.ndarray) -> np.ndarray:
+    """Convert a camera-to-world pose between the OpenCV and OpenGL camera conventions.
+
+    The conversion is its own inverse (it flips the camera's y and z axes), so the same call maps
+    an OpenGL pose back to OpenCV.
+    """
+    T = np.asarray(T_cam_to_world, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"T_cam_to_world must be (4, 4), got shape {T.shape}")
+    return T @ _FLIP_YZ
+
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0), roll_rad: float = 0.0) -> np.ndarray:
+    """OpenCV camera-to-world pose of a camera at ``eye`` looking at ``target``.
+
+    Args:
+        eye, target: (3,) world positions (m).
+        up: (3,) world direction that appears up in the image (image -y); default world +z.
+        roll_rad: rotation of the camera about its viewing axis; the camera's x axis turns
+            towards its y axis by this angle (the image content turns counter-clockwise).
+
+    Returns:
+        (4, 4) float64 pose with z = viewing direction, x = image right, y = image down.
+    """
+    eye = np.asarray(eye, dtype=np.float64).reshape(3)
+    target = np.asarray(target, dtype=np.float64).reshape(3)
+    up = np.asarray(up, dtype=np.float64).reshape(3)
+    z = target - eye
+    norm = np.linalg.norm(z)
+    if not norm > 0:
+        raise ValueError("look_at: eye and target coincide")
+    z /= norm
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("look_at: viewing direction is parallel to the up vector")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    if roll_rad:
+        c, s = np.cos(roll_rad), np.sin(roll_rad)
+        x, y = c * x + s * y, -s * x + c * y
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T
+
+
+def invert_rigid(T: np.ndarray) -> np.ndarray:
+    """Inverse of a (4, 4) rigid transform (rotation + translation)."""
+    T = np.asarray(T, dtype=np.float64)
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out

@@ -1,0 +1,366 @@
+"""Scene-generation pipeline: sample -> settle -> render -> noise -> encode -> write, per scene.
+
+Stages (each replaceable): :func:`simdata.scene.sample_scene` (pybullet), the renderer
+(:class:`simdata.render.Renderer`), :func:`simdata.noise.add_depth_noise`, and the NOCS writer
+(:mod:`simdata.nocs_io`). A scene is the unit of work: it is a pure function of
+``(seed, split, scene_index, config)``, so any number of local processes or Ray workers produce
+identical files, and ``--resume`` simply redoes the scenes that are not complete.
+
+Output layout of a root ``DIR`` (the SPD-prepared CAMERA25 layout)::
+
+    DIR/meta.json                                    config, seed, code version, intrinsics, counts
+    DIR/CAMERA/{split}/{scene:05d}/{frame:04d}_{color,depth,depth_clean,mask,coord}.png, _meta.txt, _label.pkl
+    DIR/CAMERA/{split}_list.txt                      lines "{split}/{scene:05d}/{frame:04d}"
+    DIR/obj_models/{split}/{synset}/{model_id}/model.obj, bbox.txt
+    DIR/obj_models/camera_{split}.pkl                model id -> (1024, 3) points (NOCS scale)
+    DIR/obj_models/mug_meta.pkl                      mug model id -> [T0, s0]
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from simdata import categories, nocs_io, shapes
+from simdata.noise import DepthNoiseConfig, add_depth_noise
+from simdata.scene import SceneConfig, sample_camera_poses, sample_scene
+
+DISTRACTOR_SYNSET = "00000000"
+MAX_FRAMES_PER_SCENE = nocs_io.FRAMES_PER_SCENE
+# SPD's list builder drops frames with a box wider than 600 px or taller than 440 px (at 640x480).
+MAX_BOX_FRACTION = (440 / 480, 600 / 640)
+CAMERA_RETRIES = 8
+
+
+@dataclass
+class GenerateConfig:
+    """Scene sampling and sensor-noise settings of a generation run (``--config FILE`` YAML:
+    top-level keys ``scene`` and ``noise`` mapped onto :class:`SceneConfig` and
+    :class:`DepthNoiseConfig`)."""
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None) -> "GenerateConfig":
+        d = dict(d or {})
+        unknown = set(d) - {"scene", "noise"}
+        if unknown:
+            raise ValueError(f"config: unknown top-level keys {sorted(unknown)}; expected 'scene', 'noise'")
+        return cls(SceneConfig.from_dict(d.get("scene") or {}), DepthNoiseConfig.from_dict(d.get("noise") or {}))
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike) -> "GenerateConfig":
+        import yaml
+
+        try:
+            with open(path) as f:
+                data = yaml.safe_load(f)
+        except OSError as e:
+            raise ValueError(f"config file {path}: {e.strerror}") from e
+        except yaml.YAMLError as e:
+            raise ValueError(f"config file {path} is not valid YAML: {e}") from e
+        if data is not None and not isinstance(data, dict):
+            raise ValueError(f"config file {path} must hold a mapping")
+        try:
+            return cls.from_dict(data)
+        except ValueError as e:
+            raise ValueError(f"config file {path}: {e}") from e
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"scene": self.scene.to_dict(), "noise": dataclasses.asdict(self.noise)}
+
+
+def scene_dir(root: Path, split: str, scene_index: int) -> Path:
+    return Path(root) / "CAMERA" / split / f"{scene_index:05d}"
+
+
+def scene_complete(root: Path, split: str, scene_index: int, frames: int) -> bool:
+    d = scene_dir(root, split, scene_index)
+    return all(nocs_io.frame_complete(d, f) for f in range(frames))
+
+
+def _synset(shape: shapes.ShapeInstance) -> str:
+    return categories.get(shape.class_id).synset if shape.class_id else DISTRACTOR_SYNSET
+
+
+def _boxes_fit(labelled, frame) -> bool:
+    h, w = frame.depth_m.shape
+    for inst_id in labelled:
+        y1, x1, y2, x2 = frame.info(inst_id).bbox
+        if (y2 - y1) > MAX_BOX_FRACTION[0] * h or (x2 - x1) > MAX_BOX_FRACTION[1] * w:
+            return False
+    return True
+
+
+def _frame_record(scene, frame, depth_noisy_m: np.ndarray, split: str) -> nocs_io.FrameRecord | None:
+    """Encode one rendered frame; None when no object instance is labelled (SPD would skip it)."""
+    instance = frame.instance
+    mask = np.full(instance.shape, nocs_io.BACKGROUND, dtype=np.uint8)
+    mask[instance > 0] = instance[instance > 0]
+    depth_clean_mm = np.round(frame.depth_m * 1000.0).clip(0, 65535).astype(np.uint16)
+    depth_mm = np.round(depth_noisy_m * 1000.0).clip(0, 65535).astype(np.uint16)
+    meta, rows = [], []
+    labelled = set(nocs_io.visible_instances(mask, depth_mm))
+    for obj in scene.objects:
+        shape = obj.shape
+        meta.append(nocs_io.MetaLine(obj.instance_id, shape.class_id, _synset(shape), shape.instance_id))
+        info = frame.info(obj.instance_id)
+        if shape.class_id == 0 or obj.instance_id not in labelled:
+            continue
+        rows.append({
+            "instance_id": obj.instance_id, "class_id": shape.class_id, "model_id": shape.instance_id,
+            "R": info.R, "t": info.t, "scale": info.scale, "nocs_size": shape.nocs_size,
+            "handle_visible": info.handle_visible, "bbox": nocs_io.mask_bbox(mask, obj.instance_id),
+        })
+    if not rows or not _boxes_fit([r["instance_id"] for r in rows], frame):
+        return None
+    mug_meta = {
+        o.shape.instance_id: [o.shape.body_shift, o.shape.body_scale]
+        for o in scene.objects if o.shape.body_shift is not None
+    }
+    label = nocs_io.build_label(rows, split_is_test=split != "train", mug_meta=mug_meta)
+    return nocs_io.FrameRecord(
+        color=frame.color, depth_mm=depth_mm, depth_clean_mm=depth_clean_mm, mask=mask,
+        nocs=frame.nocs, nocs_valid=instance > 0, meta=meta, label=label,
+    )
+
+
+_RENDERERS: dict[tuple, Any] = {}
+
+
+def _renderer(config: SceneConfig):
+    """One renderer (OSMesa context) per process and image size, reused across scenes."""
+    from simdata.render import Renderer
+
+    key = (config.image_width, config.image_height, tuple(config.intrinsics))
+    if key not in _RENDERERS:
+        _RENDERERS[key] = Renderer(config.image_width, config.image_height, config.K)
+    return _RENDERERS[key]
+
+
+def generate_scene(
+    root: str | os.PathLike, split: str, scene_index: int, seed: int, frames: int,
+    config: GenerateConfig | None = None, shape_cache: dict | None = None,
+) -> dict[str, Any]:
+    """Generate and write scene ``scene_index``; frames already complete are kept as they are.
+
+    Deterministic: the scene and its camera poses come from ``rng([seed, scene_index])`` and each
+    frame's noise from ``rng([seed, scene_index, frame, attempt])``, so a resumed run writes the
+    same bytes. Returns the timing breakdown (s) and counts.
+    """
+    config = config or GenerateConfig()
+    if not 1 <= frames <= MAX_FRAMES_PER_SCENE:
+        raise ValueError(f"frames per scene must be in 1..{MAX_FRAMES_PER_SCENE}, got {frames}")
+    root = Path(root)
+    out = scene_dir(root, split, scene_index)
+    out.mkdir(parents=True, exist_ok=True)
+    nocs_io.remove_partial_frames(out)
+    timing = {"physics": 0.0, "render": 0.0, "noise": 0.0, "write": 0.0}
+    t0 = time.perf_counter()
+    rng = np.random.default_rng([seed, scene_index])
+    scene = sample_scene(rng, split, config.scene, shape_cache=shape_cache)
+    timing["physics"] += time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for obj in scene.objects:  # models first: a complete frame always has its models
+        nocs_io.write_model(root, split, _synset(obj.shape), obj.shape.instance_id, obj.shape.mesh)
+    timing["write"] += time.perf_counter() - t0
+    renderer = _renderer(config.scene)
+    written = 0
+    for f in range(frames):
+        if nocs_io.frame_complete(out, f):
+            continue
+        record = None
+        for attempt in range(CAMERA_RETRIES):
+            frng = np.random.default_rng([seed, scene_index, f, attempt])
+            cam = sample_camera_poses(frng, scene, 1, config.scene)[0]
+            t0 = time.perf_counter()
+            frame = renderer.render(scene, cam)
+            timing["render"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            noisy = add_depth_noise(frame.depth_m, frame.K, frng, config.noise)
+            timing["noise"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            record = _frame_record(scene, frame, noisy, split)
+            timing["write"] += time.perf_counter() - t0
+            if record is not None:
+                break
+        if record is None:
+            raise RuntimeError(f"scene {scene_index}: no camera pose in {CAMERA_RETRIES} tries sees a labelled object")
+        t0 = time.perf_counter()
+        nocs_io.write_frame(out, f, record)
+        timing["write"] += time.perf_counter() - t0
+        written += 1
+    return {"scene": scene_index, "frames_written": written, "objects": len(scene.objects), **timing}
+
+
+# ----------------------------------------------------------------------------- a whole run
+
+
+def code_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        v = version("ssp-sim2grasp")
+    except PackageNotFoundError:
+        v = "unknown"
+    try:
+        rev = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=Path(__file__).parent, capture_output=True,
+            text=True, timeout=5,
+        ).stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        rev = ""
+    return f"{v}+{rev}" if rev else v
+
+
+def check_output_dir(root: Path, split: str, resume: bool) -> None:
+    """Refuse an unwritable folder, or one that already has frames of ``split`` unless resuming."""
+    root.mkdir(parents=True, exist_ok=True)
+    probe = root / f".write-test-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise ValueError(f"output folder {root} is not writable: {e.strerror}") from e
+    split_dir = root / "CAMERA" / split
+    if not resume and split_dir.exists() and any(split_dir.iterdir()):
+        raise ValueError(f"{split_dir} already holds scenes: pass --resume to complete the run, or choose another --out")
+    meta_path = root / "meta.json"
+    if resume and meta_path.exists():
+        try:
+            json.loads(meta_path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{meta_path} is unreadable ({e}); cannot resume") from e
+
+
+def write_dataset_meta(root: Path, split: str, run: dict[str, Any]) -> None:
+    """Merge this split's run description into ``meta.json`` (atomic)."""
+    path = root / "meta.json"
+    meta = json.loads(path.read_text()) if path.exists() else {}
+    meta.setdefault("format", "NOCS CAMERA25 layout with SPD labels (simdata)")
+    meta["code_version"] = code_version()
+    meta.setdefault("splits", {})[split] = run
+    cfg = run["config"]["scene"]
+    fx, fy, cx, cy = cfg["intrinsics"]
+    meta["intrinsics"] = {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    meta["image_size"] = [cfg["image_width"], cfg["image_height"]]
+    nocs_io.atomic_write_bytes(path, (json.dumps(meta, indent=1, sort_keys=True) + "\n").encode())
+
+
+def finalize(root: Path, split: str, num_scenes: int, frames: int) -> dict[str, int]:
+    """Write the list file, model-point pickle and mug_meta from the complete frames of ``split``."""
+    from simdata.prior import instance_points
+
+    entries, model_ids = [], set()
+    for s in range(num_scenes):
+        d = scene_dir(root, split, s)
+        for f in range(frames):
+            if not nocs_io.frame_complete(d, f):
+                raise RuntimeError(f"frame {d}/{f:04d} is incomplete: run again with --resume")
+            entries.append(nocs_io.frame_entry(split, s, f))
+            model_ids.update(m.model_id for m in nocs_io.read_meta(d / f"{f:04d}_meta.txt") if m.class_id)
+    nocs_io.write_list(root / "CAMERA" / f"{split}_list.txt", entries)
+    points, mug_meta = {}, {}
+    for model_id in sorted(model_ids):
+        shape = shapes.from_instance_id(model_id)
+        points[model_id] = instance_points(shape, 1024, seed=shape.seed).astype(np.float32)
+        if shape.body_shift is not None:
+            mug_meta[model_id] = [shape.body_shift, shape.body_scale]
+    nocs_io.write_model_points(root / "obj_models" / f"camera_{split}.pkl", points)
+    if mug_meta:
+        nocs_io.write_mug_meta(root / "obj_models" / "mug_meta.pkl", mug_meta)
+    return {"frames": len(entries), "models": len(points)}
+
+
+def _worker_task(args) -> dict[str, Any]:
+    root, split, index, seed, frames, config_dict = args
+    return generate_scene(root, split, index, seed, frames, GenerateConfig.from_dict(config_dict), _SHAPE_CACHE)
+
+
+_SHAPE_CACHE: dict = {}
+
+
+def run(
+    out: str | os.PathLike, num_scenes: int, frames_per_scene: int, seed: int, split: str,
+    workers: int = 1, resume: bool = False, ray_address: str | None = None,
+    config: GenerateConfig | None = None, progress: bool = True,
+) -> dict[str, Any]:
+    """Generate ``num_scenes`` scenes of ``frames_per_scene`` frames into ``out`` (see module doc)."""
+    if split not in shapes.SPLITS:
+        raise ValueError(f"unknown split {split!r}: expected one of {list(shapes.SPLITS)}")
+    if num_scenes < 1:
+        raise ValueError(f"--num-scenes must be at least 1, got {num_scenes}")
+    if not 1 <= frames_per_scene <= MAX_FRAMES_PER_SCENE:
+        raise ValueError(f"--frames-per-scene must be in 1..{MAX_FRAMES_PER_SCENE} (the public loaders' limit), got {frames_per_scene}")
+    if workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {workers}")
+    if seed < 0:
+        raise ValueError(f"--seed must be non-negative, got {seed}")
+    config = config or GenerateConfig()
+    root = Path(out)
+    check_output_dir(root, split, resume)
+    run_info = {"seed": seed, "num_scenes": num_scenes, "frames_per_scene": frames_per_scene,
+                "config": config.to_dict(), "status": "running"}
+    write_dataset_meta(root, split, run_info)
+    todo = [i for i in range(num_scenes) if not (resume and scene_complete(root, split, i, frames_per_scene))]
+    tasks = [(str(root), split, i, seed, frames_per_scene, config.to_dict()) for i in todo]
+    start = time.perf_counter()
+    stats = list(_execute(tasks, workers, ray_address, progress))
+    wall = time.perf_counter() - start
+    counts = finalize(root, split, num_scenes, frames_per_scene)
+    written = sum(s["frames_written"] for s in stats)
+    breakdown = {k: sum(s[k] for s in stats) for k in ("physics", "render", "noise", "write")}
+    run_info.update(status="complete", **counts)
+    write_dataset_meta(root, split, run_info)
+    return {"frames_written": written, "scenes_done": len(stats), "wall_s": wall,
+            "fps": written / wall if wall > 0 else 0.0, "breakdown_s": breakdown, **counts}
+
+
+def _execute(tasks, workers: int, ray_address: str | None, progress: bool):
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(tasks), unit="scene", disable=not progress, desc="scenes")
+    try:
+        if ray_address:
+            yield from _execute_ray(tasks, ray_address, bar)
+        elif workers == 1:
+            for task in tasks:
+                yield _worker_task(task)
+                bar.update()
+        else:
+            import multiprocessing as mp
+
+            # 'spawn': a fresh interpreter per worker, so no OSMesa/pybullet state is forked.
+            with mp.get_context("spawn").Pool(workers) as pool:
+                for result in pool.imap_unordered(_worker_task, tasks):
+                    yield result
+                    bar.update()
+    finally:
+        bar.close()
+
+
+def _execute_ray(tasks, address: str, bar):
+    import ray
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address=None if address == "local" else address, include_dashboard=False,
+                 log_to_driver=False, ignore_reinit_error=True)
+    try:
+        remote = ray.remote(_worker_task)
+        pending = [remote.remote(t) for t in tasks]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+            bar.update()
+    finally:
+        if started_here:
+            ray.shutdown()

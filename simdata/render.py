@@ -1,0 +1,566 @@
+"""Headless rendering of a :class:`simdata.scene.Scene`: colour, metric depth, instance mask and a
+pixel-exact NOCS map, with per-instance poses (pyrender on OSMesa).
+
+How exactness is obtained (../shared/CONVENTIONS.md warns that MSAA blends colours at edges):
+
+* the labels come from one segmentation pass (``RenderFlags.SEG``: flat colours, pyrender turns
+  ``GL_MULTISAMPLE`` off, so every sample of a pixel holds the same fragment). Each object part is
+  its own node with the colour (instance id, part index + 1, 1); the support is (0, 0, 2). Every
+  decoded pixel is checked against the table of colours drawn: a blended value raises
+  ``RuntimeError`` instead of yielding a wrong mask;
+* depth comes from the same pass, so it belongs to the same fragment as the label;
+* NOCS is not rendered at all: each instance pixel is back-projected from its depth and mapped
+  into the object frame, ``c = R^T (p - t) / s``, so it is a surface point of that instance by
+  construction (to the depth buffer's precision, ~1e-6 m at 1 m);
+* pixel centres: pyrender samples window pixel i at i + 0.5 while the NOCS intrinsics put pixel
+  centres at integers (cx = 319.5 is the centre of a 640-wide image), so the principal point handed
+  to pyrender is (cx + 0.5, cy + 0.5).
+
+The colour pass (lit, anti-aliased, shadows) is composited over the scene's background (a
+procedural backdrop or a user image) with its alpha channel.
+
+Set ``PYOPENGL_PLATFORM`` before anything imports OpenGL; this module defaults it to ``osmesa``.
+
+Speed (OSMesa llvmpipe, 640 x 480, 6 objects, 2 lights, 2 CPU cores shared with other jobs):
+~2.5-3.5 frames/s with 4x MSAA and shadows, ~6-9 without shadows (each shadow-casting light adds a
+2048^2 shadow-map pass per frame; ``SceneConfig.shadows`` turns them off); the label pass alone
+takes 10-30 ms.
+"""
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+import dataclasses  # noqa: E402
+import weakref  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pyrender  # noqa: E402
+import trimesh  # noqa: E402
+
+from simdata.camera import (  # noqa: E402
+    CAMERA25_K,
+    backproject_pixels,
+    check_intrinsics,
+    invert_rigid,
+    opencv_to_opengl,
+)
+from simdata.scene import Background, Light, Scene, SupportSurface  # noqa: E402
+from simdata.shapes import ShapeInstance  # noqa: E402
+
+#: Handle visibility threshold: a mug's handle counts as visible when at least
+#: ``HANDLE_MIN_PIXELS`` (at 640 x 480, scaled with the image area) handle pixels are visible and
+#: they are at least ``HANDLE_MIN_FRACTION`` of the mug's visible pixels. A handle seen side-on
+#: covers roughly 8-20 % of a mug's pixels; a sliver peeking past the body does not fix the
+#: rotation about the axis.
+HANDLE_MIN_PIXELS = 40
+HANDLE_MIN_FRACTION = 0.03
+_SUPPORT_CODE = (0, 0, 2)
+_SMOOTH_COS = np.cos(np.deg2rad(35.0))  # corners sharper than this keep the face normal
+
+
+@dataclass
+class InstanceInfo:
+    """Ground truth of one instance in one frame (camera frame: p_cam = scale * R @ c + t).
+
+    ``bbox`` is ``(y1, x1, y2, x2)`` with y2/x2 exclusive (SPD's label convention), None if the
+    instance has no visible pixel. ``handle_visible`` is True for instances without a handle part
+    (NOCS labels non-mugs with handle_visibility 1).
+    """
+
+    instance_id: int
+    class_id: int
+    category: str
+    model_id: str
+    R: np.ndarray
+    t: np.ndarray
+    scale: float
+    pixel_count: int
+    handle_pixels: int
+    handle_visible: bool
+    bbox: tuple[int, int, int, int] | None
+
+
+@dataclass
+class RenderedFrame:
+    """One rendered frame.
+
+    Attributes:
+        color: (H, W, 3) uint8 RGB.
+        depth_m: (H, W) float32 z-depth in metres (objects and support; 0 = background).
+        instance: (H, W) int32 instance id, 0 = support or background.
+        nocs: (H, W, 3) float32 box-centred NOCS coordinate in [-0.5, 0.5] of the visible
+            instance, 0 elsewhere.
+        part: (H, W) int16 index into the visible instance's ``shape.part_names``, -1 elsewhere.
+        instances: one :class:`InstanceInfo` per scene object, in instance-id order (also the
+            invisible ones, with ``pixel_count`` 0).
+        cam_to_world: (4, 4) OpenCV camera-to-world pose; K: (3, 3) intrinsics.
+        support_mask: (H, W) bool, pixels showing the support surface.
+    """
+
+    color: np.ndarray
+    depth_m: np.ndarray
+    instance: np.ndarray
+    nocs: np.ndarray
+    part: np.ndarray
+    instances: list[InstanceInfo]
+    cam_to_world: np.ndarray
+    K: np.ndarray
+    support_mask: np.ndarray = field(repr=False, default=None)
+
+    def info(self, instance_id: int) -> InstanceInfo:
+        return self.instances[instance_id - 1]
+
+
+# --------------------------------------------------------------------------------------------
+# Procedural images
+# --------------------------------------------------------------------------------------------
+
+
+def _periodic_noise(
+    rng: np.random.Generator, n: int, cutoff: float, cutoff_x: float | None = None
+) -> np.ndarray:
+    """(n, n) smooth noise in [0, 1] that tiles seamlessly (low-passed white noise via FFT).
+
+    ``cutoff`` (and ``cutoff_x`` along columns, for streaks) is the spatial frequency in cycles
+    per tile where the spectrum has fallen to 1/e.
+    """
+    white = rng.normal(size=(n, n))
+    k = np.fft.fftfreq(n) * n
+    cx = cutoff if cutoff_x is None else cutoff_x
+    kk = (k[:, None] / cutoff) ** 2 + (k[None, :] / cx) ** 2
+    field_ = np.real(np.fft.ifft2(np.fft.fft2(white) * np.exp(-kk)))
+    field_ -= field_.min()
+    return field_ / max(field_.max(), 1e-12)
+
+
+def support_texture(support: SupportSurface, size: int = 256) -> np.ndarray:
+    """(size, size, 3) uint8 seamlessly tiling texture of the support surface."""
+    rng = np.random.default_rng(support.texture_seed)
+    color = np.asarray(support.color, dtype=np.float64)
+    y, x = np.mgrid[0:size, 0:size] / size
+    fine = _periodic_noise(rng, size, 40.0)
+    coarse = _periodic_noise(rng, size, 4.0)
+    kind = support.texture
+    if kind == "plain":
+        shade = 0.92 + 0.08 * fine
+    elif kind == "wood":
+        # growth rings across rows, warped slowly along the board; fine streaks along it
+        rings = int(rng.integers(6, 16))
+        warp = _periodic_noise(rng, size, 3.0, 1.0)
+        streaks = _periodic_noise(rng, size, 60.0, 2.0)
+        grain = np.sin(2 * np.pi * (rings * y + 2.0 * warp)) * 0.5 + 0.5
+        shade = 0.6 + 0.22 * grain**2 + 0.18 * streaks
+    elif kind == "checker":
+        cells = int(rng.choice([2, 4]))
+        check = ((np.floor(x * cells) + np.floor(y * cells)) % 2).astype(np.float64)
+        shade = 0.55 + 0.4 * check + 0.05 * fine
+    elif kind == "noise":
+        shade = 0.5 + 0.35 * coarse + 0.15 * fine
+    elif kind == "tiles":
+        cells = int(rng.choice([2, 4]))
+        gx, gy = (x * cells) % 1.0, (y * cells) % 1.0
+        grout = (np.minimum(gx, 1 - gx) < 0.03) | (np.minimum(gy, 1 - gy) < 0.03)
+        shade = np.where(grout, 0.45, 0.85 + 0.1 * fine)
+    else:
+        raise ValueError(f"unknown support texture {kind!r}")
+    img = np.clip(shade[..., None] * color[None, None, :], 0.0, 1.0)
+    return (img * 255 + 0.5).astype(np.uint8)
+
+
+def procedural_background(seed: int, height: int, width: int) -> np.ndarray:
+    """(H, W, 3) uint8 backdrop: a tilted two-colour gradient, soft blobs and noise."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    c0, c1 = rng.uniform(0.05, 0.95, 3), rng.uniform(0.05, 0.95, 3)
+    angle = rng.uniform(0, 2 * np.pi)
+    y, x = np.mgrid[0:height, 0:width]
+    ramp = (np.cos(angle) * x / width + np.sin(angle) * y / height)
+    ramp = (ramp - ramp.min()) / max(np.ptp(ramp), 1e-12)
+    img = c0 * (1 - ramp[..., None]) + c1 * ramp[..., None]
+    for _ in range(int(rng.integers(3, 9))):  # out-of-focus "room" shapes
+        cx, cy = rng.uniform(0, width), rng.uniform(0, height)
+        rx, ry = rng.uniform(0.05, 0.4) * width, rng.uniform(0.05, 0.4) * height
+        blob = np.exp(-(((x - cx) / rx) ** 2 + ((y - cy) / ry) ** 2) ** rng.uniform(1, 4))
+        img = img * (1 - 0.7 * blob[..., None]) + 0.7 * blob[..., None] * rng.uniform(0, 1, 3)
+    lo = rng.normal(size=(max(2, height // 32), max(2, width // 32)))
+    noise = cv2.resize(lo, (width, height), interpolation=cv2.INTER_CUBIC)
+    img = img * (1 + 0.08 * noise[..., None]) + rng.normal(0, 0.01, img.shape)
+    return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def load_background(background: Background, height: int, width: int) -> np.ndarray:
+    """(H, W, 3) uint8 RGB backdrop of a scene: procedural, or the image scaled to cover the
+    frame and cropped at a position drawn from ``background.seed``."""
+    if background.kind == "procedural":
+        return procedural_background(background.seed, height, width)
+    if background.kind != "image":
+        raise ValueError(f"unknown background kind {background.kind!r}")
+    import cv2
+
+    img = cv2.imread(str(background.path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"background image {background.path!r} cannot be read")
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    scale = max(height / img.shape[0], width / img.shape[1])
+    new = (max(width, int(np.ceil(img.shape[1] * scale))), max(height, int(np.ceil(img.shape[0] * scale))))
+    img = cv2.resize(img, new, interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    rng = np.random.default_rng(background.seed)
+    y0 = int(rng.integers(0, img.shape[0] - height + 1))
+    x0 = int(rng.integers(0, img.shape[1] - width + 1))
+    return np.ascontiguousarray(img[y0:y0 + height, x0:x0 + width])
+
+
+# --------------------------------------------------------------------------------------------
+# Scene graph
+# --------------------------------------------------------------------------------------------
+
+
+def _corner_normals(mesh: trimesh.Trimesh, faces: np.ndarray) -> np.ndarray:
+    """(len(faces) * 3, 3) shading normals: smooth across gentle edges, flat across sharp ones."""
+    fn = mesh.face_normals[faces]
+    vn = mesh.vertex_normals[mesh.faces[faces]]  # (F, 3, 3)
+    keep = np.einsum("fkc,fc->fk", vn, fn) > _SMOOTH_COS
+    out = np.where(keep[..., None], vn, fn[:, None, :])
+    return out.reshape(-1, 3)
+
+
+def _part_meshes(shape: ShapeInstance) -> list[tuple[int, pyrender.Mesh]]:
+    """One pyrender mesh per part of ``shape`` (NOCS units), per-face colours kept.
+
+    pyrender culls back faces in its segmentation pass whatever the material says, so a mesh that
+    is not a closed, consistently wound solid (a single-surface bowl, a quad) gets every triangle
+    a second time with reversed winding and negated normals: with culling on in both passes, the
+    copy facing the camera is drawn, lit from its own side, in the colour and the label pass alike.
+    """
+    mesh = shape.mesh
+    colors = np.asarray(mesh.visual.face_colors, dtype=np.uint8) if mesh.visual.kind else None
+    if colors is None or len(colors) != len(mesh.faces):
+        colors = np.full((len(mesh.faces), 4), 180, dtype=np.uint8)
+    material = pyrender.MetallicRoughnessMaterial(
+        baseColorFactor=[1.0, 1.0, 1.0, 1.0],
+        metallicFactor=float(shape.material.get("metallic", 0.1)),
+        roughnessFactor=float(shape.material.get("roughness", 0.6)),
+        doubleSided=False,
+    )
+    closed = bool(mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
+    face_parts = np.asarray(shape.face_parts)
+    if len(face_parts) != len(mesh.faces):
+        face_parts = np.zeros(len(mesh.faces), dtype=np.int32)
+    out = []
+    for part in np.unique(face_parts):
+        faces = np.nonzero(face_parts == part)[0]
+        positions = mesh.vertices[mesh.faces[faces]].astype(np.float32)  # (F, 3, 3)
+        normals = _corner_normals(mesh, faces).astype(np.float32).reshape(-1, 3, 3)
+        corner_colors = np.repeat(colors[faces][:, None, :], 3, axis=1)
+        if not closed:
+            positions = np.concatenate([positions, positions[:, ::-1]])
+            normals = np.concatenate([normals, -normals[:, ::-1]])
+            corner_colors = np.concatenate([corner_colors, corner_colors])
+        prim = pyrender.Primitive(
+            positions=positions.reshape(-1, 3),
+            normals=normals.reshape(-1, 3),
+            color_0=corner_colors.reshape(-1, 4),
+            material=material,
+        )
+        out.append((int(part), pyrender.Mesh([prim])))
+    return out
+
+
+def _support_mesh(support: SupportSurface) -> pyrender.Mesh:
+    """The support box, textured on every face with planar UVs (period ``tile_m``)."""
+    sx, sy = support.size_m
+    box = trimesh.creation.box((sx, sy, support.thickness_m))
+    box.apply_translation((0, 0, support.top_z_m - support.thickness_m / 2))
+    tri = box.vertices[box.faces]  # (F, 3, 3)
+    normals = np.repeat(box.face_normals, 3, axis=0)
+    axis = np.abs(box.face_normals).argmax(axis=1)
+    uv_axes = np.array([[1, 2], [0, 2], [0, 1]])[axis]  # project along the dominant normal axis
+    uv = np.take_along_axis(tri, np.repeat(uv_axes[:, None, :], 3, axis=1), axis=2) / support.tile_m
+    texture = pyrender.Texture(source=support_texture(support), source_channels="RGB",
+                               sampler=pyrender.Sampler())
+    material = pyrender.MetallicRoughnessMaterial(
+        baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=0.8
+    )
+    prim = pyrender.Primitive(
+        positions=tri.reshape(-1, 3).astype(np.float32),
+        normals=normals.astype(np.float32),
+        texcoord_0=uv.reshape(-1, 2).astype(np.float32),
+        material=material,
+    )
+    return pyrender.Mesh([prim])
+
+
+def _light_node(light: Light) -> pyrender.Node:
+    color = np.asarray(light.color, dtype=np.float64)
+    if light.kind == "directional":
+        pl = pyrender.DirectionalLight(color=color, intensity=light.intensity)
+    elif light.kind == "point":
+        pl = pyrender.PointLight(color=color, intensity=light.intensity)
+    elif light.kind == "spot":
+        pl = pyrender.SpotLight(color=color, intensity=light.intensity,
+                                innerConeAngle=light.inner_cone_rad, outerConeAngle=light.outer_cone_rad)
+    else:
+        raise ValueError(f"unknown light kind {light.kind!r}")
+    # pyrender lights shine along their node's -z axis.
+    d = np.asarray(light.direction, dtype=np.float64)
+    d = d / max(np.linalg.norm(d), 1e-12)
+    z = -d
+    ref = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(ref, z)
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2] = x, np.cross(z, x), z
+    pose[:3, 3] = light.position
+    return pyrender.Node(light=pl, matrix=pose)
+
+
+class Renderer:
+    """Renders scenes with one OSMesa context (create once, render many frames).
+
+    The scene graph of the last scene is kept: rendering further frames of the same
+    :class:`Scene` only moves the camera (and swaps lights if other lights are given); object
+    meshes are cached per ShapeInstance, so scenes sharing instances reuse them.
+
+    Args:
+        width, height: image size in pixels.
+        K: (3, 3) intrinsics (pixel centres at integer coordinates).
+        znear, zfar: clipping range in metres (depth precision ~ z^2 / znear * 2^-24).
+        handle_min_pixels, handle_min_fraction: handle visibility threshold (module constants).
+        antialias: 4x MSAA colour (the label pass never blends; see ``_draw``). False renders
+            the colour single-sampled with hard silhouettes (faster).
+    """
+
+    def __init__(
+        self,
+        width: int = 640,
+        height: int = 480,
+        K: np.ndarray = CAMERA25_K,
+        znear: float = 0.05,
+        zfar: float = 20.0,
+        handle_min_pixels: int = HANDLE_MIN_PIXELS,
+        handle_min_fraction: float = HANDLE_MIN_FRACTION,
+        antialias: bool = True,
+    ):
+        for name, v in (("width", width), ("height", height)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 8 <= v <= 8192:
+                raise ValueError(f"{name} must be an integer in [8, 8192], got {v!r}")
+        if not 0 < znear < zfar:
+            raise ValueError(f"need 0 < znear < zfar, got znear={znear!r}, zfar={zfar!r}")
+        self.width, self.height = int(width), int(height)
+        self.K = check_intrinsics(K)
+        self.znear, self.zfar = float(znear), float(zfar)
+        area = self.width * self.height / (640 * 480)
+        self.handle_min_pixels = max(1, int(round(handle_min_pixels * area)))
+        self.handle_min_fraction = float(handle_min_fraction)
+        self.antialias = bool(antialias)
+        try:
+            self._renderer = pyrender.OffscreenRenderer(self.width, self.height)
+        except Exception as e:  # most often: OpenGL was imported before PYOPENGL_PLATFORM was set
+            raise RuntimeError(
+                "cannot create an offscreen OpenGL context (PYOPENGL_PLATFORM="
+                f"{os.environ.get('PYOPENGL_PLATFORM')!r}); set PYOPENGL_PLATFORM=osmesa before "
+                f"anything imports OpenGL or pyrender, and install libosmesa6: {e}"
+            ) from e
+        self._camera = pyrender.IntrinsicsCamera(
+            fx=self.K[0, 0], fy=self.K[1, 1], cx=self.K[0, 2] + 0.5, cy=self.K[1, 2] + 0.5,
+            znear=self.znear, zfar=self.zfar,
+        )
+        self._mesh_cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+        self._scene: Scene | None = None
+        self._key = None
+
+    @classmethod
+    def from_config(cls, config) -> "Renderer":
+        """A renderer with a :class:`simdata.scene.SceneConfig`'s image size and intrinsics."""
+        return cls(config.image_width, config.image_height, config.K)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.delete()
+            self._renderer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown: the GL context may already be gone
+            pass
+
+    # ---- scene graph ---------------------------------------------------------------------
+
+    def _meshes_of(self, shape: ShapeInstance):
+        meshes = self._mesh_cache.get(shape)
+        if meshes is None:
+            meshes = _part_meshes(shape)
+            self._mesh_cache[shape] = meshes
+        return meshes
+
+    def _build(self, scene: Scene) -> None:
+        g = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=np.asarray(scene.ambient))
+        seg = {}
+        codes = {0: (0, -1)}  # packed RGB -> (instance id, part index); 0 = nothing drawn
+        support = g.add(_support_mesh(scene.support))
+        seg[support] = _SUPPORT_CODE
+        codes[_pack(_SUPPORT_CODE)] = (0, -1)
+        for obj in scene.objects:
+            s = obj.shape.scale_m
+            pose = obj.pose_world @ np.diag([s, s, s, 1.0])
+            for part, mesh in self._meshes_of(obj.shape):
+                node = g.add(mesh, pose=pose)
+                code = (obj.instance_id, part + 1, 1)
+                seg[node] = code
+                codes[_pack(code)] = (obj.instance_id, part)
+        self._cam_node = g.add(self._camera, pose=np.eye(4))
+        self._graph, self._seg = g, seg
+        self._code_keys = np.array(sorted(codes), dtype=np.int64)
+        self._code_values = np.array([codes[k] for k in self._code_keys], dtype=np.int64)
+        self._light_nodes = []
+        self._lights = None
+        self._set_lights(scene.lights)
+        self._background = load_background(scene.background, self.height, self.width)
+
+    def _set_lights(self, lights: list[Light]) -> None:
+        if lights == self._lights:
+            return
+        for node in self._light_nodes:
+            self._graph.remove_node(node)
+        self._light_nodes = [_light_node(light) for light in lights]
+        for node in self._light_nodes:
+            self._graph.add_node(node)
+        self._lights = list(lights)
+
+    def _scene_key(self, scene: Scene):
+        # By value where cheap, so a scene edited in place (a pose, the table) is rebuilt; the
+        # renderer keeps the last scene alive, so its id cannot be reused by a new one.
+        return (
+            id(scene),
+            tuple((id(o.shape), o.instance_id, o.pose_world.tobytes()) for o in scene.objects),
+            dataclasses.astuple(scene.support), tuple(scene.ambient),
+            dataclasses.astuple(scene.background),
+        )
+
+    # ---- rendering -----------------------------------------------------------------------
+
+    def render(
+        self, scene: Scene, cam_to_world: np.ndarray, lights: list[Light] | None = None
+    ) -> RenderedFrame:
+        """Render one frame of ``scene`` from the OpenCV camera-to-world pose ``cam_to_world``.
+
+        ``lights`` overrides the scene's lights for this frame (None: the scene's).
+        """
+        if self._renderer is None:
+            raise RuntimeError("Renderer is closed")
+        T = np.asarray(cam_to_world, dtype=np.float64)
+        if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
+            raise ValueError("cam_to_world must be a (4, 4) rigid transform")
+        key = self._scene_key(scene)
+        if key != self._key:
+            self._build(scene)
+            self._scene, self._key = scene, key
+        self._set_lights(scene.lights if lights is None else lights)
+        self._graph.set_pose(self._cam_node, opencv_to_opengl(T))
+
+        labels, depth = self._render_labels()
+        instance, part = labels
+        flags = pyrender.RenderFlags.RGBA
+        if scene.shadows:
+            flags |= pyrender.RenderFlags.SHADOWS_DIRECTIONAL | pyrender.RenderFlags.SHADOWS_SPOT
+        rgba, _ = self._draw(flags, multisample=self.antialias)
+        rgba = rgba.astype(np.float32) / 255.0
+        if rgba.shape[2] == 3:  # default framebuffer: no alpha, no MSAA; the label pass knows
+            rgba = np.concatenate([rgba, (depth > 0)[..., None].astype(np.float32)], axis=2)
+            rgba[..., :3] *= rgba[..., 3:]
+        # MSAA output is premultiplied over the transparent black clear colour.
+        color = rgba[..., :3] + (1.0 - rgba[..., 3:]) * (self._background.astype(np.float32) / 255.0)
+        color = (np.clip(color, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+        nocs = np.zeros((self.height, self.width, 3), dtype=np.float32)
+        world_to_cam = invert_rigid(T)
+        infos = []
+        for obj in scene.objects:
+            T_co = world_to_cam @ obj.pose_world
+            R, t, s = T_co[:3, :3], T_co[:3, 3], float(obj.shape.scale_m)
+            vs, us = np.nonzero(instance == obj.instance_id)
+            if len(vs):
+                p = backproject_pixels(us, vs, depth[vs, us], self.K)
+                c = (p - t) @ R / s  # row-vector form of R^T (p - t) / s
+                nocs[vs, us] = np.clip(c, -0.5, 0.5)
+                bbox = (int(vs.min()), int(us.min()), int(vs.max()) + 1, int(us.max()) + 1)
+            else:
+                bbox = None
+            handle_px = 0
+            handle_visible = True
+            if "handle" in obj.shape.part_names:
+                handle_idx = obj.shape.part_names.index("handle")
+                handle_px = int(np.count_nonzero(part[vs, us] == handle_idx)) if len(vs) else 0
+                handle_visible = bool(
+                    handle_px >= self.handle_min_pixels
+                    and handle_px >= self.handle_min_fraction * max(len(vs), 1)
+                )
+            infos.append(InstanceInfo(
+                instance_id=obj.instance_id, class_id=obj.class_id, category=obj.shape.category,
+                model_id=obj.shape.instance_id, R=R.copy(), t=t.copy(), scale=s,
+                pixel_count=int(len(vs)), handle_pixels=handle_px, handle_visible=handle_visible,
+                bbox=bbox,
+            ))
+        return RenderedFrame(
+            color=color, depth_m=depth, instance=instance, nocs=nocs, part=part,
+            instances=infos, cam_to_world=T.copy(), K=self.K.copy(),
+            support_mask=(depth > 0) & (instance == 0),
+        )
+
+    def _draw(self, flags, seg_node_map=None, multisample=False):
+        """One pyrender pass. ``multisample`` renders into pyrender's 4x multisampled framebuffer
+        objects (OSMesa's context supports them, but pyrender's OSMesa platform only offers its
+        single-sampled default buffer, which also has no alpha)."""
+        osr = self._renderer
+        if not multisample:
+            return osr.render(self._graph, flags=flags, seg_node_map=seg_node_map)
+        osr._platform.make_current()
+        try:
+            inner = osr._renderer
+            inner.viewport_width, inner.viewport_height = self.width, self.height
+            return inner.render(self._graph, flags | pyrender.RenderFlags.OFFSCREEN, seg_node_map)
+        finally:
+            osr._platform.make_uncurrent()
+
+    def _render_labels(self):
+        """Segmentation + depth pass: ((instance, part), depth_m) with every pixel verified."""
+        # The default framebuffer is single-sampled: one fragment per pixel, at its centre.
+        seg_rgb, depth = self._draw(pyrender.RenderFlags.SEG, self._seg)
+        packed = _pack_image(seg_rgb)
+        pos = np.minimum(np.searchsorted(self._code_keys, packed), len(self._code_keys) - 1)
+        ok = self._code_keys[pos] == packed
+        if not ok.all():
+            bad = np.unique(packed[~ok])[:5]
+            raise RuntimeError(
+                f"segmentation pass returned {np.count_nonzero(~ok)} pixels with colours that no "
+                f"node was drawn with (e.g. packed {bad.tolist()}): the context blends samples "
+                "(MSAA/filtering), so masks would be wrong"
+            )
+        instance = self._code_values[pos, 0].astype(np.int32)
+        part = self._code_values[pos, 1].astype(np.int16)
+        depth = np.asarray(depth, dtype=np.float32).copy()
+        drawn = packed != 0
+        if np.any(drawn != (depth > 0)):
+            raise RuntimeError("segmentation and depth disagree on which pixels were drawn")
+        return (instance, part), depth
+
+
+def _pack(code) -> int:
+    r, g, b = (int(v) for v in code)
+    return (r << 16) | (g << 8) | b
+
+
+def _pack_image(rgb: np.ndarray) -> np.ndarray:
+    rgb = rgb.astype(np.int64)
+    return (rgb[..., 0] << 16) | (rgb[..., 1] << 8) | rgb[..., 2]

@@ -1,0 +1,893 @@
+"""CAMERA25-style scenes: objects dropped onto a support surface and settled by physics.
+
+A :class:`Scene` is everything a renderer needs: object instances with their world poses, the
+support surface, lights and the background choice. :func:`sample_scene` draws one from a
+:class:`SceneConfig`; :func:`sample_camera_poses` draws viewpoints for it.
+
+Frames and units:
+
+* world frame: z up, metres; the support surface's top face is the plane z = ``top_z_m`` (0);
+* an object's ``pose_world`` maps its NOCS-frame mesh scaled by ``scale_m`` to the world:
+  ``p_world = R @ (scale_m * c) + t`` for a NOCS coordinate c (NOCS y up; "upright" = NOCS y along
+  world z);
+* camera poses are OpenCV camera-to-world transforms (:mod:`simdata.camera`).
+
+Physics: pybullet in ``p.DIRECT`` mode, one private client per call (disconnected at the end), so
+scenes can be sampled in parallel processes. Each object is one rigid body: a compound of the
+shape's convex ``collision_parts`` (scaled by ``scale_m``) with mass = density x volume and the
+inertia tensor of the convex pieces. Objects are dropped from a few centimetres, mostly upright with
+a small tilt and sometimes in a random orientation, and settled; afterwards objects that left the
+table, that do not touch the table (stacked ones, unless allowed), that still move, or that
+interpenetrate another body by more than ``penetration_tol_m`` are removed and the rest re-settled.
+Finally each body is moved vertically by the (<= 3 mm) gap between its render mesh's lowest point
+and the table, which Bullet's collision margin (~1 mm) and the convex approximation leave.
+
+Timing (2 shared CPU cores): settling 6 objects takes ~0.1 s wall (0.5-1.5 s simulated at 240 Hz);
+generating an instance whose generator has no convex pieces of its own runs V-HACD (~1-2 s), which
+``shape_cache`` amortises.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, MutableMapping
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from simdata import categories
+from simdata import shapes as shapes_mod
+from simdata.camera import check_intrinsics, look_at
+from simdata.shapes import SPLITS, ShapeInstance
+
+#: Most instances a frame may hold (the NOCS loader reads fewer than 20 mask values per frame).
+MAX_INSTANCES = 18
+LIGHT_TYPES = ("directional", "point", "spot")
+SUPPORT_TYPES = ("table", "floor")
+TEXTURES = ("plain", "wood", "checker", "noise", "tiles")
+BACKGROUND_MODES = ("procedural", "images")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+#: Bulk density (kg/m^3) of each category's *solid* mesh volume. Containers are modelled as solid
+#: or thin-walled meshes by the generators; the values give typical real masses either way after
+#: the clip to ``MASS_RANGE_KG`` (a can of ~0.33 l: ~0.35 kg; a ceramic mug ~0.3 kg).
+DENSITY_KG_M3 = {
+    "bottle": 600.0,
+    "bowl": 1800.0,
+    "camera": 700.0,
+    "can": 800.0,
+    "laptop": 900.0,
+    "mug": 1800.0,
+    "distractor": 600.0,
+}
+MASS_RANGE_KG = (0.02, 3.0)
+_Y_UP_TO_Z_UP = Rotation.from_euler("x", 90, degrees=True)  # NOCS y -> world z
+
+
+# --------------------------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------------------------
+
+
+def _range(value, name: str, lo: float | None = None, hi: float | None = None, integer=False):
+    """Validate a (min, max) pair within [lo, hi]; return it as a tuple."""
+    try:
+        a, b = value
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a (min, max) pair, got {value!r}") from None
+    for v in (a, b):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+            raise ValueError(f"{name} must hold numbers, got {value!r}")
+        if integer and int(v) != v:
+            raise ValueError(f"{name} must hold integers, got {value!r}")
+        if not np.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {value!r}")
+    if a > b:
+        raise ValueError(f"{name}: min {a} > max {b}")
+    if lo is not None and a < lo:
+        raise ValueError(f"{name} must lie within [{lo}, {hi}], got {value!r}")
+    if hi is not None and b > hi:
+        raise ValueError(f"{name} must lie within [{lo}, {hi}], got {value!r}")
+    return (int(a), int(b)) if integer else (float(a), float(b))
+
+
+def _number(value, name: str, lo: float, hi: float, lo_open=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    if not np.isfinite(value) or value < lo or value > hi or (lo_open and value == lo):
+        bracket = "(" if lo_open else "["
+        raise ValueError(f"{name} must lie within {bracket}{lo}, {hi}], got {value!r}")
+    return float(value)
+
+
+@dataclass
+class SceneConfig:
+    """Everything :func:`sample_scene` and :func:`sample_camera_poses` draw from.
+
+    Ranges are (min, max) pairs, sampled uniformly. Angles in degrees, lengths in metres.
+
+    Attributes:
+        categories: category names objects are drawn from (``simdata.categories.NAMES``).
+        num_objects: number of category objects per scene, within [1, 6].
+        num_distractors: number of class-0 distractors; objects + distractors <= 18.
+        instances_per_category: instances are drawn from seeds 0..N-1 of a category in the split
+            (a finite model pool, as CAMERA25's; lets ``shape_cache`` reuse them).
+        distractor_pool: the same for distractors.
+        p_upright: probability that an object is dropped upright (NOCS y up) with a tilt of at
+            most ``upright_tilt_deg``; otherwise its orientation is uniformly random.
+        drop_height_m: gap between the object's lowest point and the table at release.
+        placement_radius_m: objects are released within this distance of the table centre.
+        allow_stacking: keep objects that rest on other objects instead of the table.
+        timestep_s, settle_time_s, max_settle_time_s: physics step; objects are settled for at
+            least ``settle_time_s`` and until at rest, at most ``max_settle_time_s``.
+        penetration_tol_m: deepest interpenetration tolerated after settling.
+        friction: lateral friction coefficient range of objects.
+        camera_distance_m: camera distance from the look-at point.
+        elevation_deg: camera elevation above the table plane.
+        lookat_jitter_m: the look-at point is the objects' box centre plus a uniform offset in a
+            ball of this radius.
+        roll_deg: camera roll about its viewing axis, uniform in [-roll, roll].
+        num_lights: number of lights; types drawn from ``light_types``.
+        light_intensity_scale: multiplies each light's nominal intensity.
+        ambient: ambient light level range (0..1, per channel grey).
+        light_color_jitter: lights' colour deviates from white by up to this much per channel.
+        shadows: render shadows of directional and spot lights.
+        support_type: ``"table"`` (a finite board) or ``"floor"`` (a large plane).
+        table_size_m: side length range of the table (x and y drawn independently).
+        table_textures: textures the support surface is drawn with.
+        background: ``"procedural"`` (gradient/noise backdrop) or ``"images"`` (a random image
+            from ``background_dir`` composited behind the scene, as CAMERA25 composited onto
+            real scenes).
+        background_dir: folder of background images (needed for ``"images"``).
+        image_width, image_height, intrinsics: the camera (fx, fy, cx, cy) in pixels.
+    """
+
+    categories: tuple[str, ...] = categories.NAMES
+    num_objects: tuple[int, int] = (1, 6)
+    num_distractors: tuple[int, int] = (0, 2)
+    instances_per_category: int = 1000
+    distractor_pool: int = 500
+    p_upright: float = 0.8
+    upright_tilt_deg: float = 8.0
+    drop_height_m: tuple[float, float] = (0.003, 0.04)
+    placement_radius_m: float = 0.3
+    allow_stacking: bool = False
+    timestep_s: float = 1.0 / 240.0
+    settle_time_s: float = 0.5
+    max_settle_time_s: float = 1.5
+    penetration_tol_m: float = 0.002
+    friction: tuple[float, float] = (0.4, 0.8)
+    camera_distance_m: tuple[float, float] = (0.4, 1.5)
+    elevation_deg: tuple[float, float] = (15.0, 75.0)
+    lookat_jitter_m: float = 0.05
+    roll_deg: float = 10.0
+    num_lights: tuple[int, int] = (1, 3)
+    light_types: tuple[str, ...] = LIGHT_TYPES
+    light_intensity_scale: tuple[float, float] = (0.6, 1.5)
+    ambient: tuple[float, float] = (0.1, 0.35)
+    light_color_jitter: float = 0.15
+    shadows: bool = True
+    support_type: str = "table"
+    table_size_m: tuple[float, float] = (0.9, 1.6)
+    table_textures: tuple[str, ...] = TEXTURES
+    background: str = "procedural"
+    background_dir: str | None = None
+    image_width: int = 640
+    image_height: int = 480
+    intrinsics: tuple[float, float, float, float] = (577.5, 577.5, 319.5, 239.5)
+
+    def __post_init__(self):
+        cats = tuple(self.categories) if not isinstance(self.categories, str) else (self.categories,)
+        if not cats:
+            raise ValueError("categories must name at least one category")
+        for name in cats:
+            if name not in categories.NAMES:
+                raise ValueError(f"categories: unknown category {name!r}; known: {list(categories.NAMES)}")
+        self.categories = cats
+        self.num_objects = _range(self.num_objects, "num_objects", 1, 6, integer=True)
+        self.num_distractors = _range(self.num_distractors, "num_distractors", 0, MAX_INSTANCES, True)
+        if self.num_objects[1] + self.num_distractors[1] > MAX_INSTANCES:
+            raise ValueError(
+                f"num_distractors: at most {MAX_INSTANCES} instances per scene, "
+                f"got up to {self.num_objects[1]} objects + {self.num_distractors[1]} distractors"
+            )
+        for name in ("instances_per_category", "distractor_pool"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+            setattr(self, name, int(v))
+        self.p_upright = _number(self.p_upright, "p_upright", 0.0, 1.0)
+        self.upright_tilt_deg = _number(self.upright_tilt_deg, "upright_tilt_deg", 0.0, 45.0)
+        self.drop_height_m = _range(self.drop_height_m, "drop_height_m", 0.0, 0.5)
+        self.placement_radius_m = _number(self.placement_radius_m, "placement_radius_m", 0.0, 5.0, True)
+        self.allow_stacking = bool(self.allow_stacking)
+        self.timestep_s = _number(self.timestep_s, "timestep_s", 0.0, 0.02, lo_open=True)
+        self.settle_time_s = _number(self.settle_time_s, "settle_time_s", 0.0, 10.0, lo_open=True)
+        self.max_settle_time_s = _number(self.max_settle_time_s, "max_settle_time_s", 0.0, 30.0, True)
+        if self.max_settle_time_s < self.settle_time_s:
+            raise ValueError(
+                f"max_settle_time_s ({self.max_settle_time_s}) < settle_time_s ({self.settle_time_s})"
+            )
+        self.penetration_tol_m = _number(self.penetration_tol_m, "penetration_tol_m", 0.0, 0.05)
+        self.friction = _range(self.friction, "friction", 0.0, 2.0)
+        self.camera_distance_m = _range(self.camera_distance_m, "camera_distance_m", 0.1, 10.0)
+        self.elevation_deg = _range(self.elevation_deg, "elevation_deg", 1.0, 89.0)
+        self.lookat_jitter_m = _number(self.lookat_jitter_m, "lookat_jitter_m", 0.0, 1.0)
+        self.roll_deg = _number(self.roll_deg, "roll_deg", 0.0, 180.0)
+        self.num_lights = _range(self.num_lights, "num_lights", 1, 8, integer=True)
+        types = tuple(self.light_types) if not isinstance(self.light_types, str) else (self.light_types,)
+        if not types or any(t not in LIGHT_TYPES for t in types):
+            raise ValueError(f"light_types must be a non-empty subset of {LIGHT_TYPES}, got {types!r}")
+        self.light_types = types
+        self.light_intensity_scale = _range(self.light_intensity_scale, "light_intensity_scale", 0.0, 100.0)
+        self.ambient = _range(self.ambient, "ambient", 0.0, 1.0)
+        self.light_color_jitter = _number(self.light_color_jitter, "light_color_jitter", 0.0, 1.0)
+        self.shadows = bool(self.shadows)
+        if self.support_type not in SUPPORT_TYPES:
+            raise ValueError(f"support_type must be one of {SUPPORT_TYPES}, got {self.support_type!r}")
+        self.table_size_m = _range(self.table_size_m, "table_size_m", 0.2, 10.0)
+        tex = self.table_textures
+        tex = (tex,) if isinstance(tex, str) else tuple(tex)
+        if not tex or any(t not in TEXTURES for t in tex):
+            raise ValueError(f"table_textures must be a non-empty subset of {TEXTURES}, got {tex!r}")
+        self.table_textures = tex
+        if self.background not in BACKGROUND_MODES:
+            raise ValueError(f"background must be one of {BACKGROUND_MODES}, got {self.background!r}")
+        if self.background == "images":
+            if self.background_dir is None:
+                raise ValueError('background_dir must be given when background == "images"')
+            self.background_dir = str(self.background_dir)
+            if not background_images(self.background_dir):
+                raise ValueError(
+                    f"background_dir {self.background_dir!r} holds no images ({', '.join(IMAGE_SUFFIXES)})"
+                )
+        for name in ("image_width", "image_height"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 8 <= v <= 8192:
+                raise ValueError(f"{name} must be an integer in [8, 8192], got {v!r}")
+            setattr(self, name, int(v))
+        try:
+            fx, fy, cx, cy = (float(v) for v in self.intrinsics)
+        except (TypeError, ValueError):
+            raise ValueError(f"intrinsics must be (fx, fy, cx, cy), got {self.intrinsics!r}") from None
+        if not (fx > 0 and fy > 0 and 0 <= cx < self.image_width and 0 <= cy < self.image_height):
+            raise ValueError(
+                f"intrinsics {self.intrinsics!r} need fx, fy > 0 and the principal point inside the "
+                f"{self.image_width}x{self.image_height} image"
+            )
+        self.intrinsics = (fx, fy, cx, cy)
+
+    @property
+    def K(self) -> np.ndarray:
+        """(3, 3) intrinsics matrix."""
+        fx, fy, cx, cy = self.intrinsics
+        return check_intrinsics([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (lists for tuples), e.g. to save beside generated data as YAML."""
+        out = {}
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SceneConfig":
+        """Build from a mapping (e.g. parsed YAML); unknown keys raise ``ValueError``."""
+        if not isinstance(d, dict):
+            raise ValueError(f"scene config must be a mapping, got {type(d).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown scene config key(s) {unknown}; known: {sorted(known)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike) -> "SceneConfig":
+        import yaml
+
+        with open(path) as f:
+            data = yaml.safe_load(f) or {}
+        try:
+            return cls.from_dict(data)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
+
+
+def background_images(folder: str | os.PathLike) -> list[str]:
+    """Sorted image file paths directly inside ``folder`` (empty if it is not a folder)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(str(p) for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+
+
+# --------------------------------------------------------------------------------------------
+# Scene description
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(eq=False)
+class SceneObject:
+    """One object instance of a scene.
+
+    Attributes:
+        shape: the instance (NOCS-frame mesh, ``scale_m``, parts, material).
+        instance_id: 1..K, the frame's mask value and meta line (distractors included).
+        pose_world: (4, 4) rigid transform of the NOCS mesh scaled by ``shape.scale_m`` to the
+            world: ``p_world = R @ (scale_m * c) + t``.
+    """
+
+    shape: ShapeInstance
+    instance_id: int
+    pose_world: np.ndarray
+
+    @property
+    def class_id(self) -> int:
+        return int(self.shape.class_id)
+
+    def world_vertices(self) -> np.ndarray:
+        """(V, 3) metric mesh vertices in the world frame."""
+        v = self.shape.mesh.vertices * self.shape.scale_m
+        return v @ self.pose_world[:3, :3].T + self.pose_world[:3, 3]
+
+
+@dataclass
+class SupportSurface:
+    """The board the objects rest on: a box whose top face is z = ``top_z_m``.
+
+    ``size_m`` is its (x, y) extent, ``texture`` one of ``TEXTURES`` drawn from ``texture_seed``
+    with period ``tile_m``, tinted by ``color`` (RGB in [0, 1]).
+    """
+
+    kind: str
+    size_m: tuple[float, float]
+    thickness_m: float
+    color: tuple[float, float, float]
+    texture: str
+    texture_seed: int
+    tile_m: float
+    friction: float = 0.6
+    top_z_m: float = 0.0
+
+
+@dataclass
+class Light:
+    """A light in the world frame (pyrender's units: lux for directional, candela otherwise).
+
+    ``direction`` is the (unit) direction the light travels (directional and spot), ``position``
+    the light's location (point and spot), ``color`` RGB in [0, 1].
+    """
+
+    kind: str
+    color: tuple[float, float, float]
+    intensity: float
+    direction: tuple[float, float, float]
+    position: tuple[float, float, float]
+    inner_cone_rad: float = 0.0
+    outer_cone_rad: float = np.pi / 4
+
+
+@dataclass
+class Background:
+    """``kind`` "procedural" (drawn from ``seed``) or "image" (the file ``path``)."""
+
+    kind: str
+    seed: int
+    path: str | None = None
+
+
+@dataclass(eq=False)
+class Scene:
+    """One scene: objects in meta order (instance ids 1..K), support, lights, background."""
+
+    objects: list[SceneObject]
+    support: SupportSurface
+    lights: list[Light]
+    ambient: tuple[float, float, float]
+    background: Background
+    split: str = "train"
+    shadows: bool = True
+    stats: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self):
+        if len(self.objects) > MAX_INSTANCES:
+            raise ValueError(f"objects: at most {MAX_INSTANCES} instances, got {len(self.objects)}")
+        ids = [o.instance_id for o in self.objects]
+        if ids != list(range(1, len(ids) + 1)):
+            raise ValueError(f"objects: instance ids must be 1..K in order, got {ids}")
+        for o in self.objects:
+            T = np.asarray(o.pose_world, dtype=np.float64)
+            if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6) \
+                    or np.linalg.det(T[:3, :3]) < 0 or not np.allclose(T[3], (0, 0, 0, 1)):
+                raise ValueError(f"objects: pose_world of instance {o.instance_id} is not a rigid transform")
+            o.pose_world = T
+
+    def objects_bounds(self) -> np.ndarray:
+        """(2, 3) world axis-aligned box of all objects' metric meshes."""
+        if not self.objects:
+            top = self.support.top_z_m
+            return np.array([[-0.05, -0.05, top], [0.05, 0.05, top + 0.1]])
+        v = np.concatenate([o.world_vertices() for o in self.objects])
+        return np.stack([v.min(axis=0), v.max(axis=0)])
+
+
+# --------------------------------------------------------------------------------------------
+# Sampling
+# --------------------------------------------------------------------------------------------
+
+
+def get_shape(
+    category: str, seed: int, split: str, shape_cache: MutableMapping | None = None
+) -> ShapeInstance:
+    """``shapes.generate`` (or ``generate_distractor`` for ``"distractor"``), through a cache.
+
+    The cache maps ``(category, split, seed)`` to the instance; its convex decomposition is
+    computed before it is stored, so later scenes reuse it.
+    """
+    key = (category, split, int(seed))
+    if shape_cache is not None and key in shape_cache:
+        return shape_cache[key]
+    if category == "distractor":
+        inst = shapes_mod.generate_distractor(int(seed), split)
+    else:
+        inst = shapes_mod.generate(category, int(seed), split)
+    inst.collision_parts  # noqa: B018  (compute the decomposition once, cached on the instance)
+    if shape_cache is not None:
+        shape_cache[key] = inst
+    return inst
+
+
+def _sample_lights(rng: np.random.Generator, config: SceneConfig, centre: np.ndarray) -> list[Light]:
+    n = int(rng.integers(config.num_lights[0], config.num_lights[1] + 1))
+    lights = []
+    for _ in range(n):
+        kind = str(rng.choice(config.light_types))
+        azimuth = rng.uniform(0, 2 * np.pi)
+        elevation = np.deg2rad(rng.uniform(25, 85))
+        to_light = np.array(
+            [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+        )
+        distance = rng.uniform(0.6, 2.0)
+        position = centre + distance * to_light
+        scale = rng.uniform(*config.light_intensity_scale)
+        # Nominal intensities expose a mid-grey table well for a light alone; pyrender's point
+        # and spot lights fall off with the squared distance, so their intensity grows with it.
+        if kind == "directional":
+            intensity = 3.0 * scale
+        else:
+            intensity = 3.0 * scale * distance**2 * (1.5 if kind == "spot" else 1.0)
+        tint = 1.0 + rng.uniform(-config.light_color_jitter, config.light_color_jitter, 3)
+        color = np.clip(tint / tint.max(), 0.0, 1.0)
+        outer = rng.uniform(np.deg2rad(25), np.deg2rad(50))
+        lights.append(
+            Light(
+                kind=kind,
+                color=tuple(float(c) for c in color),
+                intensity=float(intensity / max(n, 1) ** 0.5),
+                direction=tuple(float(d) for d in -to_light),
+                position=tuple(float(p) for p in position),
+                inner_cone_rad=float(outer * rng.uniform(0.3, 0.8)),
+                outer_cone_rad=float(outer),
+            )
+        )
+    return lights
+
+
+def _sample_support(rng: np.random.Generator, config: SceneConfig) -> SupportSurface:
+    if config.support_type == "table":
+        size = tuple(float(v) for v in rng.uniform(*config.table_size_m, size=2))
+        thickness = float(rng.uniform(0.025, 0.05))
+    else:
+        size, thickness = (6.0, 6.0), 0.05
+    texture = str(rng.choice(config.table_textures))
+    hsv_v = rng.uniform(0.35, 0.95)
+    base = rng.uniform(0.2, 1.0, 3)
+    color = base / base.max() * hsv_v
+    return SupportSurface(
+        kind=config.support_type,
+        size_m=size,
+        thickness_m=thickness,
+        color=tuple(float(c) for c in color),
+        texture=texture,
+        texture_seed=int(rng.integers(0, 2**31 - 1)),
+        tile_m=float(rng.uniform(0.1, 0.5)),
+        friction=float(rng.uniform(0.5, 0.8)),
+    )
+
+
+def _sample_background(rng: np.random.Generator, config: SceneConfig) -> Background:
+    seed = int(rng.integers(0, 2**31 - 1))
+    if config.background == "images":
+        files = background_images(config.background_dir)
+        return Background("image", seed, files[int(rng.integers(len(files)))])
+    return Background("procedural", seed)
+
+
+def sample_scene(
+    rng: np.random.Generator,
+    split: str = "train",
+    config: SceneConfig | None = None,
+    shape_cache: MutableMapping | None = None,
+) -> Scene:
+    """Sample one settled scene.
+
+    Args:
+        rng: the random stream; the same stream state gives an identical scene.
+        split: instance split (``train``/``val``/``test``); every object comes from it.
+        config: scene configuration (defaults if None).
+        shape_cache: optional dict-like reused across calls, ``(category, split, seed)`` ->
+            ShapeInstance (generation and convex decomposition are not free).
+
+    Returns:
+        A :class:`Scene` with 1..6 category objects (fewer only if physics removed some and
+        re-sampling failed: never zero) plus distractors, instance ids 1..K.
+        ``scene.stats`` holds ``settle_sim_s`` (simulated seconds), ``settle_wall_s`` (physics
+        wall time), ``shapes_wall_s`` (shape generation / cache look-ups), ``removed`` (objects
+        dropped by the checks) and ``attempts``.
+
+    Raises:
+        ValueError: unknown split or bad config.
+        RuntimeError: no category object came to rest in 5 attempts (e.g. the table is too
+            small for the objects).
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {list(SPLITS)}, got {split!r}")
+    if not isinstance(rng, np.random.Generator):
+        raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+    config = SceneConfig() if config is None else config
+    support = _sample_support(rng, config)
+    removed_total = 0
+    sim_total = wall = shapes_wall = 0.0
+    placed: list[tuple[ShapeInstance, np.ndarray]] = []
+    for attempt in range(1, 6):
+        n_obj = int(rng.integers(config.num_objects[0], config.num_objects[1] + 1))
+        n_dis = int(rng.integers(config.num_distractors[0], config.num_distractors[1] + 1))
+        wanted = []
+        t0 = time.perf_counter()
+        for _ in range(n_obj):
+            cat = str(rng.choice(config.categories))
+            seed = int(rng.integers(config.instances_per_category))
+            wanted.append(get_shape(cat, seed, split, shape_cache))
+        for _ in range(n_dis):
+            seed = int(rng.integers(config.distractor_pool))
+            wanted.append(get_shape("distractor", seed, split, shape_cache))
+        t1 = time.perf_counter()
+        placed, sim_s, removed = _drop_and_settle(rng, wanted, support, config)
+        shapes_wall += t1 - t0
+        wall += time.perf_counter() - t1
+        sim_total += sim_s
+        removed_total += removed
+        if any(shape.class_id != 0 for shape, _ in placed):
+            break
+    else:
+        raise RuntimeError("sample_scene: no object came to rest on the table in 5 attempts")
+    objects = [SceneObject(shape, i + 1, pose) for i, (shape, pose) in enumerate(placed)]
+    centre = np.array([0.0, 0.0, support.top_z_m])
+    if objects:
+        lo, hi = np.min([o.world_vertices().min(0) for o in objects], 0), np.max(
+            [o.world_vertices().max(0) for o in objects], 0
+        )
+        centre = (lo + hi) / 2
+    lights = _sample_lights(rng, config, centre)
+    ambient = float(rng.uniform(*config.ambient))
+    return Scene(
+        objects=objects,
+        support=support,
+        lights=lights,
+        ambient=(ambient, ambient, ambient),
+        background=_sample_background(rng, config),
+        split=split,
+        shadows=config.shadows,
+        stats={"settle_sim_s": sim_total, "settle_wall_s": wall, "shapes_wall_s": shapes_wall,
+               "removed": removed_total, "attempts": attempt},
+    )
+
+
+def _initial_rotation(rng: np.random.Generator, config: SceneConfig) -> Rotation:
+    yaw = Rotation.from_euler("z", rng.uniform(0, 2 * np.pi))
+    if rng.uniform() < config.p_upright:
+        axis = rng.normal(size=2)
+        axis = np.array([axis[0], axis[1], 0.0]) / max(np.linalg.norm(axis), 1e-12)
+        tilt = Rotation.from_rotvec(axis * np.deg2rad(rng.uniform(0, config.upright_tilt_deg)))
+        return tilt * yaw * _Y_UP_TO_Z_UP
+    return Rotation.from_quat(rng.normal(size=4))  # uniform on SO(3)
+
+
+def _footprint_radius(shape: ShapeInstance, rot: Rotation) -> float:
+    """Radius of the object's horizontal extent about its box centre (metres)."""
+    v = rot.apply(shape.mesh.vertices * shape.scale_m)
+    return float(np.linalg.norm(v[:, :2], axis=1).max())
+
+
+def _place(rng, shapes: list[ShapeInstance], support: SupportSurface, config: SceneConfig):
+    """Non-overlapping release poses: list of (shape, rotation, position) of those that fit."""
+    out = []
+    half = np.array(support.size_m) / 2
+    for shape in shapes:
+        rot = _initial_rotation(rng, config)
+        r = _footprint_radius(shape, rot)
+        table_limit = half - r - 0.01
+        if np.any(table_limit <= 0):
+            continue
+        for attempt in range(120):
+            # first within the placement disc; if crowded, anywhere on the table
+            radius = config.placement_radius_m if attempt < 60 else np.inf
+            limit = np.minimum(table_limit, radius)
+            xy = rng.uniform(-limit, limit)
+            if np.linalg.norm(xy) > radius:
+                continue
+            if all(np.linalg.norm(xy - q[:2]) > r + rq + 0.01 for _, _, q, rq in out):
+                lowest = rot.apply(shape.mesh.vertices * shape.scale_m)[:, 2].min()
+                z = support.top_z_m - lowest + rng.uniform(*config.drop_height_m)
+                out.append((shape, rot, np.array([xy[0], xy[1], z]), r))
+                break
+    return [(s, rot, pos) for s, rot, pos, _ in out]
+
+
+def mass_properties(shape: ShapeInstance, density: float | None = None):
+    """Mass (kg), centre of mass (3,) and (3, 3) inertia tensor about it, metric NOCS frame.
+
+    The mass is density x the mesh volume (the convex pieces' volume if the mesh is not
+    watertight), clipped to ``MASS_RANGE_KG``; the distribution (centre of mass and inertia) is
+    that of the convex pieces, which are closed by construction.
+    """
+    density = DENSITY_KG_M3.get(shape.category, 600.0) if density is None else density
+    s = shape.scale_m
+    vols, coms, inertias = [], [], []
+    for piece in shape.collision_parts:
+        m = piece.copy()
+        m.apply_scale(s)
+        vol = abs(float(m.volume))
+        if vol <= 0:
+            continue
+        vols.append(vol)
+        coms.append(m.center_mass)
+        inertias.append(np.asarray(m.moment_inertia) * np.sign(m.volume))  # density 1
+    vols = np.array(vols)
+    coms = np.array(coms)
+    com = (vols[:, None] * coms).sum(0) / vols.sum()
+    inertia = np.zeros((3, 3))
+    for vol, c, I in zip(vols, coms, inertias):
+        d = c - com
+        inertia += I + vol * (d @ d * np.eye(3) - np.outer(d, d))  # parallel axis, density 1
+    volume = abs(float(shape.mesh.volume)) * s**3 if shape.mesh.is_watertight else vols.sum()
+    mass = float(np.clip(density * volume, *MASS_RANGE_KG))
+    return mass, com, inertia * (mass / vols.sum())
+
+
+class _Physics:
+    """A private pybullet DIRECT client with the support surface and dropped objects."""
+
+    def __init__(self, support: SupportSurface, config: SceneConfig, tmpdir: str):
+        import pybullet as p
+
+        self.p = p
+        self.cid = p.connect(p.DIRECT)
+        self.tmpdir = tmpdir
+        self.config = config
+        p.setGravity(0, 0, -9.81, physicsClientId=self.cid)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=config.timestep_s, numSolverIterations=50, physicsClientId=self.cid
+        )
+        half = [support.size_m[0] / 2, support.size_m[1] / 2, support.thickness_m / 2]
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=self.cid)
+        self.table = p.createMultiBody(
+            0.0, col, basePosition=[0, 0, support.top_z_m - half[2]], physicsClientId=self.cid
+        )
+        p.changeDynamics(self.table, -1, lateralFriction=support.friction, restitution=0.1,
+                         physicsClientId=self.cid)
+        self.bodies: dict[int, tuple[ShapeInstance, np.ndarray]] = {}  # body -> (shape, T_link_com)
+        self._files = 0
+
+    def close(self):
+        self.p.disconnect(physicsClientId=self.cid)
+
+    def add(self, shape: ShapeInstance, rot: Rotation, pos: np.ndarray, friction: float) -> int:
+        p = self.p
+        # pybullet builds a compound of convex hulls from mesh files; one small OBJ per piece.
+        names = []
+        for piece in shape.collision_parts:
+            name = os.path.join(self.tmpdir, f"piece{self._files}.obj")
+            self._files += 1
+            with open(name, "w") as f:
+                f.write("".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in piece.vertices))
+                f.write("".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in piece.faces))
+            names.append(name)
+        s = shape.scale_m
+        col = p.createCollisionShapeArray(
+            shapeTypes=[p.GEOM_MESH] * len(names),
+            fileNames=names,
+            meshScales=[[s, s, s]] * len(names),
+            physicsClientId=self.cid,
+        )
+        mass, com, inertia = mass_properties(shape)
+        evals, evecs = np.linalg.eigh(inertia)
+        if np.linalg.det(evecs) < 0:
+            evecs[:, 0] *= -1
+        q_inertial = Rotation.from_matrix(evecs).as_quat()
+        body = p.createMultiBody(
+            baseMass=mass,
+            baseCollisionShapeIndex=col,
+            basePosition=pos.tolist(),
+            baseOrientation=rot.as_quat().tolist(),
+            baseInertialFramePosition=com.tolist(),
+            baseInertialFrameOrientation=q_inertial.tolist(),
+            physicsClientId=self.cid,
+        )
+        p.changeDynamics(
+            body, -1,
+            localInertiaDiagonal=np.maximum(evals, 1e-9).tolist(),
+            lateralFriction=friction,
+            # ~1.5 mm rolling-resistance arm for a can: a can on its side rolls a little and stops
+            # within the settle time instead of rolling on (or off the table) for seconds.
+            rollingFriction=0.01 * s,
+            spinningFriction=0.01 * s,
+            restitution=0.1,
+            linearDamping=0.1,
+            angularDamping=0.3,
+            physicsClientId=self.cid,
+        )
+        T_link_com = np.eye(4)
+        T_link_com[:3, :3] = evecs
+        T_link_com[:3, 3] = com
+        self.bodies[body] = (shape, T_link_com)
+        return body
+
+    def remove(self, body: int):
+        self.p.removeBody(body, physicsClientId=self.cid)
+        del self.bodies[body]
+
+    def pose(self, body: int) -> np.ndarray:
+        """World pose of the body's link frame = the metric NOCS frame of its shape."""
+        pos, quat = self.p.getBasePositionAndOrientation(body, physicsClientId=self.cid)
+        T_world_com = np.eye(4)
+        T_world_com[:3, :3] = Rotation.from_quat(quat).as_matrix()
+        T_world_com[:3, 3] = pos
+        T_link_com = self.bodies[body][1]
+        inv = np.eye(4)
+        inv[:3, :3] = T_link_com[:3, :3].T
+        inv[:3, 3] = -T_link_com[:3, :3].T @ T_link_com[:3, 3]
+        T = T_world_com @ inv
+        # Re-orthonormalise: pybullet returns float32-rounded quaternions.
+        T[:3, :3] = Rotation.from_matrix(T[:3, :3]).as_matrix()
+        return T
+
+    def snap_to_support(self, support: SupportSurface, max_gap_m: float = 0.003) -> None:
+        """Move each body resting on the support vertically so its mesh's lowest point lies on it.
+
+        Bullet keeps convex shapes about a collision margin (~1 mm) apart, and the convex pieces
+        only approximate the render mesh; this removes the visible gap. Undone if it would make
+        any body break the rules (e.g. sink into a neighbour).
+        """
+        before = {}
+        for b, (shape, _) in self.bodies.items():
+            T = self.pose(b)
+            v = shape.mesh.vertices * shape.scale_m @ T[:3, :3].T + T[:3, 3]
+            gap = v[:, 2].min() - support.top_z_m
+            if abs(gap) <= max_gap_m:
+                pos, quat = self.p.getBasePositionAndOrientation(b, physicsClientId=self.cid)
+                before[b] = (pos, quat)
+                self.p.resetBasePositionAndOrientation(
+                    b, [pos[0], pos[1], pos[2] - gap], quat, physicsClientId=self.cid)
+        if self.violations(support, check_motion=False):
+            for b, (pos, quat) in before.items():
+                self.p.resetBasePositionAndOrientation(b, pos, quat, physicsClientId=self.cid)
+
+    def speeds(self, body: int) -> tuple[float, float]:
+        lin, ang = self.p.getBaseVelocity(body, physicsClientId=self.cid)
+        return float(np.linalg.norm(lin)), float(np.linalg.norm(ang))
+
+    def settle(self, min_s: float, max_s: float) -> float:
+        """Step until every body is at rest (after ``min_s``) or ``max_s``; simulated seconds."""
+        dt = self.config.timestep_s
+        chunk = max(1, int(round(0.05 / dt)))
+        steps = 0
+        while True:
+            for _ in range(chunk):
+                self.p.stepSimulation(physicsClientId=self.cid)
+            steps += chunk
+            t = steps * dt
+            if t >= max_s or (t >= min_s and all(self.at_rest(b) for b in self.bodies)):
+                return t
+
+    def at_rest(self, body: int) -> bool:
+        lin, ang = self.speeds(body)
+        return lin < 0.005 and ang < 0.05
+
+    def min_distance(self, a: int, b: int, distance: float = 0.0) -> float:
+        """Signed closest distance (m) between two bodies, capped at ``distance``."""
+        pts = self.p.getClosestPoints(a, b, distance, physicsClientId=self.cid)
+        return min((pt[8] for pt in pts), default=distance)
+
+    def violations(self, support: SupportSurface, check_motion: bool = True) -> list[int]:
+        """Bodies that break the scene's rules, the later of an interpenetrating pair."""
+        cfg = self.config
+        bad = []
+        half = np.array(support.size_m) / 2
+        bodies = list(self.bodies)
+        for b in bodies:
+            T = self.pose(b)
+            shape = self.bodies[b][0]
+            v = shape.mesh.vertices * shape.scale_m @ T[:3, :3].T + T[:3, 3]
+            centre = v.mean(axis=0)
+            if np.any(np.abs(centre[:2]) > half) or v[:, 2].min() < support.top_z_m - 0.02:
+                bad.append(b)  # fell off the table
+            elif check_motion and not self.at_rest(b):
+                bad.append(b)
+            elif self.min_distance(b, self.table, 0.0) < -cfg.penetration_tol_m:
+                bad.append(b)
+            elif not cfg.allow_stacking and self.min_distance(b, self.table, 0.004) >= 0.004:
+                bad.append(b)  # rests on something other than the table
+        for i, a in enumerate(bodies):
+            for b in bodies[i + 1:]:
+                if a in bad or b in bad:
+                    continue
+                if self.min_distance(a, b, 0.0) < -cfg.penetration_tol_m:
+                    bad.append(b)
+        return bad
+
+
+def _drop_and_settle(rng, wanted: list[ShapeInstance], support: SupportSurface, config: SceneConfig):
+    """Drop ``wanted`` and settle; returns ([(shape, pose_world)], simulated s, number removed)."""
+    releases = _place(rng, wanted, support, config)
+    removed = len(wanted) - len(releases)
+    with tempfile.TemporaryDirectory(prefix="simdata_scene_") as tmp:
+        sim = _Physics(support, config, tmp)
+        try:
+            for shape, rot, pos in releases:
+                sim.add(shape, rot, pos, float(rng.uniform(*config.friction)))
+            sim_s = sim.settle(config.settle_time_s, config.max_settle_time_s)
+            for _ in range(4):
+                bad = sim.violations(support)
+                if not bad:
+                    break
+                for b in bad:
+                    sim.remove(b)
+                removed += len(bad)
+                # what rested on or leaned against a removed object has to settle again
+                sim_s += sim.settle(0.1, config.max_settle_time_s)
+            else:
+                if sim.violations(support):  # never return a scene that breaks the rules
+                    return [], sim_s, removed + len(sim.bodies)
+            sim.snap_to_support(support)
+            placed = [(shape, sim.pose(b)) for b, (shape, _) in sim.bodies.items()]
+        finally:
+            sim.close()
+    return placed, sim_s, removed
+
+
+def sample_camera_poses(
+    rng: np.random.Generator, scene: Scene, n: int, config: SceneConfig | None = None
+) -> list[np.ndarray]:
+    """``n`` OpenCV camera-to-world poses on a hemisphere around the scene's objects.
+
+    The look-at point is the centre of the objects' world box plus a uniform offset in a ball of
+    radius ``lookat_jitter_m``; azimuth is uniform, elevation within ``elevation_deg`` above the
+    table plane, distance within ``camera_distance_m``, roll within +-``roll_deg``.
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    config = SceneConfig() if config is None else config
+    lo, hi = scene.objects_bounds()
+    centre = (lo + hi) / 2
+    poses = []
+    for _ in range(int(n)):
+        jitter = rng.normal(size=3)
+        jitter *= config.lookat_jitter_m * rng.uniform() ** (1 / 3) / max(np.linalg.norm(jitter), 1e-12)
+        target = centre + jitter
+        target[2] = max(target[2], scene.support.top_z_m)
+        azimuth = rng.uniform(0, 2 * np.pi)
+        elevation = np.deg2rad(rng.uniform(*config.elevation_deg))
+        distance = rng.uniform(*config.camera_distance_m)
+        direction = np.array(
+            [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+        )
+        eye = target + distance * direction
+        roll = np.deg2rad(rng.uniform(-config.roll_deg, config.roll_deg))
+        poses.append(look_at(eye, target, up=(0.0, 0.0, 1.0), roll_rad=roll))
+    return poses

@@ -1,0 +1,186 @@
+"""simdata.generate / scripts/generate_scenes.py: files agree with labels, determinism, resume, Ray."""
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from simdata import camera, nocs_io
+from simdata.generate import GenerateConfig, run
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = {"scene": {"image_width": 160, "image_height": 120, "intrinsics": [144.375, 144.375, 79.5, 59.5],
+                   "num_objects": [2, 4], "instances_per_category": 50}}
+
+
+def _config() -> GenerateConfig:
+    return GenerateConfig.from_dict(SMALL)
+
+
+def _digest(root: Path) -> dict[str, str]:
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.name != "meta.json":
+            out[str(p.relative_to(root))] = hashlib.sha1(p.read_bytes()).hexdigest()
+    return out
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("gen")
+    result = run(root, num_scenes=2, frames_per_scene=2, seed=3, split="test", config=_config(), progress=False)
+    assert result["frames"] == 4
+    return root
+
+
+def _frames(root: Path, split: str):
+    for entry in nocs_io.read_list(root / "CAMERA" / f"{split}_list.txt"):
+        yield root / "CAMERA" / entry
+
+
+def test_nocs_and_depth_agree_through_label_pose(dataset):
+    """Back-projected clean depth = s R c + t for every instance pixel, read back from the files."""
+    K = camera.scale_intrinsics(camera.CAMERA25_K, 0.25)
+    mug_meta = nocs_io.read_mug_meta(dataset / "obj_models" / "mug_meta.pkl") if (dataset / "obj_models" / "mug_meta.pkl").exists() else {}
+    checked = 0
+    for prefix in _frames(dataset, "test"):
+        depth = nocs_io.read_depth(f"{prefix}_depth_clean.png").astype(np.float64) / 1000.0
+        mask = nocs_io.read_mask(f"{prefix}_mask.png")
+        coord = nocs_io.read_coord(f"{prefix}_coord.png") - 0.5
+        label = nocs_io.read_label(f"{prefix}_label.pkl")
+        raw = cv2.imread(f"{prefix}_coord.png", cv2.IMREAD_UNCHANGED)
+        assert not raw[mask == 255].any(), "NOCS outside every mask"
+        for k, inst in enumerate(label["instance_ids"]):
+            sel = (mask == inst) & (depth > 0)
+            vs, us = np.nonzero(sel)
+            p = camera.backproject_pixels(us, vs, depth[sel], K)
+            c = coord[sel]
+            s, R, t = label["scales"][k], label["rotations"][k], label["translations"][k]
+            if label["class_ids"][k] == 6:  # SPD mug re-labelling: body-centred NOCS
+                T0, s0 = mug_meta[label["model_list"][k]]
+                c = s0 * (c + T0)
+            pred = (s * (R @ c.T)).T + t
+            err = np.linalg.norm(pred - p, axis=1)
+            # 8-bit NOCS (half a step per axis, scaled by s) plus mm depth quantisation
+            tol = s * np.sqrt(3) * 0.5 / 255 + 0.0015
+            assert np.percentile(err, 99) < tol, (prefix, inst, err.max(), tol)
+            checked += 1
+    assert checked > 0
+
+
+def test_layout_and_public_loader_rules(dataset):
+    for prefix in _frames(dataset, "test"):
+        text = Path(f"{prefix}_meta.txt").read_text()
+        assert text.endswith("\n")
+        lines = [line.split(" ") for line in text.splitlines()]
+        assert [int(t[0]) for t in lines] == list(range(1, len(lines) + 1))
+        assert all(len(t) == 4 for t in lines)
+        mask = nocs_io.read_mask(f"{prefix}_mask.png")
+        assert len(np.unique(mask)) < 20 and (mask == 255).any()
+        label = nocs_io.read_label(f"{prefix}_label.pkl")
+        for key in ("size", "poses", "handle_visibility"):
+            assert len(label[key]) == len(label["class_ids"])
+        for line in lines:
+            model_dir = dataset / "obj_models" / "test" / line[2] / line[3]
+            assert (model_dir / "model.obj").exists() and (model_dir / "bbox.txt").exists()
+    models = nocs_io.read_model_points(dataset / "obj_models" / "camera_test.pkl")
+    assert all(v.shape == (1024, 3) for v in models.values())
+    import json
+
+    meta = json.loads((dataset / "meta.json").read_text())
+    assert meta["splits"]["test"]["seed"] == 3 and meta["splits"]["test"]["status"] == "complete"
+    assert meta["intrinsics"]["fx"] == 144.375
+
+
+def test_same_seed_identical_files_and_workers(dataset, tmp_path):
+    again = tmp_path / "again"
+    run(again, num_scenes=2, frames_per_scene=2, seed=3, split="test", config=_config(), workers=2, progress=False)
+    assert _digest(again) == _digest(dataset)
+
+
+def _cli(*args, **kw):
+    return subprocess.Popen([sys.executable, str(ROOT / "scripts" / "generate_scenes.py"), *map(str, args)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_resume_after_kill_matches_uninterrupted_run(tmp_path):
+    import yaml
+
+    cfg = tmp_path / "small.yaml"
+    cfg.write_text(yaml.safe_dump(SMALL))
+    common = ["--num-scenes", 3, "--frames-per-scene", 2, "--seed", 5, "--split", "val", "--config", cfg, "--quiet"]
+    full = tmp_path / "full"
+    assert _cli("--out", full, *common).wait(timeout=300) == 0
+    killed = tmp_path / "killed"
+    proc = _cli("--out", killed, *common)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((killed / "CAMERA" / "val").glob("*/0000_meta.txt")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    # without --resume an existing run is refused, nothing is touched
+    again = _cli("--out", killed, *common)
+    _, err = again.communicate(timeout=120)
+    assert again.returncode == 2 and "--resume" in err
+    resumed = _cli("--out", killed, *common, "--resume")
+    out, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err
+    assert not list(killed.rglob("*.tmp*")), "temporary files left behind"
+    assert _digest(killed) == _digest(full)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--split", "holdout"], "invalid choice"),
+        (["--frames-per-scene", "11"], "frames-per-scene"),
+        (["--num-scenes", "0"], "num-scenes"),
+    ],
+)
+def test_bad_arguments(tmp_path, args, message):
+    base = {"--out": str(tmp_path / "o"), "--num-scenes": "1", "--frames-per-scene": "1", "--seed": "0", "--split": "train"}
+    for k, v in zip(args[::2], args[1::2]):
+        base[k] = v
+    proc = _cli(*[x for kv in base.items() for x in kv])
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and message in err
+    assert not (tmp_path / "o" / "CAMERA").exists()
+
+
+def test_bad_config_and_unwritable_folder(tmp_path):
+    with pytest.raises(ValueError, match="num_objects"):
+        GenerateConfig.from_dict({"scene": {"num_objects": [0, 40]}})
+    with pytest.raises(ValueError, match="unknown"):
+        GenerateConfig.from_dict({"scenes": {}})
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("scene: [1, 2")
+    with pytest.raises(ValueError, match="bad.yaml"):
+        GenerateConfig.from_yaml(bad)
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    os.chmod(locked, 0o500)
+    try:
+        if os.access(locked, os.W_OK):  # root ignores permission bits: use a path under a file instead
+            target = tmp_path / "file"
+            target.write_text("")
+            locked = target / "sub"
+        with pytest.raises((ValueError, OSError)):
+            run(locked, 1, 1, 0, "train", config=_config(), progress=False)
+    finally:
+        os.chmod(tmp_path / "locked", 0o700)
+
+
+def test_ray_local_matches_local_run(dataset, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    run(out, num_scenes=2, frames_per_scene=2, seed=3, split="test", config=_config(), ray_address="local",
+        progress=False)
+    assert _digest(out) == _digest(dataset)
