@@ -1,0 +1,35 @@
+#!/usr/bin/env python
+"""Recompute the shipped category shape priors (simdata/data/shape_prior.npy).
+
+    python scripts/compute_prior.py [--instances 200] [--samples 2048] [--iterations 30] [--seed 0] [--out PATH]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+from simdata import prior
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--instances", type=int, default=200, help="training-split shapes per category")
+    ap.add_argument("--samples", type=int, default=2048, help="surface samples per shape")
+    ap.add_argument("--iterations", type=int, default=30, help="barycentre iterations")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help=f"output .npy (default {prior.PRIOR_PATH})")
+    args = ap.parse_args(argv)
+    for name in ("instances", "samples", "iterations"):
+        if getattr(args, name) < 1:
+            ap.error(f"--{name} must be at least 1")
+    start = time.time()
+    pri = prior.compute_prior(
+        n_instances=args.instances, n_samples=args.samples, iterations=args.iterations, seed=args.seed,
+        progress=lambda name: print(f"  {name}: done after {time.time() - start:.0f} s", flush=True),
+    )
+    path = prior.save_prior(pri, args.out)
+    print(f"wrote {path} {pri.shape} in {time.time() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
