@@ -1,0 +1,644 @@
+"""``CategoryGraspEnv``: a Franka Panda grasping simdata objects on a table, seen by an RGB-D camera.
+
+World frame: z up, metres, the table's top face is z = 0 and centred at the origin (simdata.scene's
+frame); the Panda stands on the table at ``robot.DEFAULT_BASE_POSITION`` (x = -0.5), the objects lie
+within ``placement_radius_m`` of the origin, the camera looks at them from the side opposite the
+robot. An object's pose maps its metric NOCS frame (box-centred, y up) to the world:
+``p_world = R @ (scale_m * c) + t``.
+
+One episode: :func:`simdata.scene.sample_scene` draws test-split objects and settles them; the
+environment rebuilds them in its own pybullet client (DIRECT) next to the robot (each object a
+compound of its convex ``collision_parts`` with ``meshScale = scale_m``, mass = density x volume),
+settles again, renders the camera frame with :class:`simdata.render.Renderer` and picks a target.
+
+Control modes:
+
+* ``"grasp"`` (default): one action is one grasp, ``[x, y, z, qx, qy, qz, qw, opening_m]``: the
+  grasp frame (link 11: z = approach, y = closing axis) in the world and the pre-grasp finger gap.
+  A step runs: joint-space move to a pre-grasp pose ``pregrasp_offset_m`` back along the approach
+  axis, straight-line approach, close, lift by ``lift_height_m``, hold ``hold_time_s``. Arm links
+  touching the table, a non-target object, or the target with anything but the fingers abort the
+  motion ("collision"); an IK residual above tolerance aborts before moving ("unreachable").
+* ``"ee_delta"``: ``[dx, dy, dz, rx, ry, rz, grip]`` in [-1, 1]: a grasp-frame translation of up
+  to ``ee_step_m`` and rotation (world axis-angle) of up to ``ee_rot_step_rad`` per step, and the
+  gripper gap (-1 closed, +1 open 8 cm). The episode succeeds once the target has been held.
+
+Success: the target's centre of mass ends at least ``success_height_m`` above its resting height and
+stays so, held by both fingers, for ``hold_time_s`` of simulated time. ``info["failure_reason"]`` is
+one of ``FAILURE_REASONS``; a physics blow-up ends the episode with ``info["physics_error"]``.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+from gymnasium import spaces
+from scipy.spatial.transform import Rotation
+
+from grasp_env import robot as robot_mod
+from grasp_env.robot import FINGER_JOINTS, MAX_OPENING_M, Panda
+from simdata import categories as categories_mod
+from simdata.camera import CAMERA25_K, look_at, scale_intrinsics
+from simdata.scene import MAX_INSTANCES, Scene, SceneConfig, SceneObject, mass_properties, sample_scene
+
+CONTROL_MODES = ("grasp", "ee_delta")
+FAILURE_REASONS = ("missed", "slipped", "collision", "unreachable", "physics")
+#: Workspace of the grasp position (world, metres): the table around the objects.
+WORKSPACE_LOW = np.array([-0.45, -0.45, -0.02])
+WORKSPACE_HIGH = np.array([0.45, 0.45, 0.6])
+
+
+class CategoryGraspEnv(gym.Env):
+    """Grasp a target object of a NOCS category with a Panda (see the module docstring).
+
+    Args:
+        categories: category names the objects are drawn from (``simdata.categories.NAMES``).
+        num_objects: (min, max) category objects per scene (1..6); the target is one of them.
+        num_distractors: (min, max) class-0 distractors.
+        split: simdata instance split (the estimator was trained on others: default ``"test"``).
+        instances_per_category: objects come from seeds 0..N-1 of their category in the split.
+        image_width, image_height: camera image size; the intrinsics are CAMERA25's scaled to it.
+        render_mode: None or ``"rgb_array"`` (:meth:`render` returns an (H, W, 3) uint8 view).
+        control_mode: ``"grasp"`` or ``"ee_delta"``.
+        max_attempts: grasp mode: grasps per episode before it is truncated.
+        max_episode_steps: ee_delta mode: steps before the episode is truncated.
+        placement_radius_m: objects are released within this distance of the table centre.
+        p_upright: probability that an object is dropped upright (else a random orientation).
+        camera_distance_m, camera_elevation_deg, camera_azimuth_deg: camera placement ranges
+            around the objects' centre (azimuth 0 = looking from +x toward the robot).
+        pregrasp_offset_m, lift_height_m, success_height_m, hold_time_s: grasp execution.
+        ik_tolerance_m, ik_tolerance_rad: largest IK residual of a reachable grasp.
+        time_step_s: physics step; ``shadows``: render shadows in the camera image.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(
+        self,
+        categories: tuple[str, ...] | str = ("can",),
+        num_objects: tuple[int, int] = (1, 1),
+        num_distractors: tuple[int, int] = (0, 0),
+        split: str = "test",
+        instances_per_category: int = 50,
+        image_width: int = 640,
+        image_height: int = 480,
+        render_mode: str | None = None,
+        control_mode: str = "grasp",
+        max_attempts: int = 1,
+        max_episode_steps: int = 200,
+        placement_radius_m: float = 0.12,
+        p_upright: float = 0.8,
+        camera_distance_m: tuple[float, float] = (0.6, 0.85),
+        camera_elevation_deg: tuple[float, float] = (40.0, 65.0),
+        camera_azimuth_deg: tuple[float, float] = (-45.0, 45.0),
+        pregrasp_offset_m: float = 0.10,
+        lift_height_m: float = 0.20,
+        success_height_m: float = 0.10,
+        hold_time_s: float = 1.0,
+        ik_tolerance_m: float = 0.01,
+        ik_tolerance_rad: float = 0.1,
+        time_step_s: float = 1.0 / 240.0,
+        shadows: bool = True,
+    ):
+        super().__init__()
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        if control_mode not in CONTROL_MODES:
+            raise ValueError(f"control_mode must be one of {CONTROL_MODES}, got {control_mode!r}")
+        for name, v in (("max_attempts", max_attempts), ("max_episode_steps", max_episode_steps)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        for name, v in (("pregrasp_offset_m", pregrasp_offset_m), ("lift_height_m", lift_height_m),
+                        ("success_height_m", success_height_m), ("hold_time_s", hold_time_s),
+                        ("ik_tolerance_m", ik_tolerance_m), ("ik_tolerance_rad", ik_tolerance_rad)):
+            if not np.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if lift_height_m < success_height_m:
+            raise ValueError(f"lift_height_m ({lift_height_m}) must be >= success_height_m ({success_height_m})")
+        self.render_mode = render_mode
+        self.control_mode = control_mode
+        self.max_attempts = int(max_attempts)
+        self.max_episode_steps = int(max_episode_steps)
+        K = scale_intrinsics(CAMERA25_K, image_width / 640.0, image_height / 480.0)
+        # SceneConfig validates categories, counts and image size with clear errors.
+        self.scene_config = SceneConfig(
+            categories=categories, num_objects=num_objects, num_distractors=num_distractors,
+            instances_per_category=instances_per_category, distractor_pool=max(instances_per_category, 1),
+            p_upright=p_upright, placement_radius_m=placement_radius_m, table_size_m=(1.2, 1.6),
+            image_width=image_width, image_height=image_height,
+            intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]), shadows=shadows,
+        )
+        if split not in ("train", "val", "test"):
+            raise ValueError(f"split must be train, val or test, got {split!r}")
+        self.split = split
+        self.K = self.scene_config.K
+        self.width, self.height = int(image_width), int(image_height)
+        self.camera_distance_m = tuple(float(v) for v in camera_distance_m)
+        self.camera_elevation_deg = tuple(float(v) for v in camera_elevation_deg)
+        self.camera_azimuth_deg = tuple(float(v) for v in camera_azimuth_deg)
+        self.pregrasp_offset_m = float(pregrasp_offset_m)
+        self.lift_height_m = float(lift_height_m)
+        self.success_height_m = float(success_height_m)
+        self.hold_time_s = float(hold_time_s)
+        self.ik_tolerance_m = float(ik_tolerance_m)
+        self.ik_tolerance_rad = float(ik_tolerance_rad)
+        self.dt = float(time_step_s)
+        self.ee_step_m = 0.02
+        self.ee_rot_step_rad = 0.1
+        self.robot_base_position = np.array(robot_mod.DEFAULT_BASE_POSITION, dtype=np.float64)
+
+        if control_mode == "grasp":
+            low = np.concatenate([WORKSPACE_LOW, -np.ones(4), [0.0]]).astype(np.float32)
+            high = np.concatenate([WORKSPACE_HIGH, np.ones(4), [MAX_OPENING_M]]).astype(np.float32)
+        else:
+            low, high = -np.ones(7, dtype=np.float32), np.ones(7, dtype=np.float32)
+        self.action_space = spaces.Box(low=low, high=high, dtype=np.float32)
+        H, W = self.height, self.width
+        self.observation_space = spaces.Dict({
+            "rgb": spaces.Box(0, 255, (H, W, 3), np.uint8),
+            "depth_mm": spaces.Box(0, 65535, (H, W), np.uint16),
+            "mask": spaces.Box(0, 255, (H, W), np.uint8),
+            "K": spaces.Box(-np.inf, np.inf, (3, 3), np.float64),
+            "camera_pose": spaces.Box(-np.inf, np.inf, (4, 4), np.float64),
+            "target_id": spaces.Discrete(MAX_INSTANCES + 1),
+            "target_class_id": spaces.Discrete(categories_mod.NUM_CATEGORIES + 1),
+            "gripper_pose": spaces.Box(-np.inf, np.inf, (7,), np.float64),
+            "gripper_opening_m": spaces.Box(0.0, MAX_OPENING_M + 0.01, (1,), np.float64),
+        })
+
+        self._client: int | None = None
+        self._renderer = None
+        self._tmpdir = tempfile.mkdtemp(prefix="grasp_env_")
+        self._piece_files: dict[str, list[str]] = {}
+        self._shape_cache: dict = {}
+        self._scene: Scene | None = None
+        self.robot: Panda | None = None
+
+    # ---------------------------------------------------------------------------------------
+    # Episode
+    # ---------------------------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Sample and settle a new scene; returns (observation, info).
+
+        ``info["objects"]`` holds each object's ground truth (instance id, category, class id,
+        ``pose_world`` (4, 4), ``size_m`` (3,), ``scale_m``) for privileged policies.
+        """
+        super().reset(seed=seed)
+        rng = np.random.default_rng(int(self.np_random.integers(2**63 - 1)))
+        # simdata places objects that do not fit within placement_radius_m farther out (large
+        # laptops, crowded scenes): the target must lie within reach, the others are obstacles.
+        radius = self.scene_config.placement_radius_m + 0.08
+
+        def reachable(objs):
+            return [o for o in objs if o.class_id != 0 and np.linalg.norm(o.pose_world[:2, 3]) <= radius]
+
+        for _ in range(10):
+            scene = sample_scene(rng, self.split, self.scene_config, self._shape_cache)
+            if reachable(scene.objects):
+                break
+        self._build_sim(scene, rng)
+        # Targets are category objects, never distractors.
+        candidates = reachable(self._scene.objects) or [o for o in self._scene.objects if o.class_id != 0]
+        self.target = candidates[int(rng.integers(len(candidates)))]
+        self._target_body = self._bodies[self.target.instance_id]
+        self._rest_z = self._com_z(self._target_body)
+        self._camera_pose = self._sample_camera(rng)
+        self._attempts = 0
+        self._steps = 0
+        self._held_s = 0.0
+        self._max_lift = 0.0
+        obs = self._observe()
+        return obs, self._info({})
+
+    def step(self, action):
+        if self._client is None:
+            raise RuntimeError("call reset() before step()")
+        action = self._check_action(action)
+        if self.control_mode == "grasp":
+            return self._step_grasp(action)
+        return self._step_delta(action)
+
+    def close(self):
+        if self._client is not None:
+            p.disconnect(physicsClientId=self._client)
+            self._client = None
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        shutil.rmtree(self._tmpdir, ignore_errors=True)
+
+    def render(self):
+        """rgb_array: an (H, W, 3) uint8 view of robot and objects (pybullet's TinyRenderer).
+
+        The observation's camera images come from simdata's renderer, which draws no robot;
+        this view is for people watching the robot.
+        """
+        if self.render_mode is None:
+            return None
+        if self._client is None:
+            raise RuntimeError("call reset() before render()")
+        T = self._camera_pose
+        eye = T[:3, 3]
+        target = eye + 0.7 * T[:3, 2]
+        up = -T[:3, 1]
+        view = p.computeViewMatrix(eye.tolist(), target.tolist(), up.tolist())
+        fovy = 2 * np.degrees(np.arctan(self.height / 2 / self.K[1, 1]))
+        proj = p.computeProjectionMatrixFOV(fovy, self.width / self.height, 0.05, 5.0)
+        img = p.getCameraImage(self.width, self.height, view, proj, renderer=p.ER_TINY_RENDERER,
+                               physicsClientId=self._client)
+        return np.asarray(img[2], dtype=np.uint8).reshape(self.height, self.width, 4)[..., :3].copy()
+
+    # ---------------------------------------------------------------------------------------
+    # Ground truth, for privileged policies and evaluation
+    # ---------------------------------------------------------------------------------------
+
+    def object_states(self) -> list[dict]:
+        """Current ground truth of every object (world frame, metric NOCS box frame)."""
+        out = []
+        for obj in self._scene.objects:
+            out.append({
+                "instance_id": obj.instance_id,
+                "category": obj.shape.category,
+                "class_id": obj.class_id,
+                "pose_world": self._pose(self._bodies[obj.instance_id]),
+                "size_m": np.asarray(obj.shape.size_m, dtype=np.float64).copy(),
+                "scale_m": float(obj.shape.scale_m),
+            })
+        return out
+
+    @property
+    def physics_client(self) -> int | None:
+        """The pybullet client id of the simulation (None before the first reset)."""
+        return self._client
+
+    def body_of(self, instance_id: int) -> int:
+        """pybullet body id of the object with instance id ``instance_id``."""
+        if instance_id not in self._bodies:
+            raise ValueError(f"instance_id {instance_id!r} not in the scene: {sorted(self._bodies)}")
+        return self._bodies[instance_id]
+
+    @property
+    def scene(self) -> Scene:
+        """The current scene with the objects' current poses (e.g. to render more views)."""
+        return self._scene
+
+    # ---------------------------------------------------------------------------------------
+    # Simulation set-up
+    # ---------------------------------------------------------------------------------------
+
+    def _build_sim(self, scene: Scene, rng: np.random.Generator) -> None:
+        if self._client is None:
+            self._client = p.connect(p.DIRECT)
+        c = self._client
+        # A fresh simulation every episode: pybullet's state (contact caches, ids) never carries
+        # over, so a seed reproduces an episode exactly.
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0, 0, -9.81, physicsClientId=c)
+        p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=100,
+                                    deterministicOverlappingPairs=1, physicsClientId=c)
+        sup = scene.support
+        half = [sup.size_m[0] / 2, sup.size_m[1] / 2, sup.thickness_m / 2]
+        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=list(sup.color) + [1.0],
+                                  physicsClientId=c)
+        # Table centred at the origin but extended under the robot's base.
+        self._table = p.createMultiBody(0.0, col, vis, basePosition=[0, 0, sup.top_z_m - half[2]],
+                                        physicsClientId=c)
+        p.changeDynamics(self._table, -1, lateralFriction=sup.friction, physicsClientId=c)
+        self.robot = Panda(c, self.robot_base_position)
+        self._bodies: dict[int, int] = {}
+        self._com_frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # body -> (R, t) link->COM
+        for obj in scene.objects:
+            friction = float(rng.uniform(0.5, 0.9))
+            self._bodies[obj.instance_id] = self._add_object(obj, friction)
+        for _ in range(int(round(0.4 / self.dt))):
+            p.stepSimulation(physicsClientId=c)
+        objects = [SceneObject(o.shape, o.instance_id, self._pose(self._bodies[o.instance_id]))
+                   for o in scene.objects]
+        self._scene = replace(scene, objects=objects)
+
+    def _piece_paths(self, shape) -> list[str]:
+        key = shape.instance_id
+        if key not in self._piece_files:
+            names = []
+            for k, piece in enumerate(shape.collision_parts):
+                name = os.path.join(self._tmpdir, f"{key}_{k}.obj")
+                text = "".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in piece.vertices)
+                text += "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in piece.faces)
+                tmp = name + ".tmp"
+                with open(tmp, "w") as f:
+                    f.write(text)
+                os.replace(tmp, name)
+                names.append(name)
+            self._piece_files[key] = names
+        return self._piece_files[key]
+
+    def _add_object(self, obj: SceneObject, friction: float) -> int:
+        c = self._client
+        shape = obj.shape
+        s = float(shape.scale_m)
+        names = self._piece_paths(shape)
+        # One GEOM_MESH per convex piece (pybullet takes each file's convex hull), scaled to metres.
+        col = p.createCollisionShapeArray(
+            shapeTypes=[p.GEOM_MESH] * len(names), fileNames=names, meshScales=[[s, s, s]] * len(names),
+            physicsClientId=c,
+        )
+        colors = np.asarray(shape.mesh.visual.face_colors, dtype=np.float64)[:, :4] / 255.0
+        vis = p.createVisualShape(
+            p.GEOM_MESH, vertices=shape.mesh.vertices.tolist(), indices=shape.mesh.faces.reshape(-1).tolist(),
+            meshScale=[s, s, s], rgbaColor=np.median(colors, axis=0).tolist(), physicsClientId=c,
+        )
+        mass, com, inertia = mass_properties(shape)
+        evals, evecs = np.linalg.eigh(inertia)
+        if np.linalg.det(evecs) < 0:
+            evecs[:, 0] *= -1
+        T = obj.pose_world
+        # createMultiBody takes the link frame's pose (here the metric NOCS frame);
+        # getBasePositionAndOrientation returns the inertial frame's (see _pose).
+        body = p.createMultiBody(
+            baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+            basePosition=T[:3, 3].tolist(), baseOrientation=Rotation.from_matrix(T[:3, :3]).as_quat().tolist(),
+            baseInertialFramePosition=com.tolist(),
+            baseInertialFrameOrientation=Rotation.from_matrix(evecs).as_quat().tolist(),
+            physicsClientId=c,
+        )
+        p.changeDynamics(body, -1, localInertiaDiagonal=np.maximum(evals, 1e-9).tolist(),
+                         lateralFriction=friction, spinningFriction=0.002, rollingFriction=0.0005,
+                         restitution=0.05, linearDamping=0.04, angularDamping=0.1, physicsClientId=c)
+        self._com_frames[body] = (evecs, com)
+        return body
+
+    def _pose(self, body: int) -> np.ndarray:
+        """(4, 4) world pose of the body's metric NOCS frame."""
+        pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self._client)
+        evecs, com = self._com_frames[body]
+        R_com = Rotation.from_quat(quat).as_matrix()
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_matrix(R_com @ evecs.T).as_matrix()
+        T[:3, 3] = np.asarray(pos) - T[:3, :3] @ com
+        return T
+
+    def _com_z(self, body: int) -> float:
+        return float(p.getBasePositionAndOrientation(body, physicsClientId=self._client)[0][2])
+
+    def _sample_camera(self, rng: np.random.Generator) -> np.ndarray:
+        lo, hi = self._scene.objects_bounds()
+        centre = (lo + hi) / 2
+        centre[2] = max(centre[2], 0.0)
+        az = np.deg2rad(rng.uniform(*self.camera_azimuth_deg))
+        el = np.deg2rad(rng.uniform(*self.camera_elevation_deg))
+        dist = rng.uniform(*self.camera_distance_m)
+        eye = centre + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        return look_at(eye, centre, up=(0.0, 0.0, 1.0))
+
+    # ---------------------------------------------------------------------------------------
+    # Observation
+    # ---------------------------------------------------------------------------------------
+
+    def _observe(self) -> dict:
+        if self._renderer is None:
+            from simdata.render import Renderer  # OSMesa context: created once per environment
+
+            self._renderer = Renderer(self.width, self.height, self.K)
+        objects = [SceneObject(o.shape, o.instance_id, self._pose(self._bodies[o.instance_id]))
+                   for o in self._scene.objects]
+        self._scene = replace(self._scene, objects=objects)
+        frame = self._renderer.render(self._scene, self._camera_pose)
+        depth_mm = np.clip(np.round(frame.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+        pos, quat = self.robot.grasp_pose()
+        return {
+            "rgb": frame.color,
+            "depth_mm": depth_mm,
+            "mask": frame.instance.astype(np.uint8),
+            "K": self.K.copy(),
+            "camera_pose": self._camera_pose.copy(),
+            "target_id": int(self.target.instance_id),
+            "target_class_id": int(self.target.class_id),
+            "gripper_pose": np.concatenate([pos, quat]).astype(np.float64),
+            "gripper_opening_m": np.array([min(max(self.robot.opening(), 0.0), MAX_OPENING_M)]),
+        }
+
+    def _info(self, extra: dict) -> dict:
+        info = {
+            "target_id": int(self.target.instance_id),
+            "target_category": self.target.shape.category,
+            "objects": self.object_states(),
+            "robot_base_position": self.robot_base_position.copy(),
+            "table_top_z_m": float(self._scene.support.top_z_m),
+        }
+        info.update(extra)
+        return info
+
+    # ---------------------------------------------------------------------------------------
+    # Actions
+    # ---------------------------------------------------------------------------------------
+
+    def _check_action(self, action) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be finite, got {a.tolist()}")
+        # float32 bounds: allow their rounding, nothing more
+        lo, hi = self.action_space.low.astype(np.float64), self.action_space.high.astype(np.float64)
+        bad = (a < lo - 1e-6) | (a > hi + 1e-6)
+        if np.any(bad):
+            idx = np.nonzero(bad)[0].tolist()
+            raise ValueError(f"action outside the action space at index {idx}: {a[idx].tolist()} "
+                             f"not within [{lo[idx].tolist()}, {hi[idx].tolist()}]")
+        if self.control_mode == "grasp" and np.linalg.norm(a[3:7]) < 1e-3:
+            raise ValueError(f"action quaternion {a[3:7].tolist()} has (near) zero norm")
+        return a
+
+    def _step_grasp(self, a: np.ndarray):
+        self._attempts += 1
+        out = self._execute_grasp(a[:3], a[3:7] / np.linalg.norm(a[3:7]), float(a[7]))
+        success = out["success"]
+        terminated = bool(success or out["physics_error"] or out["failure_reason"] == "unreachable")
+        truncated = bool(not terminated and self._attempts >= self.max_attempts)
+        if not terminated and not truncated:
+            self.robot.reset()  # next attempt starts from home
+        obs = self._observe() if not out["physics_error"] else self._safe_observation()
+        return obs, float(success), terminated, truncated, self._info(out)
+
+    def _safe_observation(self) -> dict:
+        """Observation after a blow-up: the last rendered state can't be trusted, so zeros."""
+        return {k: (np.zeros(s.shape, s.dtype) if isinstance(s, spaces.Box) else 0)
+                for k, s in self.observation_space.spaces.items()} | {
+            "K": self.K.copy(), "camera_pose": self._camera_pose.copy(),
+            "target_id": int(self.target.instance_id), "target_class_id": int(self.target.class_id)}
+
+    # ---- motion primitives --------------------------------------------------------------------
+
+    def _sim(self, n: int, check_collisions: bool = False) -> str | None:
+        """Step ``n`` times; returns "physics" on a blow-up, "collision" if checked and hit."""
+        for k in range(n):
+            p.stepSimulation(physicsClientId=self._client)
+            if k % 4 == 3 or k == n - 1:
+                if self._blown_up():
+                    return "physics"
+                if check_collisions and self._collisions():
+                    return "collision"
+        return None
+
+    def _blown_up(self) -> bool:
+        for body in self._bodies.values():
+            pos, _ = p.getBasePositionAndOrientation(body, physicsClientId=self._client)
+            lin, ang = p.getBaseVelocity(body, physicsClientId=self._client)
+            if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(lin)) and np.all(np.isfinite(ang))):
+                return True
+            if np.linalg.norm(lin) > 10.0 or np.linalg.norm(ang) > 200.0 or abs(pos[0]) > 3 \
+                    or abs(pos[1]) > 3 or pos[2] < -2 or pos[2] > 3:
+                return True
+        return not np.all(np.isfinite(self.robot.arm_q()))
+
+    def _collisions(self) -> list[str]:
+        """Forbidden contacts of the robot: arm or fingers with table/others, arm with target."""
+        hits = []
+        all_links = robot_mod.ARM_LINKS + FINGER_JOINTS
+        if self.robot.touching(self._table, all_links):
+            hits.append("table")
+        for iid, body in self._bodies.items():
+            links = robot_mod.ARM_LINKS if body == self._target_body else all_links
+            if self.robot.touching(body, links):
+                hits.append(f"object {iid}")
+        self._last_collisions = hits
+        return hits
+
+    def _move_joints(self, q_goal, duration_s: float, check: bool) -> str | None:
+        q0 = self.robot.arm_q()
+        n = max(2, int(round(duration_s / self.dt)))
+        for k in range(1, n + 1):
+            s = k / n
+            s = s * s * (3 - 2 * s)  # smooth start and stop
+            self.robot.command_arm(q0 + s * (np.asarray(q_goal) - q0))
+            err = self._sim(1, check_collisions=check and k % 4 == 0)
+            if err:
+                return err
+        return self._sim(int(0.15 / self.dt), check_collisions=check)
+
+    def _move_line(self, p0, p1, quat, duration_s: float, check: bool) -> str | None:
+        """Straight-line grasp-frame motion from p0 to p1 at fixed orientation."""
+        n_way = max(2, int(np.ceil(np.linalg.norm(np.asarray(p1) - p0) / 0.005)))
+        per = max(1, int(round(duration_s / self.dt / n_way)))
+        q = self.robot.arm_q()
+        for k in range(1, n_way + 1):
+            target = np.asarray(p0) + (np.asarray(p1) - p0) * k / n_way
+            q, pos_err, _ = self.robot.solve_ik(target, quat, seed_q=q, rest_q=q, iterations=1)
+            if pos_err > self.ik_tolerance_m:
+                return "unreachable"
+            self.robot.command_arm(q)
+            err = self._sim(per, check_collisions=check)
+            if err:
+                return err
+        return None
+
+    def _grasped(self) -> bool:
+        left, right = self.robot.finger_contacts(self._target_body)
+        return left > 0 and right > 0
+
+    def _lift(self) -> float:
+        return self._com_z(self._target_body) - self._rest_z
+
+    def _execute_grasp(self, position, quat, opening_m: float) -> dict:
+        """Run one grasp; returns the outcome dict merged into ``info``."""
+        out = {"success": False, "failure_reason": None, "physics_error": False, "collision_with": [],
+               "lift_height_m": 0.0, "max_lift_height_m": 0.0, "finger_contacts": (0, 0),
+               "ik_error_m": 0.0, "held_s": 0.0, "attempt": self._attempts}
+        R = Rotation.from_quat(quat).as_matrix()
+        approach = R[:, 2]
+        pre = position - self.pregrasp_offset_m * approach
+        q_pre, e_pre, r_pre = self.robot.solve_ik(pre, quat, iterations=6)
+        q_grasp, e_grasp, r_grasp = self.robot.solve_ik(position, quat, seed_q=q_pre, rest_q=q_pre, iterations=6)
+        out["ik_error_m"] = max(e_pre, e_grasp)
+        if max(e_pre, e_grasp) > self.ik_tolerance_m or max(r_pre, r_grasp) > self.ik_tolerance_rad:
+            out["failure_reason"] = "unreachable"
+            return out
+
+        def fail(reason):
+            out["failure_reason"] = reason
+            if reason == "physics":
+                out["physics_error"] = True
+            if reason == "collision":
+                out["collision_with"] = list(getattr(self, "_last_collisions", []))
+            out["finger_contacts"] = self.robot.finger_contacts(self._target_body)
+            out["lift_height_m"] = self._lift()
+            return out
+
+        self.robot.command_gripper(opening_m)
+        err = self._move_joints(q_pre, 1.2, check=True)
+        if err:
+            return fail(err)
+        err = self._move_line(pre, position, quat, self.pregrasp_offset_m / 0.12, check=True)
+        if err:
+            return fail(err)
+        self.robot.command_gripper(0.0)
+        err = self._sim(int(0.6 / self.dt))
+        if err:
+            return fail(err)
+        if not self._grasped():
+            return fail("missed")
+        # Lift straight up in the world, whatever the approach was.
+        p_now, q_now = self.robot.grasp_pose()
+        err = self._move_line(p_now, p_now + np.array([0, 0, self.lift_height_m]), q_now,
+                              self.lift_height_m / 0.15, check=False)
+        if err == "physics":
+            return fail(err)
+        out["max_lift_height_m"] = self._lift()
+        if err == "unreachable" or self._lift() < self.success_height_m or not self._grasped():
+            return fail("slipped" if self._lift() > 0.01 or self._grasped() else "missed")
+        held = 0.0
+        n = int(round(self.hold_time_s / self.dt))
+        for k in range(0, n, 6):
+            err = self._sim(6)
+            if err:
+                return fail(err)
+            out["max_lift_height_m"] = max(out["max_lift_height_m"], self._lift())
+            if not self._grasped() or self._lift() < self.success_height_m:
+                out["held_s"] = held
+                return fail("slipped")
+            held += 6 * self.dt
+        out["held_s"] = held
+        out["success"] = True
+        out["finger_contacts"] = self.robot.finger_contacts(self._target_body)
+        out["lift_height_m"] = self._lift()
+        return out
+
+    # ---- end-effector delta control -------------------------------------------------------------
+
+    def _step_delta(self, a: np.ndarray):
+        self._steps += 1
+        pos, quat = self.robot.grasp_pose()
+        target = np.clip(pos + self.ee_step_m * a[:3], WORKSPACE_LOW, WORKSPACE_HIGH)
+        rot = Rotation.from_rotvec(self.ee_rot_step_rad * a[3:6]) * Rotation.from_quat(quat)
+        q_now = self.robot.arm_q()
+        q, pos_err, _ = self.robot.solve_ik(target, rot.as_quat(), seed_q=q_now, rest_q=q_now, iterations=2)
+        self.robot.command_arm(q)
+        self.robot.command_gripper((a[6] + 1.0) / 2.0 * MAX_OPENING_M)
+        err = self._sim(int(round(0.1 / self.dt)))
+        out = {"success": False, "failure_reason": None, "physics_error": err == "physics",
+               "ik_error_m": pos_err, "collision_with": self._collisions() if not err else []}
+        lift = self._lift() if not err else 0.0
+        grasped = (not err) and self._grasped()
+        if grasped and lift >= self.success_height_m:
+            self._held_s += 0.1
+        else:
+            self._held_s = 0.0
+        self._max_lift = max(self._max_lift, lift)
+        success = self._held_s >= self.hold_time_s - 1e-9
+        out.update(success=success, lift_height_m=lift, max_lift_height_m=self._max_lift, held_s=self._held_s,
+                   finger_contacts=self.robot.finger_contacts(self._target_body) if not err else (0, 0))
+        if err == "physics":
+            out["failure_reason"] = "physics"
+        terminated = bool(success or err == "physics")
+        truncated = bool(not terminated and self._steps >= self.max_episode_steps)
+        if truncated:
+            out["failure_reason"] = "slipped" if self._max_lift > 0.01 else "missed"
+        obs = self._observe() if err != "physics" else self._safe_observation()
+        return obs, float(success), terminated, truncated, self._info(out)

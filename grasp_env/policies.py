@@ -1,0 +1,239 @@
+"""Grasp policies for ``CategoryGraspEnv`` (grasp control mode).
+
+Each policy maps (observation, info) to ``(action, meta)``: the grasp action and a dict saying how
+it was chosen (the pose used, the planner's verdict). Policies that use a pose hand it to
+:class:`grasp_env.planner.GraspPlanner`:
+
+* :class:`GroundTruthPolicy` — the simulator's pose and size (the ceiling of the benchmark);
+* :class:`NoisyPolicy` — ground truth with controlled errors (rotation about a random axis by a
+  fixed angle, translation by a fixed distance in a random direction, size scaled by 1 +- f);
+* :class:`SSPPosePolicy` — SSP-Pose estimates on the rendered frame with the environment's
+  instance mask;
+* :class:`HeuristicPolicy` — no pose: a top-down grasp at the observed point cloud's centroid.
+
+When the planner finds no feasible grasp a policy still acts: it sends the best-scoring candidate
+(the environment then reports the physical failure) and says so in ``meta["planner"]``.
+Other objects are obstacles: their ground-truth boxes for the privileged policies, the boxes of
+their observed points for the others.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from grasp_env.env import WORKSPACE_HIGH, WORKSPACE_LOW
+from grasp_env.planner import GraspPlanner, PlanResult, mug_body_to_box
+from grasp_env.robot import MAX_OPENING_M, matrix_to_quat
+from simdata import categories
+from simdata.camera import backproject
+
+
+def _planner_from_info(info: dict) -> GraspPlanner:
+    return GraspPlanner(robot_base_position=info["robot_base_position"], table_top_z_m=info["table_top_z_m"])
+
+
+class _PlannerPolicy:
+    """Shared part: plan on a world-frame (R, t, size) and fall back to the best candidate."""
+
+    def __init__(self, planner: GraspPlanner | None = None):
+        self.planner = planner
+
+    def _plan(self, info, category, R, t, size, obstacles) -> tuple[np.ndarray, dict]:
+        if self.planner is None:
+            self.planner = _planner_from_info(info)
+        result: PlanResult = self.planner.plan(category, R, t, size, obstacles)
+        meta = {"planner": result.reason, "num_candidates": result.num_candidates,
+                "num_checked": len(result.evaluated), "pose_R": np.asarray(R), "pose_t": np.asarray(t),
+                "pose_size": np.asarray(size)}
+        grasp = result.grasp
+        if grasp is None:
+            cands = self.planner.candidates(category, R, t, size)
+            fitting = [g for g in cands if g.width_m <= MAX_OPENING_M] or cands
+            grasp = fitting[0]
+        meta.update(template=grasp.template, part=grasp.part)
+        action = grasp.action()
+        action[:3] = np.clip(action[:3], WORKSPACE_LOW, WORKSPACE_HIGH)  # keep inside the action space
+        return action, meta
+
+    def close(self):
+        if self.planner is not None:
+            self.planner.close()
+
+
+def _gt_target_and_obstacles(info: dict):
+    target, obstacles = None, []
+    for o in info["objects"]:
+        T = np.asarray(o["pose_world"])
+        box = (T[:3, :3], T[:3, 3], np.asarray(o["size_m"]))
+        if o["instance_id"] == info["target_id"]:
+            target = box
+        else:
+            obstacles.append(box)
+    return target, obstacles
+
+
+class GroundTruthPolicy(_PlannerPolicy):
+    """Plans on the simulator's ground-truth pose and size of the target."""
+
+    def act(self, obs: dict, info: dict):
+        (R, t, size), obstacles = _gt_target_and_obstacles(info)
+        return self._plan(info, info["target_category"], R, t, size, obstacles)
+
+
+def perturb_pose(R, t, size, rot_deg: float, trans_m: float, size_frac: float, rng: np.random.Generator):
+    """GT pose with controlled errors: rotation by exactly ``rot_deg`` about a uniformly random
+    axis, translation by exactly ``trans_m`` in a uniformly random direction, size scaled by
+    1 + f or 1 - f (random sign, one factor for all three axes)."""
+    for name, v in (("rot_deg", rot_deg), ("trans_m", trans_m), ("size_frac", size_frac)):
+        if not np.isfinite(v) or v < 0:
+            raise ValueError(f"{name} must be a non-negative number, got {v!r}")
+    if size_frac >= 1:
+        raise ValueError(f"size_frac must be < 1, got {size_frac!r}")
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    dR = Rotation.from_rotvec(np.deg2rad(rot_deg) * axis).as_matrix()
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    scale = 1.0 + size_frac * (1.0 if rng.uniform() < 0.5 else -1.0)
+    return dR @ np.asarray(R), np.asarray(t) + trans_m * d, np.asarray(size) * scale
+
+
+class NoisyPolicy(_PlannerPolicy):
+    """Ground truth with controlled errors (see :func:`perturb_pose`).
+
+    Args:
+        rot_deg: rotation error (degrees); trans_cm: translation error (cm); size_frac: size error.
+        seed: seed of the error directions (reproducible).
+    """
+
+    def __init__(self, rot_deg: float = 0.0, trans_cm: float = 0.0, size_frac: float = 0.0, seed: int = 0,
+                 planner: GraspPlanner | None = None):
+        super().__init__(planner)
+        self.rot_deg, self.trans_m, self.size_frac = float(rot_deg), float(trans_cm) / 100.0, float(size_frac)
+        perturb_pose(np.eye(3), np.zeros(3), np.ones(3), self.rot_deg, self.trans_m, self.size_frac,
+                     np.random.default_rng(0))  # validates the arguments
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, obs: dict, info: dict):
+        (R, t, size), obstacles = _gt_target_and_obstacles(info)
+        R, t, size = perturb_pose(R, t, size, self.rot_deg, self.trans_m, self.size_frac, self.rng)
+        return self._plan(info, info["target_category"], R, t, size, obstacles)
+
+
+def observed_points_world(obs: dict, instance_id: int) -> np.ndarray:
+    """(N, 3) world points of an instance from the observation's depth and mask."""
+    depth_m = obs["depth_mm"].astype(np.float64) / 1000.0
+    pts = backproject(depth_m, obs["K"], mask=obs["mask"] == instance_id)
+    T = obs["camera_pose"]
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def _observed_obstacles(obs: dict, table_z: float) -> list:
+    """Axis-aligned world boxes (down to the table) of every visible non-target instance."""
+    out = []
+    for iid in np.unique(obs["mask"]):
+        if iid == 0 or iid == obs["target_id"]:
+            continue
+        pts = observed_points_world(obs, int(iid))
+        if len(pts) < 10:
+            continue
+        lo, hi = pts.min(0), pts.max(0)
+        lo[2] = min(lo[2], table_z + 0.001)
+        out.append((np.eye(3), (lo + hi) / 2, np.maximum(hi - lo, 0.005)))
+    return out
+
+
+class HeuristicPolicy:
+    """No pose: top-down at the target's observed centroid, closing across its narrower
+    horizontal principal axis, 2 cm below its highest observed point (not below the centroid)."""
+
+    def act(self, obs: dict, info: dict):
+        pts = observed_points_world(obs, int(obs["target_id"]))
+        if len(pts) < 3:
+            centre, closing = np.array([0.0, 0.0, 0.05]), np.array([0.0, 1.0, 0.0])
+        else:
+            centre = pts.mean(0)
+            xy = pts[:, :2] - centre[:2]
+            evals, evecs = np.linalg.eigh(xy.T @ xy)
+            closing = np.array([evecs[0, 0], evecs[1, 0], 0.0])
+            centre[2] = max(min(pts[:, 2].max() - 0.02, centre[2] + 0.03), info["table_top_z_m"] + 0.015)
+        approach = np.array([0.0, 0.0, -1.0])
+        x = np.cross(closing, approach)
+        quat = matrix_to_quat(np.stack([x, closing, approach], axis=1))
+        action = np.concatenate([np.clip(centre, WORKSPACE_LOW, WORKSPACE_HIGH), quat, [MAX_OPENING_M]]).astype(np.float32)
+        return action, {"planner": "heuristic", "num_points": len(pts)}
+
+    def close(self):
+        pass
+
+
+class SSPPosePolicy(_PlannerPolicy):
+    """SSP-Pose estimates on the rendered frame (the environment's instance mask as the mask).
+
+    An invalid estimate (too few mask pixels with depth) falls back to :class:`HeuristicPolicy`,
+    reported as ``meta["planner"] == "no_estimate"``.
+
+    Args:
+        checkpoint: path of an ``ssp_pose`` checkpoint (``ssp_pose.Predictor.from_checkpoint``).
+        predictor: an already built predictor instead of a checkpoint.
+        device: torch device string.
+        mug_frame: ``"body"`` if the estimator returns SPD's body-centred mug poses (the contract
+            of ssp_pose's training data), ``"box"`` if box-centred.
+    """
+
+    def __init__(self, checkpoint: str | None = None, device: str = "cpu", mug_frame: str = "body",
+                 planner: GraspPlanner | None = None, predictor=None):
+        super().__init__(planner)
+        if mug_frame not in ("body", "box"):
+            raise ValueError(f"mug_frame must be 'body' or 'box', got {mug_frame!r}")
+        if predictor is None:
+            if checkpoint is None:
+                raise ValueError("SSPPosePolicy needs a checkpoint (or a predictor)")
+            import ssp_pose
+
+            predictor = ssp_pose.Predictor.from_checkpoint(checkpoint, device=device)
+        self.predictor = predictor  # anything with ssp_pose.Predictor's predict()
+        self.mug_frame = mug_frame
+
+    def act(self, obs: dict, info: dict):
+        target = int(obs["target_id"])
+        class_id = int(obs["target_class_id"])
+        mask = obs["mask"] == target
+        category = categories.get(class_id).name
+        obstacles = _observed_obstacles(obs, info["table_top_z_m"])
+        preds = self.predictor.predict(obs["rgb"], obs["depth_mm"], mask[None], np.array([class_id]), obs["K"])
+        if not preds or not preds[0].get("valid", True) or not np.all(np.isfinite(preds[0]["R"])):
+            # no estimate: fall back to the point-cloud heuristic, and say so
+            action, meta = HeuristicPolicy().act(obs, info)
+            meta["planner"] = "no_estimate"
+            return action, meta
+        pred = preds[0]
+        T = obs["camera_pose"]
+        R = T[:3, :3] @ np.asarray(pred["R"], dtype=np.float64)
+        t = T[:3, :3] @ np.asarray(pred["t"], dtype=np.float64) + T[:3, 3]
+        size = np.asarray(pred["size"], dtype=np.float64)
+        R = Rotation.from_matrix(R).as_matrix()
+        if category == "mug" and self.mug_frame == "body":
+            R, t, size = mug_body_to_box(R, t, size)
+        action, meta = self._plan(info, category, R, t, size, obstacles)
+        meta["score"] = float(pred.get("score", 1.0))
+        return action, meta
+
+
+POLICIES = ("gt", "ssp", "heuristic", "noisy")
+
+
+def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float = 0.0, noise_trans_cm: float = 0.0,
+                noise_size_frac: float = 0.0, seed: int = 0, device: str = "cpu"):
+    """A policy by name (``POLICIES``)."""
+    if name == "gt":
+        return GroundTruthPolicy()
+    if name == "noisy":
+        return NoisyPolicy(noise_rot_deg, noise_trans_cm, noise_size_frac, seed)
+    if name == "heuristic":
+        return HeuristicPolicy()
+    if name == "ssp":
+        if not checkpoint:
+            raise ValueError("the ssp policy needs a checkpoint (--checkpoint)")
+        return SSPPosePolicy(checkpoint, device=device)
+    raise ValueError(f"unknown policy {name!r}: expected one of {POLICIES}")

@@ -1,0 +1,242 @@
+"""CategoryGraspEnv: gymnasium API, determinism, grasp outcomes, camera/pose consistency."""
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import grasp_env
+from grasp_env.policies import GroundTruthPolicy, SSPPosePolicy, perturb_pose
+from grasp_env.robot import matrix_to_quat
+from simdata.camera import backproject
+
+SMALL = dict(image_width=160, image_height=120, shadows=False)
+TOP_DOWN = np.array([[1.0, 0, 0], [0, -1, 0], [0, 0, -1]])  # grasp z (approach) = world -z
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make(grasp_env.ENV_ID, categories=("can",), render_mode="rgb_array", **SMALL)
+    yield e
+    e.close()
+
+
+def _target(info):
+    return next(o for o in info["objects"] if o["instance_id"] == info["target_id"])
+
+
+def test_env_checker():
+    e = gym.make(grasp_env.ENV_ID, categories=("can",), **SMALL)
+    try:
+        check_env(e.unwrapped, skip_render_check=True)
+    finally:
+        e.close()
+
+
+def test_render_and_spaces(env):
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    img = env.render()
+    assert img.shape == (120, 160, 3) and img.dtype == np.uint8 and img.std() > 0
+
+
+def test_camera_sees_the_target_where_its_pose_says(env):
+    obs, info = env.reset(seed=2)
+    tgt = _target(info)
+    mask = obs["mask"] == obs["target_id"]
+    assert mask.sum() > 20
+    pts = backproject(obs["depth_mm"] / 1000.0, obs["K"], mask=mask)
+    T = obs["camera_pose"] @ np.eye(4)
+    world = pts @ T[:3, :3].T + T[:3, 3]
+    P = tgt["pose_world"]
+    local = (world - P[:3, 3]) @ P[:3, :3]  # object box frame
+    # every target pixel lies inside its (metric) box, to the depth quantisation (1 mm)
+    assert np.all(np.abs(local) <= tgt["size_m"] / 2 + 0.003)
+
+
+def test_same_seed_same_episode():
+    outs = []
+    for _ in range(2):
+        e = gym.make(grasp_env.ENV_ID, categories=("can",), **SMALL)
+        obs, info = e.reset(seed=5)
+        action, _ = GroundTruthPolicy().act(obs, info)
+        _, reward, term, trunc, info2 = e.step(action)
+        outs.append((obs, reward, info2))
+        e.close()
+    (o1, r1, i1), (o2, r2, i2) = outs
+    for k in ("rgb", "depth_mm", "mask", "camera_pose"):
+        assert np.array_equal(o1[k], o2[k]), k
+    assert r1 == r2 and i1["failure_reason"] == i2["failure_reason"]
+    assert i1["lift_height_m"] == i2["lift_height_m"]
+    assert np.array_equal(_target(i1)["pose_world"], _target(i2)["pose_world"])
+
+
+def test_gt_policy_lifts_a_can(env):
+    obs, info = env.reset(seed=1)
+    before = _target(info)["pose_world"][:3, 3].copy()
+    policy = GroundTruthPolicy()
+    action, meta = policy.act(obs, info)
+    assert meta["planner"] == "ok"
+    obs, reward, terminated, truncated, info = env.step(action)
+    assert info["success"] and reward == 1.0 and info["failure_reason"] is None
+    assert terminated
+    # independent of the env's own bookkeeping: the can's box centre went up >= 10 cm
+    after = _target(info)["pose_world"][:3, 3]
+    assert after[2] - before[2] >= 0.10
+    assert min(info["finger_contacts"]) > 0
+    policy.close()
+
+
+def test_grasp_beside_the_object_misses(env):
+    obs, info = env.reset(seed=1)
+    t = _target(info)["pose_world"][:3, 3]
+    away = np.array([t[0], t[1] + 0.2 * (1 if t[1] < 0 else -1), 0.05])
+    action = np.concatenate([away, matrix_to_quat(TOP_DOWN), [0.08]]).astype(np.float32)
+    _, reward, terminated, truncated, info = env.step(action)
+    assert reward == 0.0 and info["failure_reason"] == "missed" and not info["success"]
+    assert terminated or truncated
+
+
+def test_unreachable_grasp_ends_the_episode(env):
+    env.reset(seed=1)
+    # approach from below the table, at the far corner of the workspace
+    R = np.array([[1.0, 0, 0], [0, 1, 0], [0, 0, 1]])
+    action = np.concatenate([[0.45, 0.45, 0.0], matrix_to_quat(R), [0.08]]).astype(np.float32)
+    _, reward, terminated, _, info = env.step(action)
+    assert terminated and info["failure_reason"] == "unreachable" and reward == 0.0
+
+
+def test_physics_blow_up_ends_the_episode_with_a_flag(env):
+    import pybullet as p
+
+    obs, info = env.reset(seed=1)
+    u = env.unwrapped
+    # a solver explosion, as a NaN-free stand-in: the target flies off at 50 m/s
+    p.resetBaseVelocity(u.body_of(info["target_id"]), [0, 0, 50.0], [0, 0, 0], physicsClientId=u.physics_client)
+    action, _ = GroundTruthPolicy().act(obs, info)
+    obs, reward, terminated, truncated, info = env.step(action)
+    assert terminated and info["physics_error"] and info["failure_reason"] == "physics" and reward == 0.0
+    assert env.observation_space.contains(obs)
+
+
+@pytest.mark.parametrize("bad", [
+    np.zeros(7, np.float32),  # wrong shape
+    np.array([0, 0, 0.1, 0, 0, 0, 1, 0.09], np.float32),  # opening beyond 8 cm
+    np.array([0, 0, 0.1, 0, 0, 0, 0, 0.05], np.float32),  # zero quaternion
+    np.array([np.nan, 0, 0.1, 0, 0, 0, 1, 0.05], np.float32),
+    np.array([2.0, 0, 0.1, 0, 0, 0, 1, 0.05], np.float32),  # outside the workspace
+])
+def test_bad_actions_are_rejected(env, bad):
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(bad)
+
+
+def test_ee_delta_moves_the_hand():
+    e = gym.make(grasp_env.ENV_ID, categories=("can",), control_mode="ee_delta", **SMALL)
+    try:
+        obs, _ = e.reset(seed=0)
+        z0 = obs["gripper_pose"][2]
+        for _ in range(5):
+            obs, reward, term, trunc, info = e.step(np.array([0, 0, -1, 0, 0, 0, 1], np.float32))
+        # 5 steps of -2 cm each (position control lags a little)
+        assert -0.11 < obs["gripper_pose"][2] - z0 < -0.07
+        assert reward == 0.0 and not term
+        with pytest.raises(ValueError, match="action"):
+            e.step(np.array([0, 0, -2, 0, 0, 0, 1], np.float32))
+    finally:
+        e.close()
+
+
+def test_perturb_pose_has_exact_errors():
+    rng = np.random.default_rng(0)
+    R, t, s = np.eye(3), np.zeros(3), np.ones(3)
+    R2, t2, s2 = perturb_pose(R, t, s, 10.0, 0.02, 0.1, rng)
+    angle = np.degrees(np.arccos(np.clip((np.trace(R2 @ R.T) - 1) / 2, -1, 1)))
+    assert abs(angle - 10.0) < 1e-6 and abs(np.linalg.norm(t2 - t) - 0.02) < 1e-12
+    assert np.allclose(s2, 1.1) or np.allclose(s2, 0.9)
+    with pytest.raises(ValueError, match="rot_deg"):
+        perturb_pose(R, t, s, -1.0, 0.0, 0.0, rng)
+
+
+def test_constructor_validates():
+    with pytest.raises(ValueError, match="control_mode"):
+        grasp_env.env.CategoryGraspEnv(control_mode="torque")
+    with pytest.raises(ValueError, match="categor"):
+        grasp_env.env.CategoryGraspEnv(categories=("teapot",))
+    with pytest.raises(ValueError, match="render_mode"):
+        grasp_env.env.CategoryGraspEnv(render_mode="human")
+
+
+class _OraclePredictor:
+    """ssp_pose.Predictor's interface answering with the true camera-frame pose, mugs in SPD's
+    body-centred convention, as the real estimator does."""
+
+    def __init__(self, info, obs):
+        self.info, self.obs = info, obs
+
+    def predict(self, rgb, depth_mm, masks, class_ids, K):
+        assert masks.shape == (1,) + depth_mm.shape and masks.dtype == bool
+        tgt = _target(self.info)
+        T = np.linalg.inv(self.obs["camera_pose"]) @ tgt["pose_world"]
+        R, t, size = T[:3, :3], T[:3, 3], tgt["size_m"].copy()
+        if tgt["category"] == "mug":  # box-centred -> body-centred (inverse of mug_body_to_box)
+            r = size[2] / 2
+            half = size[0] - r
+            t = t - R[:, 0] * (half - r) / 2
+            size[0] = 2 * half
+        return [{"R": R, "t": t, "size": size, "score": 1.0, "valid": True}]
+
+
+@pytest.mark.parametrize("category", ["can", "mug"])
+def test_ssp_policy_maps_camera_estimates_to_the_world(category):
+    e = gym.make(grasp_env.ENV_ID, categories=(category,), **SMALL)
+    try:
+        obs, info = e.reset(seed=0)
+        policy = SSPPosePolicy(predictor=_OraclePredictor(info, obs))
+        action, meta = policy.act(obs, info)
+        tgt = _target(info)
+        assert np.allclose(meta["pose_R"], tgt["pose_world"][:3, :3], atol=1e-9)
+        assert np.allclose(meta["pose_t"], tgt["pose_world"][:3, 3], atol=1e-9)
+        assert np.allclose(meta["pose_size"], tgt["size_m"], atol=1e-9)
+        assert e.action_space.contains(action)
+        policy.close()
+    finally:
+        e.close()
+
+
+def _rollout_module():
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "rollout.py"
+    spec = importlib.util.spec_from_file_location("rollout", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["rollout"] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_wilson_interval_solves_its_equation():
+    rollout = _rollout_module()
+    z = 1.959963984540054
+    for k, n in ((0, 10), (3, 10), (9, 10), (10, 10), (40, 57)):
+        lo, hi = rollout.wilson_interval(k, n)
+        phat = k / n
+        for bound in (lo, hi):  # (phat - p)^2 = z^2 p (1 - p) / n at both ends
+            assert abs((phat - bound) ** 2 - z * z * bound * (1 - bound) / n) < 1e-12
+        assert lo <= phat <= hi
+
+
+def test_rollout_writes_a_consistent_summary(tmp_path):
+    import json
+
+    rollout = _rollout_module()
+    summary = rollout.main(["--policy", "gt", "--episodes", "2", "--categories", "can", "--num-objects", "1,1",
+                            "--image-size", "160x120", "--out", str(tmp_path)])
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    records = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
+    assert len(records) == 2 and on_disk["episodes"] == 2
+    assert on_disk["success_rate"] == np.mean([r["success"] for r in records]) == summary["success_rate"]
+    assert sum(on_disk["failure_reasons"].values()) == sum(not r["success"] for r in records)
+    assert (tmp_path / "success.png").stat().st_size > 0
