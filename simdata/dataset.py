@@ -82,7 +82,7 @@ class AugmentConfig:
                              "mask_morph_max_px >= 1")
 
 
-def _load_intrinsics(root: Path, source: str, intrinsics) -> np.ndarray:
+def load_intrinsics(root: Path, source: str, intrinsics) -> np.ndarray:
     """Explicit argument > ROOT/meta.json "intrinsics" (3x3 or {fx, fy, cx, cy}) > per-source default."""
     if intrinsics is not None:
         return check_intrinsics(intrinsics, "intrinsics")
@@ -158,7 +158,7 @@ class PoseDataset(Dataset):
         self.n_points, self.lambda_pt, self.min_points = int(n_points), float(lambda_pt), int(min_points)
         self.augment, self.mask_mode, self.seed, self.epoch = augment, mask_mode, int(seed), 0
         self._depth_suffix = "_depth.png" if depth == "noisy" else "_depth_clean.png"
-        self.K = _load_intrinsics(self.root, source, intrinsics)
+        self.K = load_intrinsics(self.root, source, intrinsics)
 
         if mask_mode == "perturbed":
             from simdata.noise import MaskPerturbConfig, perturb_mask

@@ -504,7 +504,7 @@ def evaluate(results: Sequence[dict], iou_mode: str = "nocs", nan_error: str = "
         raise ValueError(f"nan_error: expected one of {NAN_ERROR_POLICIES}, got {nan_error!r}")
     if isinstance(results, dict):
         raise ValueError("results: expected a list of per-image dicts, got one dict")
-    results = [_normalise_result(r, f"results[{k}]") for k, r in enumerate(results)]
+    results = [normalise_result(r, f"results[{k}]") for k, r in enumerate(results)]
     if not results:
         raise ValueError("results: empty list")
     pose_t = _threshold_index(IOU_THRESHOLDS, IOU_POSE_THRESHOLD)
@@ -587,7 +587,7 @@ def _array(r: dict, key: str, shape_tail: tuple, dtype, source: str) -> np.ndarr
     return arr
 
 
-def _normalise_result(r, source: str) -> dict:
+def normalise_result(r, source: str) -> dict:
     """Validate one interchange dict and return it with canonical numpy types and shapes."""
     if not isinstance(r, dict):
         raise ValueError(f"{source}: expected a dict of result arrays, got {type(r).__name__}")
@@ -661,8 +661,10 @@ def save_result(path, result: dict) -> Path:
 
     Name files ``results_<anything>.pkl`` so :func:`load_results` finds them in a folder (the NOCS,
     SPD and DualPoseNet naming). Raises ValueError on a malformed dict."""
-    clean = _normalise_result(result, str(path))
-    return _atomic_write(path, pickle.dumps(clean, protocol=4))
+    clean = normalise_result(result, str(path))
+    from simdata.nocs_io import dumps_pickle  # protocol 3, numpy.core names: NumPy 1.x loaders read it
+
+    return _atomic_write(path, dumps_pickle(clean))
 
 
 def _result_files(folder_or_files) -> list[Path]:
@@ -700,9 +702,9 @@ def load_results(folder_or_files) -> list[dict]:
         except Exception as e:  # corrupt, truncated, or not a pickle at all
             raise ValueError(f"{path}: cannot read result pickle ({type(e).__name__}: {e})") from None
         if isinstance(obj, dict):
-            out.append(_normalise_result(obj, str(path)))
+            out.append(normalise_result(obj, str(path)))
         elif isinstance(obj, list):
-            out += [_normalise_result(r, f"{path}[{k}]") for k, r in enumerate(obj)]
+            out += [normalise_result(r, f"{path}[{k}]") for k, r in enumerate(obj)]
         else:
             raise ValueError(f"{path}: expected a dict or a list of dicts, got {type(obj).__name__}")
     return out

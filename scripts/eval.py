@@ -1,0 +1,340 @@
+#!/usr/bin/env python
+"""Evaluate SSP-Pose on a NOCS-layout test set (NOCS protocol), or score existing result pickles.
+
+    python scripts/eval.py --checkpoint CKPT --data DIR --out OUT [--masks {gt,perturbed,FILE}]
+        [--split test] [--source CAMERA|Real] [--iou-mode nocs|per_axis] [--limit N] [--overlays N]
+    python scripts/eval.py --results DIR_OR_FILES... --out OUT [--iou-mode nocs|per_axis]
+
+Writes
+  OUT/results/results_{split}_{scene}_{frame}.pkl  one per image, SPD's results interchange: gt_class_ids,
+      gt_bboxes, gt_RTs, gt_scales, gt_handle_visibility (from the label's class_ids, bboxes, poses,
+      size, handle_visibility), pred_class_ids, pred_bboxes, pred_RTs, pred_scales, pred_scores;
+      numpy arrays, scale folded into the RTs, NOCS-unit scales, non-zero 2D boxes, pickled as
+      SPD's files are (protocol 3, loadable by NumPy 1.x), so that the NOCS ``compute_degree_cm_mAP``
+      and SPD ``compute_mAP`` run on them unchanged;
+  OUT/metrics.json   mean over the classes with ground truth (listed) and per class, in percent:
+      IoU25, IoU50, IoU75, 5deg2cm, 5deg5cm, 10deg2cm, 10deg5cm, 10deg10cm; ``label`` says which
+      masks were used ("GT masks": pred_scores 1);
+  OUT/precision.png  AP against the IoU / rotation / translation thresholds;
+  OUT/overlays/*.png GT (green) and predicted (red) 3D boxes and axes on the first N colour images.
+
+Masks (``--masks``): ``gt`` the dataset's instance masks (pred_scores 1, "GT masks");
+``perturbed`` those masks degraded by ``simdata.noise.perturb_mask`` (seeded per frame and
+instance; detector-like shapes, scores 1); or a detection FILE / DIR in the format SPD reads in its
+``evaluate.py`` (``results/mrcnn_results/{val,real_test}/results_{val,test}_{scene}_{frame}.pkl``:
+``masks`` (H, W, K) bool, ``class_ids`` (K,), ``scores`` (K,), ``rois`` (K, 4) [y1, x1, y2, x2]);
+the scores and rois become pred_scores and pred_bboxes. A DIR is searched (and its sub-folders,
+one level) for ``results_*_{scene}_{frame}.pkl``; a FILE serves a one-frame run.
+Corrupt or missing files stop the run with an error naming the file (exit status 2).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from simdata import categories, nocs_io
+
+METRIC_KEYS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
+MASK_MODES = ("gt", "perturbed")
+DETECTION_KEYS = ("masks", "class_ids", "scores", "rois")
+
+
+# --------------------------------------------------------------------------------------------
+# Frames, ground truth, detections
+# --------------------------------------------------------------------------------------------
+
+def frame_entries(data: Path, source: str, split: str, limit: int | None) -> list[str]:
+    """List entries ``{split}/{scene}/{frame}`` of ``data/{source}/{split}_list.txt``."""
+    entries = nocs_io.read_list(data / source / f"{split}_list.txt")
+    if not entries:
+        raise ValueError(f"{data / source / f'{split}_list.txt'}: lists no frames")
+    return entries[:limit] if limit is not None else entries
+
+
+def result_name(entry: str) -> str:
+    """SPD's result file name of a list entry: ``results_{split}_{scene}_{frame}.pkl``."""
+    parts = entry.strip("/").split("/")
+    if len(parts) < 3:
+        raise ValueError(f"list entry {entry!r}: expected split/scene/frame")
+    return "results_{}.pkl".format("_".join(parts[-3:]))
+
+
+def ground_truth(label: dict, where: str) -> dict:
+    """The ``gt_*`` arrays of a result file from an SPD label (test labels: poses, size,
+    handle_visibility; poses rebuilt from scales / rotations / translations if absent)."""
+    n = len(label["instance_ids"])
+    if "size" not in label:
+        raise ValueError(f"{where}: label has no 'size' (NOCS-unit extents); SPD's test labels "
+                         "and every label our generator writes have it")
+    if "poses" in label:
+        poses = np.asarray(label["poses"], dtype=np.float64).reshape(n, 4, 4)
+    else:
+        poses = np.tile(np.eye(4), (n, 1, 1))
+        poses[:, :3, :3] = (np.asarray(label["scales"], np.float64).reshape(n, 1, 1)
+                            * np.asarray(label["rotations"], np.float64).reshape(n, 3, 3))
+        poses[:, :3, 3] = np.asarray(label["translations"], np.float64).reshape(n, 3)
+    hv = label.get("handle_visibility", np.ones(n))
+    return {
+        "gt_class_ids": np.asarray(label["class_ids"], dtype=np.int64).reshape(n),
+        "gt_bboxes": np.asarray(label["bboxes"], dtype=np.int32).reshape(n, 4),
+        "gt_RTs": poses,
+        "gt_scales": np.asarray(label["size"], dtype=np.float64).reshape(n, 3),
+        "gt_handle_visibility": np.asarray(hv, dtype=np.int64).reshape(n),
+    }
+
+
+def find_detection_file(masks_arg: Path, entry: str, n_frames: int) -> Path:
+    """The detection pickle of one frame under a FILE / DIR ``--masks`` argument."""
+    if masks_arg.is_file():
+        if n_frames != 1:
+            raise ValueError(f"--masks {masks_arg}: a single detection file serves a one-frame run "
+                             f"(this run has {n_frames} frames); pass the folder of "
+                             "results_*_{scene}_{frame}.pkl files")
+        return masks_arg
+    if not masks_arg.is_dir():
+        raise ValueError(f"--masks {masks_arg}: expected 'gt', 'perturbed', or an existing "
+                         "detection file or folder")
+    scene, frame = entry.strip("/").split("/")[-2:]
+    pattern = f"results_*_{scene}_{frame}.pkl"
+    found = sorted(masks_arg.glob(pattern)) or sorted(masks_arg.glob(f"*/{pattern}"))
+    if not found:
+        raise ValueError(f"{masks_arg}: no detection file {pattern} for frame {entry}")
+    if len(found) > 1:
+        raise ValueError(f"{masks_arg}: several detection files match frame {entry}: "
+                         f"{[str(f) for f in found]}")
+    return found[0]
+
+
+def read_detections(path: Path, shape: tuple[int, int]) -> dict:
+    """Read and check one SPD / DualPoseNet Mask R-CNN pickle: masks (K, H, W) bool, class_ids
+    (K,), scores (K,), rois (K, 4)."""
+    det = nocs_io.read_pickle(path)
+    if not isinstance(det, dict):
+        raise ValueError(f"{path}: expected a dict of detections, got {type(det).__name__}")
+    missing = [k for k in DETECTION_KEYS if k not in det]
+    if missing:
+        raise ValueError(f"{path}: detection file lacks keys {missing} (expected {list(DETECTION_KEYS)})")
+    ids = np.asarray(det["class_ids"]).reshape(-1)
+    k = len(ids)
+    masks = np.asarray(det["masks"])
+    if masks.size == 0:
+        masks = np.zeros(shape + (0,), dtype=bool)
+    if masks.shape != shape + (k,):
+        raise ValueError(f"{path}: 'masks' must be (H, W, K) = {shape + (k,)}, got {masks.shape}")
+    if masks.dtype != bool:
+        if not np.isin(masks, (0, 1)).all():
+            raise ValueError(f"{path}: 'masks' must be bool or 0/1, got {masks.dtype} values")
+        masks = masks.astype(bool)
+    scores = np.asarray(det["scores"], dtype=np.float64).reshape(-1)
+    rois = np.asarray(det["rois"], dtype=np.int64).reshape(-1, 4) if k else np.zeros((0, 4), np.int64)
+    if scores.shape != (k,) or rois.shape != (k, 4):
+        raise ValueError(f"{path}: {k} class_ids but scores {scores.shape} and rois {rois.shape}")
+    bad = sorted(set(ids.tolist()) - set(categories.BY_ID))
+    if bad:
+        raise ValueError(f"{path}: class ids {bad} are not object classes 1..{categories.NUM_CATEGORIES}")
+    return {"masks": np.ascontiguousarray(np.moveaxis(masks, -1, 0)), "class_ids": ids.astype(np.int64),
+            "scores": scores, "rois": rois}
+
+
+def frame_masks(mode: str, masks_arg: Path | None, entry: str, n_frames: int, mask_img: np.ndarray,
+                label: dict, seed: int, frame_index: int):
+    """Masks (K, H, W), class ids (K,), scores (K,), rois (K, 4) or None, for one frame."""
+    if mode in MASK_MODES:
+        ids = [int(i) for i in label["instance_ids"]]
+        masks = np.stack([mask_img == i for i in ids]) if ids else np.zeros((0,) + mask_img.shape, bool)
+        if mode == "perturbed":
+            from simdata.noise import perturb_mask
+            masks = np.stack([perturb_mask(m, np.random.default_rng([seed, frame_index, i]))
+                              for m, i in zip(masks, ids)]) if ids else masks
+        n = len(ids)
+        return masks, np.asarray(label["class_ids"], np.int64).reshape(n), np.ones(n), None
+    path = find_detection_file(masks_arg, entry, n_frames)
+    det = read_detections(path, mask_img.shape)
+    return det["masks"], det["class_ids"], det["scores"], det["rois"]
+
+
+def read_color(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise ValueError(f"{path}: file not found")
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"{path}: not a readable image (corrupt or not a PNG)")
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+# --------------------------------------------------------------------------------------------
+# Outputs
+# --------------------------------------------------------------------------------------------
+
+def check_result(result: dict, where: str) -> None:
+    """Validate a result dict with the evaluator's own reader (shapes, finite, non-zero boxes)."""
+    from ssp_pose.evaluate import normalise_result
+    normalise_result(result, where)
+
+
+def metrics_document(metrics, label: str, extra: dict) -> dict:
+    """metrics.json content: summary in percent at the top, the full curves under ``detail``."""
+    from ssp_pose.evaluate import metrics_to_dict
+    s = metrics.summary()
+    doc = {"label": label, **extra,
+           "classes": s["classes"], "absent": s["absent"], "mean_over": s["mean_over"],
+           "mean": {k: s[k] for k in METRIC_KEYS},
+           "per_class": {c: ("absent" if v is None else v) for c, v in s["per_class"].items()},
+           "n_images": s["n_images"], "n_gt": s["n_gt"], "n_pred": s["n_pred"],
+           "iou_mode": s["iou_mode"], "n_nan_errors": s["n_nan_errors"],
+           "detail": metrics_to_dict(metrics)}
+    return doc
+
+
+def format_table(metrics, label: str) -> str:
+    s = metrics.summary()
+    head = f"{'class':<8}" + "".join(f"{k:>10}" for k in METRIC_KEYS)
+    lines = [f"NOCS-protocol mAP (%), {label}, {s['iou_mode']} IoU, {s['n_images']} images", head]
+    for c, v in s["per_class"].items():
+        if v is None:
+            lines.append(f"{c:<8}" + f"{'absent':>10}")
+        else:
+            lines.append(f"{c:<8}" + "".join(f"{v[k]:>10.1f}" for k in METRIC_KEYS))
+    mean = "".join(f"{s[k]:>10.1f}" if s[k] is not None else f"{'-':>10}" for k in METRIC_KEYS)
+    lines.append(f"{'mean':<8}{mean}   (over: {', '.join(s['classes']) or 'none'})")
+    return "\n".join(lines)
+
+
+def write_png(path: Path, rgb: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
+    if not ok:
+        raise ValueError(f"{path}: could not encode the image")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    nocs_io.atomic_write_bytes(path, buf.tobytes())
+
+
+def finish(results: list[dict], out: Path, iou_mode: str, label: str, extra: dict) -> dict:
+    """Score ``results``, write metrics.json and precision.png, print the table."""
+    from ssp_pose.evaluate import evaluate
+    from ssp_pose.plots import plot_precision_curves
+    metrics = evaluate(results, iou_mode=iou_mode)
+    doc = metrics_document(metrics, label, extra)
+    out.mkdir(parents=True, exist_ok=True)
+    nocs_io.atomic_write_bytes(out / "metrics.json",
+                               (json.dumps(doc, indent=1, allow_nan=False) + "\n").encode())
+    plot_precision_curves(metrics, out / "precision.png", title=label)
+    print(format_table(metrics, label))
+    return doc
+
+
+# --------------------------------------------------------------------------------------------
+# The two modes
+# --------------------------------------------------------------------------------------------
+
+def run_checkpoint(args) -> dict:
+    from simdata.dataset import load_intrinsics
+    from ssp_pose.infer import Predictor, predictions_to_nocs
+    from ssp_pose.plots import draw_pose_overlay
+
+    data, out = Path(args.data), Path(args.out)
+    mode = args.masks if args.masks in MASK_MODES else "detections"
+    masks_arg = None if mode != "detections" else Path(args.masks)
+    predictor = Predictor.from_checkpoint(args.checkpoint, device=args.device, seed=args.seed,
+                                          trusted=args.trusted_checkpoint, num_threads=args.threads)
+    print(f"config {predictor.config.name}: direct={predictor.direct} "
+          f"n_points={predictor.n_points}; masks: {args.masks}", flush=True)
+    K = load_intrinsics(data, args.source, None)
+    entries = frame_entries(data, args.source, args.split, args.limit)
+    results, n_inst, n_invalid, t_predict = [], 0, 0, 0.0
+    for f, entry in enumerate(entries):
+        prefix = data / args.source / entry
+        label = nocs_io.read_label(f"{prefix}_label.pkl")
+        depth = nocs_io.read_depth(f"{prefix}_depth.png")
+        mask_img = nocs_io.read_mask(f"{prefix}_mask.png")
+        rgb = read_color(Path(f"{prefix}_color.png"))
+        if depth.shape != mask_img.shape or rgb.shape[:2] != depth.shape:
+            raise ValueError(f"{prefix}: colour {rgb.shape[:2]}, depth {depth.shape} and mask "
+                             f"{mask_img.shape} differ in size")
+        masks, ids, scores, rois = frame_masks(mode, masks_arg, entry, len(entries), mask_img,
+                                               label, args.seed, f)
+        start = time.perf_counter()
+        preds = predictor.predict(rgb, depth, masks, ids, K, scores=scores)
+        t_predict += time.perf_counter() - start
+        result = ground_truth(label, f"{prefix}_label.pkl")
+        result.update(predictions_to_nocs(preds))
+        if rois is not None:  # SPD: the detector's boxes
+            keep = ~np.all(rois == 0, axis=1)
+            result["pred_bboxes"][keep] = rois[keep]
+        path = out / "results" / result_name(entry)
+        check_result(result, str(path))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        nocs_io.write_pickle(path, result)
+        results.append(result)
+        n_inst += len(preds)
+        n_invalid += sum(not p["valid"] for p in preds)
+        if f < args.overlays:
+            img = draw_pose_overlay(rgb, K, result["gt_RTs"], result["gt_scales"],
+                                    result["pred_RTs"], result["pred_scales"])
+            write_png(out / "overlays" / (result_name(entry)[len("results_"):-4] + ".png"), img)
+    label_text = {"gt": "GT masks", "perturbed": "perturbed GT masks (simdata.noise)"}.get(
+        mode, f"detections from {args.masks}")
+    extra = {"masks": args.masks, "checkpoint": str(args.checkpoint), "config": predictor.config.name,
+             "data": str(data), "source": args.source, "split": args.split,
+             "instances": n_inst, "instances_too_few_points": n_invalid,
+             "predict_s_per_image": t_predict / len(entries)}
+    print(f"{len(entries)} images, {n_inst} instances ({n_invalid} with < {predictor.min_points} "
+          f"depth points), {1000 * t_predict / len(entries):.1f} ms/image in Predictor.predict")
+    return finish(results, out, args.iou_mode, label_text, extra)
+
+
+def run_results(args) -> dict:
+    from ssp_pose.evaluate import load_results
+    results = load_results([Path(p) for p in args.results])
+    all_ones = all(np.all(r["pred_scores"] == 1) for r in results)
+    label = "GT masks" if all_ones else "detections"
+    return finish(results, Path(args.out), args.iou_mode, label,
+                  {"results": [str(p) for p in args.results]})
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoint", help="checkpoint {'config', 'model'} (RUN_DIR/final.pt)")
+    src.add_argument("--results", nargs="+", help="result pickles or folders of results_*.pkl to score")
+    ap.add_argument("--data", help="dataset root (NOCS / SPD layout); needed with --checkpoint")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--masks", default="gt", help="gt, perturbed, or a detection FILE / DIR")
+    ap.add_argument("--split", default="test", choices=["train", "val", "test"])
+    ap.add_argument("--source", default="CAMERA", choices=["CAMERA", "Real"])
+    ap.add_argument("--iou-mode", default="nocs", choices=["nocs", "per_axis"],
+                    help="nocs: the published IoU (NOCS issue #47); per_axis: axis-aligned boxes")
+    ap.add_argument("--limit", type=int, default=None, help="first N frames of the list only")
+    ap.add_argument("--overlays", type=int, default=4, help="qualitative overlays of the first N frames")
+    ap.add_argument("--seed", type=int, default=0, help="point sampling and mask perturbation seed")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch CPU threads (1 per free core; on a busy machine 1 is often fastest)")
+    ap.add_argument("--trusted-checkpoint", action="store_true",
+                    help="allow full unpickling of a checkpoint that is not weights-only")
+    args = ap.parse_args(argv)
+    try:
+        if args.limit is not None and args.limit < 1:
+            raise ValueError(f"--limit must be at least 1, got {args.limit}")
+        if args.overlays < 0:
+            raise ValueError(f"--overlays must be >= 0, got {args.overlays}")
+        if args.checkpoint:
+            if not args.data:
+                raise ValueError("--data is required with --checkpoint")
+            run_checkpoint(args)
+        else:
+            run_results(args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {Path(args.out) / 'metrics.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

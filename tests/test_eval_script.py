@@ -1,0 +1,215 @@
+"""scripts/eval.py end to end on a generated test set with a tiny random-init checkpoint: result
+pickles in the interchange format the NOCS / SPD scoring code reads, metrics.json, figures; GT,
+perturbed and external (SPD Mask R-CNN format) masks; scoring existing pickles (a perfect
+predictor scores 100); errors that name the file."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import pickle
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from simdata import nocs_io
+from simdata.generate import GenerateConfig, run
+from ssp_pose.config import Config
+from ssp_pose.evaluate import evaluate, load_results
+from ssp_pose.model import SSPPose
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = {"scene": {"image_width": 320, "image_height": 240, "intrinsics": [288.75, 288.75, 159.5, 119.5],
+                   "num_objects": [4, 6]}}
+METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
+CLASSES = ("bottle", "bowl", "camera", "can", "laptop", "mug")
+FRAMES = ("0000", "0001")
+
+
+def _load_script():
+    spec = importlib.util.spec_from_file_location("eval_script", ROOT / "scripts" / "eval.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+eval_script = _load_script()
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval_data")
+    run(root, num_scenes=1, frames_per_scene=2, seed=0, split="test",
+        config=GenerateConfig.from_dict(SMALL), progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    cfg = Config.from_yaml(ROOT / "configs" / "tiny.yaml")
+    path = tmp_path_factory.mktemp("ckpt") / "final.pt"
+    torch.save({"config": cfg.to_dict(), "model": SSPPose(cfg).state_dict()}, path)
+    return path
+
+
+def label_of(data: Path, frame: str) -> dict:
+    return nocs_io.read_label(data / "CAMERA" / "test" / "00000" / f"{frame}_label.pkl")
+
+
+@pytest.fixture(scope="module")
+def gt_run(data, checkpoint, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval_gt")
+    rc = eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
+                           "--overlays", "1"])
+    assert rc == 0
+    return out
+
+
+def test_results_pickles_have_the_interchange_keys_and_shapes(data, gt_run):
+    files = sorted((gt_run / "results").iterdir())
+    assert [f.name for f in files] == [f"results_test_00000_{f}.pkl" for f in FRAMES]
+    for f, frame in zip(files, FRAMES):
+        raw = f.read_bytes()
+        assert b"numpy._core" not in raw  # loadable by the NumPy 1.x the NOCS / SPD code runs on
+        r = pickle.loads(raw)
+        label = label_of(data, frame)
+        g = len(label["instance_ids"])
+        shapes = {"gt_class_ids": (g,), "gt_bboxes": (g, 4), "gt_RTs": (g, 4, 4), "gt_scales": (g, 3),
+                  "gt_handle_visibility": (g,), "pred_class_ids": (g,), "pred_bboxes": (g, 4),
+                  "pred_RTs": (g, 4, 4), "pred_scales": (g, 3), "pred_scores": (g,)}
+        for key, shape in shapes.items():
+            assert isinstance(r[key], np.ndarray) and r[key].shape == shape, key
+        assert r["gt_class_ids"].dtype.kind == "i" and r["pred_class_ids"].dtype.kind == "i"
+        np.testing.assert_array_equal(r["gt_class_ids"], label["class_ids"])
+        np.testing.assert_allclose(r["gt_RTs"], label["poses"])
+        np.testing.assert_allclose(r["gt_scales"], label["size"])
+        np.testing.assert_array_equal(r["gt_handle_visibility"], label["handle_visibility"])
+        np.testing.assert_array_equal(r["pred_class_ids"], label["class_ids"])
+        np.testing.assert_array_equal(r["pred_scores"], 1.0)
+        # GT masks: the predicted 2D boxes are the masks' boxes, i.e. the label's.
+        np.testing.assert_array_equal(r["pred_bboxes"], label["bboxes"])
+        np.testing.assert_allclose(r["pred_RTs"][:, 3], np.tile([0, 0, 0, 1.0], (g, 1)))
+        # Scale folded into RT, NOCS-unit (unit-diagonal) scales.
+        s = np.cbrt(np.linalg.det(r["pred_RTs"][:, :3, :3]))
+        np.testing.assert_allclose(np.linalg.norm(r["pred_scales"], axis=1), 1.0)
+        assert np.all(s > 0.05) and np.all(s < 1.0)  # metres: a diagonal of a tabletop object
+
+
+def test_metrics_json_and_figures(gt_run):
+    doc = json.loads((gt_run / "metrics.json").read_text())
+    assert doc["label"] == "GT masks" and doc["masks"] == "gt"
+    assert set(doc["mean"]) == set(METRICS)
+    assert set(doc["per_class"]) == set(CLASSES)
+    assert sorted(doc["classes"]) == ["camera", "can", "laptop"]
+    assert all(doc["per_class"][c] == "absent" for c in doc["absent"])
+    for c in doc["classes"]:
+        assert set(doc["per_class"][c]) == set(METRICS)
+    # The JSON holds what the evaluator computes from the written pickles.
+    again = evaluate(load_results(gt_run / "results")).summary()
+    for m in METRICS:
+        assert doc["mean"][m] == pytest.approx(again[m])
+    assert (gt_run / "precision.png").stat().st_size > 1000
+    assert [p.name for p in (gt_run / "overlays").iterdir()] == ["test_00000_0000.png"]
+
+
+def test_perfect_predictions_score_100_through_the_results_path(data, tmp_path, capsys):
+    folder = tmp_path / "perfect"
+    for frame in FRAMES:
+        label = label_of(data, frame)
+        g = len(label["instance_ids"])
+        r = {"gt_class_ids": np.asarray(label["class_ids"]), "gt_bboxes": label["bboxes"],
+             "gt_RTs": label["poses"], "gt_scales": label["size"],
+             "gt_handle_visibility": label["handle_visibility"],
+             "pred_class_ids": np.asarray(label["class_ids"]), "pred_bboxes": label["bboxes"],
+             "pred_RTs": label["poses"], "pred_scales": label["size"], "pred_scores": np.ones(g)}
+        nocs_io.write_pickle(folder / f"results_test_00000_{frame}.pkl", r)
+    out = tmp_path / "out"
+    assert eval_script.main(["--results", str(folder), "--out", str(out)]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["label"] == "GT masks"
+    for m in METRICS:
+        assert doc["mean"][m] == pytest.approx(100.0)
+        for c in doc["classes"]:
+            assert doc["per_class"][c][m] == pytest.approx(100.0)
+    assert "100.0" in capsys.readouterr().out  # the table is printed
+
+
+def _write_detections(data: Path, folder: Path, scores: dict) -> None:
+    """SPD's Mask R-CNN pickles (masks (H, W, K), class_ids, scores, rois) from the GT masks."""
+    for frame in FRAMES:
+        prefix = data / "CAMERA" / "test" / "00000" / frame
+        label = nocs_io.read_label(f"{prefix}_label.pkl")
+        mask = nocs_io.read_mask(f"{prefix}_mask.png")
+        masks = np.stack([mask == i for i in label["instance_ids"]], axis=-1)
+        rois = np.asarray(label["bboxes"]) + np.array([-1, -1, 1, 1])
+        nocs_io.write_pickle(folder / f"results_test_00000_{frame}.pkl",
+                             {"masks": masks, "class_ids": np.asarray(label["class_ids"]),
+                              "scores": scores[frame], "rois": rois})
+
+
+def test_external_detections_give_scores_and_boxes(data, checkpoint, tmp_path):
+    det = tmp_path / "mrcnn_results" / "val"
+    scores = {f: np.linspace(0.9, 0.5, len(label_of(data, f)["instance_ids"])) for f in FRAMES}
+    _write_detections(data, det, scores)
+    out = tmp_path / "out"
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
+                             "--masks", str(det.parent), "--overlays", "0"]) == 0  # sub-folder search
+    for frame in FRAMES:
+        r = pickle.loads((out / "results" / f"results_test_00000_{frame}.pkl").read_bytes())
+        np.testing.assert_allclose(r["pred_scores"], scores[frame], rtol=1e-6)
+        np.testing.assert_array_equal(r["pred_bboxes"], label_of(data, frame)["bboxes"] + [-1, -1, 1, 1])
+    assert json.loads((out / "metrics.json").read_text())["label"].startswith("detections")
+    # One file for a one-frame run; for a longer run it is an error that says so.
+    one = det / "results_test_00000_0000.pkl"
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out",
+                             str(tmp_path / "one"), "--masks", str(one), "--limit", "1",
+                             "--overlays", "0"]) == 0
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out",
+                             str(tmp_path / "two"), "--masks", str(one), "--overlays", "0"]) == 2
+
+
+def test_perturbed_masks_are_seeded(data, checkpoint, tmp_path):
+    outs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
+                                 "--masks", "perturbed", "--limit", "1", "--overlays", "0",
+                                 "--iou-mode", "per_axis"]) == 0
+        outs.append(pickle.loads((out / "results" / "results_test_00000_0000.pkl").read_bytes()))
+    np.testing.assert_array_equal(outs[0]["pred_RTs"], outs[1]["pred_RTs"])
+    assert not np.array_equal(outs[0]["pred_bboxes"], label_of(data, "0000")["bboxes"])
+    doc = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert doc["iou_mode"] == "per_axis" and doc["label"] != "GT masks"
+
+
+def test_errors_name_the_file(data, checkpoint, tmp_path, capsys):
+    def fails(args, needle):
+        assert eval_script.main(args) == 2
+        err = capsys.readouterr().err
+        assert needle in err, err
+
+    out = str(tmp_path / "out")
+    fails(["--checkpoint", str(tmp_path / "missing.pt"), "--data", str(data), "--out", out], "missing.pt")
+    fails(["--checkpoint", str(checkpoint), "--data", str(tmp_path / "nodata"), "--out", out], "test_list.txt")
+    broken = tmp_path / "broken"
+    shutil.copytree(data, broken)
+    bad_label = broken / "CAMERA" / "test" / "00000" / "0001_label.pkl"
+    bad_label.write_bytes(b"\x80\x03garbage")
+    fails(["--checkpoint", str(checkpoint), "--data", str(broken), "--out", out], str(bad_label))
+    (broken / "CAMERA" / "test" / "00000" / "0000_depth.png").unlink()
+    fails(["--checkpoint", str(checkpoint), "--data", str(broken), "--out", out], "0000_depth.png")
+    fails(["--checkpoint", str(checkpoint), "--data", str(data), "--out", out, "--masks",
+           str(tmp_path)], "results_*_00000_0000.pkl")
+    det = tmp_path / "det"
+    det.mkdir()
+    nocs_io.write_pickle(det / "results_test_00000_0000.pkl", {"masks": np.zeros((240, 320, 0), bool)})
+    fails(["--checkpoint", str(checkpoint), "--data", str(data), "--out", out, "--masks", str(det)],
+          "results_test_00000_0000.pkl")
+    res = tmp_path / "res"
+    res.mkdir()
+    (res / "results_test_00000_0000.pkl").write_bytes(b"not a pickle")
+    fails(["--results", str(res), "--out", out], "results_test_00000_0000.pkl")
+    fails(["--results", str(tmp_path / "none.pkl"), "--out", out], "none.pkl")
