@@ -2,7 +2,7 @@
 """Scene-generation speed: frames per second for full 640x480 output, one worker and two, with the
 time breakdown (physics, render, noise, encoding + writing), summed over workers.
 
-    python bench/generate.py [--scenes 4] [--frames 5] [--no-shadows]
+    python bench/generate.py [--scenes 4] [--frames 5] [--shadows]
 
 Shapes are generated (and their convex pieces built) once per worker process and cached, as in a
 real run; the first scenes of a run pay for that, so use several scenes.
@@ -19,10 +19,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scenes", type=int, default=4)
     ap.add_argument("--frames", type=int, default=5)
-    ap.add_argument("--no-shadows", action="store_true")
+    ap.add_argument("--shadows", action="store_true", help="render shadow maps (off by default)")
     args = ap.parse_args()
-    config = GenerateConfig.from_dict({"scene": {"shadows": not args.no_shadows}})
-    print(f"{args.scenes} scenes x {args.frames} frames, 640x480, shadows={'off' if args.no_shadows else 'on'}")
+    config = GenerateConfig.from_dict({"scene": {"shadows": args.shadows}})
+    print(f"{args.scenes} scenes x {args.frames} frames, 640x480, shadows={'on' if args.shadows else 'off'}")
     for workers in (1, 2):
         with tempfile.TemporaryDirectory() as d:
             r = run(d, args.scenes, args.frames, seed=0, split="train", workers=workers, config=config, progress=False)

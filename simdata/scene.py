@@ -135,7 +135,8 @@ class SceneConfig:
         light_intensity_scale: multiplies each light's nominal intensity.
         ambient: ambient light level range (0..1, per channel grey).
         light_color_jitter: lights' colour deviates from white by up to this much per channel.
-        shadows: render shadows of directional and spot lights.
+        shadows: render shadows of directional and spot lights. Off by default: the pose network
+            reads depth only, and shadow maps triple the render time on a CPU (bench/generate.py).
         support_type: ``"table"`` (a finite board) or ``"floor"`` (a large plane).
         table_size_m: side length range of the table (x and y drawn independently).
         table_textures: textures the support surface is drawn with.
@@ -170,7 +171,7 @@ class SceneConfig:
     light_intensity_scale: tuple[float, float] = (0.6, 1.5)
     ambient: tuple[float, float] = (0.1, 0.35)
     light_color_jitter: float = 0.15
-    shadows: bool = True
+    shadows: bool = False
     support_type: str = "table"
     table_size_m: tuple[float, float] = (0.9, 1.6)
     table_textures: tuple[str, ...] = TEXTURES
