@@ -1,0 +1,167 @@
+#!/usr/bin/env python
+"""Training and inference speed of SSP-Pose (default: the full config, configs/D.yaml).
+
+    python bench/train_speed.py [--config configs/D.yaml] [--data DIR] [--batch B] [--steps N]
+                                [--threads T] [--device cpu|cuda|all]
+
+Measures, on every device asked for (CPU always; CUDA when torch.cuda.is_available()):
+
+* training throughput: samples / s of full optimiser steps (forward of every head, all loss terms,
+  backward, gradient clipping, Ranger step) on a batch of real samples of our generated data,
+  after one warm-up step; peak memory (CPU: the process's max RSS; CUDA: max allocated);
+* data throughput: samples / s of ``PoseDataset.__getitem__`` with augmentation, one process
+  (the DataLoader's workers multiply it);
+* inference: wall time of ``SSPPose.forward_pose`` (encoder + pose head, eval, no grad) at batch
+  1 and 32, median over repeats.
+
+Without --data a small dataset is generated into a temporary folder first (3 scenes x 2 frames,
+320 x 240). On CPU the default training batch is 8, not the config's 32 (a batch-32 step of the
+full model needs several GB and tens of seconds on a laptop CPU): pass --batch 32 to measure it.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from simdata.dataset import AugmentConfig, PoseDataset, collate  # noqa: E402
+from ssp_pose.losses import ssp_pose_loss  # noqa: E402
+from ssp_pose.model import SSPPose  # noqa: E402
+from ssp_pose.train import build_optimizer, load_config, subsample_prior  # noqa: E402
+from simdata.prior import load_prior  # noqa: E402
+
+
+def generate(root: Path) -> None:
+    cfg = root.parent / "gen.yaml"
+    cfg.write_text("scene: {image_width: 320, image_height: 240, intrinsics: [288.75, 288.75, 159.5, 119.5]}\n")
+    subprocess.run([sys.executable, str(REPO / "scripts" / "generate_scenes.py"), "--out", str(root),
+                    "--num-scenes", "3", "--frames-per-scene", "2", "--seed", "0", "--split", "train",
+                    "--config", str(cfg), "--quiet"], check=True, stdout=subprocess.DEVNULL)
+
+
+def batch_of(ds: PoseDataset, b: int) -> dict:
+    return collate([ds[i % len(ds)] for i in range(b)])
+
+
+def to(batch: dict, device) -> dict:
+    return {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+def sync(device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def bench_train(cfg, batch: dict, device, steps: int) -> tuple[float, float]:
+    torch.manual_seed(0)
+    model = SSPPose(cfg).to(device).train()
+    opt = build_optimizer(model, cfg.train)
+    batch = to(batch, device)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+
+    def step():
+        out = model(batch)
+        loss = ssp_pose_loss(out, batch, cfg)["total"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
+        opt.step()
+
+    step()  # warm-up (allocations, kernels)
+    sync(device)
+    t = time.perf_counter()
+    for _ in range(steps):
+        step()
+    sync(device)
+    dt = time.perf_counter() - t
+    b = batch["points"].shape[0]
+    if device.type == "cuda":
+        mem_gb = torch.cuda.max_memory_allocated(device) / 2**30
+    else:
+        mem_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB on Linux
+    return steps * b / dt, mem_gb
+
+
+def bench_infer(cfg, ds: PoseDataset, device, repeats: int) -> dict[int, float]:
+    torch.manual_seed(0)
+    model = SSPPose(cfg).to(device).eval()
+    out = {}
+    for b in (1, 32):
+        batch = to(batch_of(ds, b), device)
+        times = []
+        with torch.no_grad():
+            model.forward_pose(batch["points"], batch["category"])
+            for _ in range(repeats):
+                sync(device)
+                t = time.perf_counter()
+                model.forward_pose(batch["points"], batch["category"])
+                sync(device)
+                times.append(time.perf_counter() - t)
+        out[b] = statistics.median(times) * 1e3
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--config", default=str(REPO / "configs" / "D.yaml"))
+    ap.add_argument("--data", default=None, help="dataset root (default: generate a small one)")
+    ap.add_argument("--batch", type=int, default=None, help="training batch (default: 8 on CPU, config's on CUDA)")
+    ap.add_argument("--steps", type=int, default=2, help="timed training steps (CPU; CUDA uses 5x)")
+    ap.add_argument("--repeats", type=int, default=3, help="timed forward_pose calls per batch size")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    ap.add_argument("--device", default="all", choices=["cpu", "cuda", "all"])
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    cfg = load_config(args.config)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(args.data) if args.data else Path(tmp) / "data"
+        if not args.data:
+            print(f"generating a small dataset in {root} ...", flush=True)
+            generate(root)
+        prior = subsample_prior(load_prior(), cfg.model.n_prior_points)
+        ds = PoseDataset(root, n_points=cfg.model.n_points, prior=prior)
+        aug = PoseDataset(root, n_points=cfg.model.n_points, prior=prior, augment=AugmentConfig())
+        n = 64
+        t = time.perf_counter()
+        for i in range(n):
+            aug[i % len(aug)]
+        print(f"config {cfg.name}: {cfg.model.n_points} points, prior {cfg.model.n_prior_points}; "
+              f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads")
+        print(f"data  : {n / (time.perf_counter() - t):8.1f} samples/s  (PoseDataset with augmentation, "
+              f"1 process, {len(ds)} instances in {root})")
+        devices = []
+        if args.device in ("cpu", "all"):
+            devices.append(torch.device("cpu"))
+        if args.device in ("cuda", "all") and torch.cuda.is_available():
+            devices.append(torch.device("cuda"))
+        elif args.device == "cuda":
+            print("cuda  : not available")
+        for dev in devices:
+            name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else f"CPU ({os.cpu_count()} cores)"
+            b = args.batch or (cfg.train.batch_size if dev.type == "cuda" else 8)
+            steps = args.steps * (5 if dev.type == "cuda" else 1)
+            sps, mem = bench_train(cfg, batch_of(ds, b), dev, steps)
+            mem_name = "max allocated" if dev.type == "cuda" else "process max RSS"
+            print(f"train : {sps:8.2f} samples/s  {name}, batch {b}, {steps} steps; {mem_name} {mem:.2f} GiB")
+            inf = bench_infer(cfg, ds, dev, args.repeats)
+            print(f"infer : forward_pose {inf[1]:8.1f} ms at batch 1, {inf[32]:8.1f} ms at batch 32 "
+                  f"({32e3 / inf[32]:.0f} instances/s)  {name}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

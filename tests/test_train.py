@@ -1,0 +1,314 @@
+"""SSP-Pose training (scripts/train.py, ssp_pose.train): it learns on generated frames, resumes
+bit-identically, runs DDP with two gloo processes with identical replicas, mixes two roots at a
+ratio, and rejects bad input with clear errors.
+
+The frames come from the real generator (2 scenes x 3 frames, 160 x 120) once per module. Runs use
+configs/tiny.yaml with CLI overrides only (fewer points, a 256-point prior, a short schedule) and
+one torch thread (the CPU is shared; more threads only contend).
+"""
+from __future__ import annotations
+
+import csv
+import importlib.util
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from simdata.dataset import MixedSampler, PoseDataset, collate
+from simdata.prior import load_prior
+from ssp_pose.model import SSPPose
+from ssp_pose.train import EpochBatchSampler, build_optimizer, load_config, subsample_prior
+
+REPO = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("scripts_train", REPO / "scripts" / "train.py")
+train_cli = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(train_cli)
+
+TINY = REPO / "configs" / "tiny.yaml"
+# Small enough for ~0.3 s a step on one core: 128 observed points, 256 prior points.
+SMALL = ["model.n_points=128", "model.n_prior_points=256"]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    # Module scope: also the module-scoped runs below use it (bit-identity needs the same threads).
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("frames")
+    cfg = root / "gen.yaml"
+    cfg.write_text("scene: {image_width: 160, image_height: 120, intrinsics: [144.375, 144.375, 79.5, 59.5]}\n")
+    subprocess.run([sys.executable, str(REPO / "scripts" / "generate_scenes.py"), "--out", str(root / "data"),
+                    "--num-scenes", "2", "--frames-per-scene", "3", "--seed", "0", "--split", "train",
+                    "--config", str(cfg), "--quiet"], check=True, capture_output=True)
+    return root / "data"
+
+
+def cli(*args) -> int:
+    return train_cli.main([str(a) for a in args])
+
+
+def sets(*overrides) -> list[str]:
+    return [x for o in list(SMALL) + list(overrides) for x in ("--set", o)]
+
+
+def read_log(run: Path) -> list[dict[str, float]]:
+    with open(run / "log.csv", newline="") as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def rotation_errors_deg(R_pred: np.ndarray, R_gt: np.ndarray, rotational: np.ndarray) -> np.ndarray:
+    """Geodesic angle; for rotationally symmetric samples the angle between the y axes."""
+    cos_full = (np.einsum("bij,bij->b", R_pred, R_gt) - 1.0) / 2.0
+    cos_y = np.einsum("bi,bi->b", R_pred[:, :, 1], R_gt[:, :, 1])
+    return np.degrees(np.arccos(np.clip(np.where(rotational, cos_y, cos_full), -1.0, 1.0)))
+
+
+def eval_rotation_error(model: SSPPose, batch: dict) -> float:
+    model.eval()
+    rotational = batch["sym_type"] == 1
+    with torch.no_grad():
+        out = model.forward_pose(batch["points"], batch["category"], rotational)
+    return float(rotation_errors_deg(out["R"].double().numpy(), batch["R"].double().numpy(),
+                                     rotational.numpy()).mean())
+
+
+# --------------------------------------------------------------------------------------------
+def test_tiny_learns(data_root, tmp_path):
+    steps = 100
+    overrides = ["train.epochs=1", f"train.steps_per_epoch={steps}", "train.lr=2e-3"]
+    run = tmp_path / "run"
+    assert cli("--config", TINY, "--data", data_root, "--out", run, "--no-augment", "--no-progress",
+               "--log-every", 10, *sets(*overrides)) == 0
+
+    cfg = load_config(TINY, SMALL + overrides)
+    ds = PoseDataset(data_root, n_points=cfg.model.n_points,
+                     prior=subsample_prior(load_prior(), cfg.model.n_prior_points))
+    batch = collate([ds[i] for i in range(len(ds))])
+    torch.manual_seed(cfg.train.seed)  # the trainer's initialisation
+    err_init = eval_rotation_error(SSPPose(cfg), batch)
+
+    final = torch.load(run / "final.pt", weights_only=True)  # plain data: loads without pickled code
+    assert final["step"] == steps and set(final) >= {"config", "model", "step"}
+    trained = SSPPose(load_config(TINY, SMALL + overrides))
+    trained.load_state_dict(final["model"])
+    err_final = eval_rotation_error(trained, batch)
+    print(f"mean rotation error on the training set: {err_init:.1f} deg at init -> {err_final:.1f} deg")
+    assert err_init > 40.0  # an untrained network is far off
+    assert err_final < 0.7 * err_init, (err_init, err_final)
+
+    log = read_log(run)
+    assert [r["step"] for r in log] == list(range(10, steps + 1, 10))
+    assert log[-1]["total"] < 0.8 * log[0]["total"]
+    assert log[-1]["L_pose"] < 0.8 * log[0]["L_pose"]
+    # Every term of the loss is logged; the schedule is flat, then annealed from 72 % on.
+    assert {"pose_rot_y", "sp_coord", "L_SP", "L_mask", "L_recon", "L_con", "grad_norm", "lr"} <= set(log[0])
+    for r in log:  # a row's lr is that of its last step, s - 1 (0-based)
+        s = r["step"] - 1
+        factor = 1.0 if s < 72 else 0.5 * (1.0 + math.cos(math.pi * (s - 72) / (steps - 72)))
+        assert r["lr"] == pytest.approx(2e-3 * factor, rel=1e-9, abs=1e-15), r["step"]
+    assert log[0]["lr"] == pytest.approx(2e-3) and log[-1]["lr"] < 1e-5
+    # The run's config is saved and reads back to the same Config.
+    saved = load_config(run / "config.yaml")
+    assert saved.to_dict() == cfg.to_dict() == final["config"]
+
+
+@pytest.fixture(scope="module")
+def straight_run(data_root, tmp_path_factory):
+    """8 steps straight, with dropout (torch RNG) and epochs of 3 steps (crossing epochs)."""
+    run = tmp_path_factory.mktemp("straight") / "run"
+    args = ["--config", TINY, "--data", data_root, "--no-progress", "--log-every", 1,
+            *sets("model.dropout=0.2", "train.steps_per_epoch=3", "train.epochs=4")]
+    assert cli(*args, "--out", run, "--max-steps", 8) == 0
+    return run, args
+
+
+def test_resume_is_bit_identical(straight_run, tmp_path):
+    run_a, args = straight_run
+    run_b = tmp_path / "run"
+    # 4 steps: mid-epoch (epoch 1, batch 1) and before Lookahead's sync at step 6.
+    assert cli(*args, "--out", run_b, "--max-steps", 4) == 0
+    ckpt = torch.load(run_b / "last.pt", weights_only=False)
+    assert (ckpt["step"], ckpt["epoch"], ckpt["batch_in_epoch"]) == (4, 1, 1)
+    assert cli(*args, "--out", run_b, "--max-steps", 8, "--resume") == 0
+    a = torch.load(run_a / "final.pt", weights_only=False)
+    b = torch.load(run_b / "final.pt", weights_only=False)
+    assert a["step"] == b["step"] == 8
+    assert a["model"].keys() == b["model"].keys()
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], b["model"][k]), k
+    la, lb = torch.load(run_a / "last.pt", weights_only=False), torch.load(run_b / "last.pt", weights_only=False)
+    sa, sb = la["optimizer"]["state"], lb["optimizer"]["state"]
+    assert sa.keys() == sb.keys() and all(
+        torch.equal(sa[i]["slow_buffer"], sb[i]["slow_buffer"]) for i in sa)  # Lookahead state
+    # The loss log continues seamlessly (timing column aside).
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "samples_per_s"} for r in rows]  # noqa: E731
+    assert drop(read_log(run_a)) == drop(read_log(run_b))
+
+
+def test_resume_needs_the_rng_state(straight_run, tmp_path):
+    """Control for the test above: the same resume with another torch RNG state in the
+    checkpoint (dropout, random pooling) does not reproduce the straight run."""
+    run_a, args = straight_run
+    run_c = tmp_path / "run"
+    assert cli(*args, "--out", run_c, "--max-steps", 4) == 0
+    ckpt = torch.load(run_c / "last.pt", weights_only=False)
+    ckpt["rng"][0]["torch"] = torch.Generator().manual_seed(123).get_state()
+    torch.save(ckpt, run_c / "last.pt")
+    assert cli(*args, "--out", run_c, "--max-steps", 8, "--resume") == 0
+    a = torch.load(run_a / "final.pt", weights_only=False)["model"]
+    c = torch.load(run_c / "final.pt", weights_only=False)["model"]
+    assert not all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_sigterm_checkpoints_and_resumes(straight_run, tmp_path):
+    """SIGTERM mid-run: the step in flight completes, last.pt is written, the process exits;
+    --resume then ends bit-identical to the straight run."""
+    run_a, args = straight_run
+    run = tmp_path / "run"
+    cmd = [sys.executable, str(REPO / "scripts" / "train.py"), *map(str, args), "--threads", "1",
+           "--out", str(run), "--max-steps", "8"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (run / "log.csv").is_file() and len((run / "log.csv").read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    ckpt = torch.load(run / "last.pt", weights_only=False)
+    if proc.returncode != 0:  # stopped early (the usual case)
+        assert proc.returncode == 130 and "stopped by signal SIGTERM" in err, err
+        assert 2 <= ckpt["step"] < 8 and not (run / "final.pt").exists()
+        assert [r["step"] for r in read_log(run)] == list(range(1, ckpt["step"] + 1))
+        assert cli(*args, "--out", run, "--max-steps", 8, "--resume") == 0
+    a = torch.load(run_a / "final.pt", weights_only=False)["model"]
+    b = torch.load(run / "final.pt", weights_only=False)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_ddp_two_gloo_processes(data_root, tmp_path):
+    """torchrun with 2 CPU processes: both replicas end identical, rank 0 alone writes."""
+    spy = tmp_path / "spy_train.py"
+    spy.write_text(textwrap.dedent(f"""
+        import os, runpy, sys, torch
+        import ssp_pose.train as T
+        real = T.train
+        def train(cfg, options):
+            res = real(cfg, options)
+            torch.save(res.model.state_dict(), os.path.join({str(tmp_path)!r}, f"rank{{os.environ['RANK']}}.pt"))
+            return res
+        T.train = train
+        sys.argv = [{str(REPO / 'scripts' / 'train.py')!r}] + sys.argv[1:]
+        runpy.run_path(sys.argv[0], run_name="__main__")
+    """))
+    run = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(spy),
+         "--config", str(TINY), "--data", str(data_root), "--out", str(run), "--max-steps", "3",
+         "--no-progress", "--log-every", "1", "--device", "cpu", *sets("model.dropout=0.2")],
+        env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    r0 = torch.load(tmp_path / "rank0.pt")
+    r1 = torch.load(tmp_path / "rank1.pt")
+    final = torch.load(run / "final.pt", weights_only=False)
+    for k in r0:
+        assert torch.equal(r0[k], r1[k]), k
+        assert torch.equal(r0[k], final["model"][k]), k
+    torch.manual_seed(0)
+    init = SSPPose(load_config(TINY, SMALL + ["model.dropout=0.2"])).state_dict()
+    assert any(not torch.equal(init[k], r0[k]) for k in init)  # it trained
+    assert [r["step"] for r in read_log(run)] == [1, 2, 3]  # one writer
+    ckpt = torch.load(run / "last.pt", weights_only=False)
+    assert ckpt["world_size"] == 2 and len(ckpt["rng"]) == 2
+    assert not torch.equal(ckpt["rng"][0]["torch"], ckpt["rng"][1]["torch"])  # own dropout streams
+    assert proc.stdout.count("done: step 3") == 1  # only rank 0 prints
+
+
+def test_ranger_descends_from_the_first_step():
+    """The optimiser of train.optimizer 'ranger' lowers a quadratic on each of its first 5
+    steps, those before RAdam's rectification applies (see build_optimizer); Lookahead's pull
+    back to the slow weights at step 6 may raise it again, so only those are checked."""
+    cfg = load_config(TINY)
+    p = torch.nn.Parameter(torch.tensor([1.0, -2.0, 0.5]))
+    opt = build_optimizer(torch.nn.ParameterList([p]), cfg.train)
+    assert type(opt).__name__ == "Ranger"
+    losses = []
+    for _ in range(5):
+        opt.zero_grad()
+        loss = (p ** 2).sum()
+        loss.backward()
+        opt.step()
+        losses.append(float((p.detach() ** 2).sum()))
+    assert all(b < a for a, b in zip([5.25] + losses[:5], losses[:5])), losses
+
+
+def test_batches_shard_and_mix():
+    """Each process takes every W-th entry of the global batch; the mix holds the ratio."""
+    sampler = MixedSampler([30, 7], (3, 1), num_samples=4 * 8, seed=5)
+    sampler.set_epoch(2)
+    whole = list(EpochBatchSampler(sampler, 8, 4))
+    assert [len(b) for b in whole] == [8] * 4
+    shards = [list(EpochBatchSampler(sampler, 8, 4, start=1, rank=r, world_size=2)) for r in range(2)]
+    for s in range(1, 4):
+        a, b = shards[0][s - 1], shards[1][s - 1]
+        assert a == whole[s][0::2] and b == whole[s][1::2]
+    flat = np.concatenate(whole)
+    assert np.sum(flat >= 30) == 8  # 1 in 4 from the second dataset
+    with pytest.raises(ValueError, match="batch_size 8 is not divisible"):
+        EpochBatchSampler(sampler, 8, 4, world_size=3)
+
+
+def test_two_roots_mixed(data_root, tmp_path):
+    run = tmp_path / "run"
+    assert cli("--config", TINY, "--data", data_root, "--data", data_root, "--real-source", "CAMERA",
+               "--ratio", "3:1", "--out", run, "--max-steps", 1, "--no-progress", *sets()) == 0
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["ratio"] == [3, 1] and len(meta["data"]) == 2 and meta["real_source"] == "CAMERA"
+    assert (run / "final.pt").is_file() and (run / "last.pt").is_file()
+
+
+def test_bad_input(data_root, tmp_path, capsys, straight_run):
+    base = ["--config", TINY, "--out", tmp_path / "run", "--no-progress"]
+
+    def err(*args) -> str:
+        assert cli(*args) == 2
+        return capsys.readouterr().err
+
+    assert "--data /no/such/dir: not a directory" in err(*base, "--data", "/no/such/dir")
+    assert "CAMERA/train_list.txt" in err(*base, "--data", tmp_path)
+    assert "--ratio '3-1'" in err(*base, "--data", data_root, "--data", data_root, "--ratio", "3-1")
+    assert "--ratio '3:0'" in err(*base, "--data", data_root, "--data", data_root, "--ratio", "3:0")
+    assert "one per --data" in err(*base, "--data", data_root, "--ratio", "3:1")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: bad\ntrain:\n  batch_sise: 8\n")
+    msg = err("--config", bad, "--data", data_root, "--out", tmp_path / "run")
+    assert str(bad) in msg and "unknown key(s) ['batch_sise']" in msg
+    bad.write_text("train:\n  lr: 1e-3\n")  # YAML 1.1: a string
+    assert "train.lr: expected a number, got '1e-3'" in err("--config", bad, "--data", data_root,
+                                                           "--out", tmp_path / "run")
+    assert "unknown key(s) ['widht']" in err(*base, "--data", data_root, "--set", "model.widht=3")
+    assert "--config /no/such.yaml: file not found" in err("--config", "/no/such.yaml", "--data", data_root,
+                                                           "--out", tmp_path / "run")
+    assert "does not exist" in err(*base, "--data", data_root, "--resume")
+    run, args = straight_run
+    assert "holds a checkpoint" in err(*args, "--out", run)
+    msg = err(*args, "--out", run, "--resume", "--set", "train.lr=0.5")
+    assert "config differs" in msg and "train.lr" in msg
+    assert not (tmp_path / "run").exists()  # nothing written on bad input
