@@ -1,13 +1,13 @@
-# Tiny SSP-Pose for tests and smoke runs: row D (everything on) with 256 observed points and
-# narrow layers, so that a few training steps take seconds on a CPU. The prior keeps the
-# dataset's 1024 points (contracts.md). Not for results.
+# Tiny SSP-Pose for tests and smoke runs: row D (everything on) with 128 observed points, a
+# 256-point prior (farthest-point subsample of the shipped 1024-point prior) and narrow layers,
+# so that a training step takes a fraction of a second on a CPU. Not for results.
 name: tiny
 model:
   direct: true
   prior: true
   sym_recon: true
-  n_points: 256
-  n_prior_points: 1024
+  n_points: 128
+  n_prior_points: 256
   gcn_widths: [16, 16, 32, 32, 64]
   pose_widths: [64, 32, 32]
   recon_widths: [32, 32]

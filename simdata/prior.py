@@ -137,3 +137,18 @@ def save_prior(prior: np.ndarray, path: str | os.PathLike | None = None) -> Path
     np.save(tmp, prior.astype(np.float32))
     os.replace(tmp, path)
     return path
+
+
+def subsample_prior(prior: np.ndarray, n_points: int, seed: int = 0) -> np.ndarray:
+    """(6, P, 3) category priors -> (6, n_points, 3): unchanged when P == n_points, else each
+    category's farthest-point sample (deterministic), for configs with a smaller prior
+    (``model.n_prior_points``) than the shipped 1024 points."""
+    prior = np.asarray(prior, dtype=np.float32)
+    if prior.ndim != 3 or prior.shape[2] != 3:
+        raise ValueError(f"prior: expected (6, P, 3), got {prior.shape}")
+    if prior.shape[1] == n_points:
+        return prior
+    if prior.shape[1] < n_points:
+        raise ValueError(f"prior: {prior.shape[1]} points per category, fewer than the config's "
+                         f"model.n_prior_points {n_points}")
+    return np.stack([p[farthest_point_sample(p, n_points, seed)] for p in prior])

@@ -177,10 +177,20 @@ class TrainConfig:
                 raise ValueError(f"train.{name}: expected a positive integer, got {v!r}")
         if self.optimizer not in ("ranger", "adam", "adamw"):
             raise ValueError(f"train.optimizer: expected 'ranger', 'adam' or 'adamw', got {self.optimizer!r}")
-        if not 0.0 <= float(self.anneal_start) <= 1.0:
+        for name in ("lr", "weight_decay", "anneal_start", "lr_final_factor", "grad_clip"):
+            v = getattr(self, name)
+            if v is None and name == "grad_clip":
+                continue
+            # YAML reads "1e-3" (no dot) as a string: refuse it instead of comparing strings
+            if isinstance(v, (bool, str)) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"train.{name}: expected a number, got {v!r}")
+            setattr(self, name, float(v))
+        if not 0.0 <= self.anneal_start <= 1.0:
             raise ValueError(f"train.anneal_start: expected a fraction in [0, 1], got {self.anneal_start!r}")
-        if not float(self.lr) > 0:
+        if not self.lr > 0:
             raise ValueError(f"train.lr: expected a positive number, got {self.lr!r}")
+        if self.weight_decay < 0 or (self.grad_clip is not None and self.grad_clip < 0):
+            raise ValueError("train.weight_decay and train.grad_clip must be non-negative")
 
     @property
     def total_steps(self) -> int:

@@ -219,8 +219,12 @@ class Predictor:
             if prior is None:
                 from simdata.prior import load_prior
                 prior = load_prior()
-            prior = np.asarray(prior, dtype=np.float32)
+            from simdata.prior import subsample_prior
+
             m = config.model.n_prior_points
+            prior = np.asarray(prior, dtype=np.float32)
+            if prior.ndim == 3 and prior.shape[1] > m:  # as the trainer does for smaller priors
+                prior = subsample_prior(prior, m)
             if prior.shape != (categories.NUM_CATEGORIES, m, 3):
                 raise ValueError(f"prior: expected shape ({categories.NUM_CATEGORIES}, {m}, 3) "
                                  f"(model.n_prior_points), got {prior.shape}")

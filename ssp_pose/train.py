@@ -56,7 +56,7 @@ import yaml
 from torch.utils.data import ConcatDataset, DataLoader, Sampler
 
 from simdata.dataset import SOURCES, AugmentConfig, MixedSampler, PoseDataset, collate
-from simdata.prior import farthest_point_sample, load_prior
+from simdata.prior import load_prior, subsample_prior
 from ssp_pose.config import Config, TrainConfig
 from ssp_pose.losses import ssp_pose_loss
 from ssp_pose.model import SSPPose
@@ -300,21 +300,6 @@ def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset]:
             raise ValueError(f"--data {root}: the {source} train split has no object instances")
         datasets.append(ds)
     return datasets
-
-
-def subsample_prior(prior: np.ndarray, n_points: int, seed: int = 0) -> np.ndarray:
-    """(6, P, 3) category priors -> (6, n_points, 3): unchanged when P == n_points, else each
-    category's farthest-point sample (deterministic), for configs with a smaller prior
-    (``model.n_prior_points``) than the shipped 1024 points."""
-    prior = np.asarray(prior, dtype=np.float32)
-    if prior.ndim != 3 or prior.shape[2] != 3:
-        raise ValueError(f"prior: expected (6, P, 3), got {prior.shape}")
-    if prior.shape[1] == n_points:
-        return prior
-    if prior.shape[1] < n_points:
-        raise ValueError(f"prior: {prior.shape[1]} points per category, fewer than the config's "
-                         f"model.n_prior_points {n_points}")
-    return np.stack([p[farthest_point_sample(p, n_points, seed)] for p in prior])
 
 
 class EpochBatchSampler(Sampler[list[int]]):
