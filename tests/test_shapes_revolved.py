@@ -166,3 +166,118 @@ def test_overrides_shape_the_geometry():
     assert abs(_radial(neck).min() - 0.011) < 1e-6
     inst = shapes.generate("bowl", 0, params={"radius": 0.1})
     assert inst.size_m[0] > 0.2
+
+
+# --- Convex collision pieces of the bowl and the mug (built from the profile, no V-HACD) --------
+
+
+def _inside_pieces(points: np.ndarray, pieces: list[trimesh.Trimesh], tol: float = 0.0) -> np.ndarray:
+    """(N,) whether each point is inside (within ``tol`` of every face plane of) some convex piece."""
+    inside = np.zeros(len(points), dtype=bool)
+    for piece in pieces:
+        offsets = np.einsum("fk,fk->f", piece.face_normals, piece.triangles[:, 0])
+        inside |= np.all(points @ piece.face_normals.T - offsets <= tol, axis=1)
+    return inside
+
+
+def _cavity_points(mesh: trimesh.Trimesh, axis_x: float, n: int, rng: np.random.Generator):
+    """(n, 3) points uniform in the open cavity of a cup-like mesh with its axis along y at
+    (axis_x, 0), and their (n,) distances to the surface.
+
+    Found on the mesh alone: the floor is the first hit of a ray down the axis, the inner radius at
+    a height the first hit of a ray from the axis toward -x (away from a mug's handle).
+    """
+    top = mesh.bounds[1, 1]
+    hits, _, _ = mesh.ray.intersects_location([[axis_x, top + 0.1, 0.0]], [[0.0, -1.0, 0.0]])
+    floor = hits[:, 1].max()
+    ys = np.linspace(floor + 1e-6, top - 1e-6, 120)
+    origins = np.stack([np.full_like(ys, axis_x), ys, np.zeros_like(ys)], axis=1)
+    toward = np.tile([-1.0, 0.0, 0.0], (len(ys), 1))
+    hits, ray, _ = mesh.ray.intersects_location(origins, toward, multiple_hits=False)
+    r_in = np.full(len(ys), np.nan)
+    r_in[ray] = axis_x - hits[:, 0]
+    ys, r_in = ys[~np.isnan(r_in)], r_in[~np.isnan(r_in)]
+    y = rng.uniform(ys[0], ys[-1], 8 * n)
+    r = r_in.max() * np.sqrt(rng.uniform(0.0, 1.0, 8 * n))
+    phi = rng.uniform(0.0, 2.0 * np.pi, 8 * n)
+    keep = r < np.interp(y, ys, r_in)
+    pts = np.stack([axis_x + r * np.cos(phi), y, r * np.sin(phi)], axis=1)[keep][: int(1.2 * n)]
+    signed = trimesh.proximity.signed_distance(mesh, pts)  # > 0 inside
+    outside = signed < 0  # the interpolated radius cuts a little into the lip bead
+    assert outside.sum() >= n
+    return pts[outside][:n], -signed[outside][:n]
+
+
+def _axis_x(inst) -> float:
+    return -inst.body_shift[0] if inst.body_shift is not None else 0.0
+
+
+@pytest.mark.parametrize("name, seeds", [("bowl", (0, 3, 5)), ("mug", (0, 2))])  # mug 0 is a barrel
+def test_revolved_pieces_convex_few_and_cover_the_surface(name, seeds):
+    for seed in seeds:
+        inst = shapes.generate(name, seed)
+        assert inst.convex_pieces is not None  # built from the profile, not V-HACD
+        pieces = inst.collision_parts
+        assert 4 <= len(pieces) <= 44
+        assert all(p.is_convex and p.is_watertight and p.volume > 0 for p in pieces)
+        pts, _ = trimesh.sample.sample_surface(inst.mesh, 600, seed=seed)
+        dist = np.zeros(len(pts))
+        out = ~_inside_pieces(pts, pieces, tol=1e-9)
+        # outside every piece, the distance to the union is the distance to the nearest piece surface
+        dist[out] = trimesh.proximity.closest_point(trimesh.util.concatenate(pieces), pts[out])[1]
+        assert dist.max() * inst.scale_m < 1e-3  # every sample within 1 mm (the inner inset is 0.9 mm)
+        assert out.mean() < 0.5  # most of the surface (outside, rim, floor) lies in a piece exactly
+
+
+@pytest.mark.parametrize("name, seed", [("bowl", 5), ("mug", 0)])  # a deep soup bowl, a barrel mug
+def test_revolved_pieces_fill_the_solid_and_leave_the_cavity_open(name, seed):
+    inst = shapes.generate(name, seed)
+    pieces, mesh, mm = inst.collision_parts, inst.mesh, 1e-3 / inst.scale_m
+    rng = np.random.default_rng(seed)
+    # the solid: surface points pushed into the wall (thinner than the wall) lie in some piece
+    pts, faces = trimesh.sample.sample_surface(mesh, 500, seed=seed)
+    depth = rng.uniform(0.1, 0.9, (len(pts), 1)) * inst.params["wall_thickness"] * 1e3 * mm
+    solid = pts - depth * mesh.face_normals[faces]
+    solid = solid[trimesh.proximity.signed_distance(mesh, solid) > 0]
+    assert len(solid) > 300 and _inside_pieces(solid, pieces, tol=mm).all()  # inner wall inset 0.9 mm
+    # the cavity: V-HACD filled 14-23 % of it; the pieces' chords only a thin layer at the wall
+    cavity, dist = _cavity_points(mesh, _axis_x(inst), 1200, rng)
+    inside = _inside_pieces(cavity, pieces)
+    assert inside.mean() < 0.05
+    assert not inside[dist > 3.0 * mm].any()  # no ledge: nothing 3 mm off the surface is in a piece
+
+
+def test_mug_handle_pieces_leave_the_finger_hole_open():
+    for seed in (0, 4):
+        inst = shapes.generate("mug", seed)
+        metric = _metric_from_base(inst)
+        p = inst.params
+        shift = metric.bounds[0] - inst.metric_mesh().bounds[0]  # from the box-centred metric frame
+        pieces = [pc.copy().apply_scale(inst.scale_m).apply_translation(shift) for pc in inst.collision_parts]
+        # the hole: points of the handle's plane off the wall and outside the mesh from which a ray
+        # toward +x hits the handle
+        wall = max(p["radius_bottom"], p["radius_top"]) + p["bulge"]
+        y0, y1 = p["handle_bottom"] * p["height"], p["handle_top"] * p["height"]
+        x, y = np.meshgrid(np.linspace(wall, wall + p["handle_reach"], 20), np.linspace(y0, y1, 20))
+        grid = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+        grid = grid[trimesh.proximity.signed_distance(metric, grid) < -1e-4]
+        hole = grid[metric.ray.intersects_any(grid, np.tile([1.0, 0.0, 0.0], (len(grid), 1)))]
+        assert len(hole) > 40
+        assert _inside_pieces(hole, pieces).mean() < 0.1
+
+
+def test_revolved_pieces_are_quick_and_reject_a_tiny_budget():
+    import time
+
+    from simdata.shapes import mug as mug_module
+
+    params = [shapes.generate("bowl", s).params for s in (0, 1)] + [shapes.generate("mug", 1).params]
+    start = time.perf_counter()
+    for p in params[:2]:
+        bowl_module.convex_pieces(p)
+    mug_module.convex_pieces(params[2])
+    assert (time.perf_counter() - start) / 3 < 1.0  # tens of ms; V-HACD took 1.3-3.6 s a bowl
+    with pytest.raises(ValueError, match="max_pieces"):
+        bowl_module.convex_pieces(params[0], max_pieces=3)
+    with pytest.raises(ValueError, match="max_pieces"):
+        mug_module.convex_pieces(params[2], max_pieces=6)  # the handle leaves < 4 for the cup

@@ -369,3 +369,267 @@ def paint_faces(mesh: trimesh.Trimesh, face_parts: np.ndarray, part_rgba: np.nda
     colors = np.asarray(part_rgba, dtype=np.uint8)[np.asarray(face_parts)]
     mesh.visual = trimesh.visual.ColorVisuals(mesh, face_colors=colors)
     return mesh
+
+
+# --- Convex pieces of hollow revolved shells and swept tubes (bowl, mug) -----------------------
+# A convex piece that touches a curved inner surface must contain its chords, so tiling a cavity's
+# wall with P convex pieces always fills a thin layer of the cavity (for a hemispherical shell
+# about pi / P of it). The tilings below keep that layer thin: bands along the profile where it
+# curves, in each band as many angular sectors as its radius needs, chosen together to leave the
+# least cavity volume under the hulls for the piece budget; and the inner points are inset into
+# the wall by a tolerance, so a chord stands in front of the true surface only where its sag
+# exceeds the inset.
+
+
+def _chord_sag(points: np.ndarray) -> np.ndarray:
+    """(K, K) array: [a, b] is the largest distance of points[a..b] from the line through points[a]
+    and points[b] (a < b; 0 elsewhere). ``points`` is (K, D)."""
+    p = np.asarray(points, dtype=np.float64)
+    k = len(p)
+    v = p[None, :, :] - p[:, None, :]  # [a, i] = p_i - p_a
+    u = v / np.maximum(np.linalg.norm(v, axis=-1), 1e-300)[..., None]  # [a, b]: unit chord a -> b
+    along = np.einsum("abd,aid->abi", u, v)
+    dist = np.sqrt(np.maximum(np.einsum("aid,aid->ai", v, v)[:, None, :] - along**2, 0.0))
+    i = np.arange(k)
+    between = (i[None, None, :] > i[:, None, None]) & (i[None, None, :] < i[None, :, None])
+    return np.where(between, dist, 0.0).max(axis=-1)
+
+
+def _greedy_runs(sag: np.ndarray, tol: float) -> list[tuple[int, int]]:
+    """Split indices 0..K-1 into runs [a, b] (sharing their ends) whose chord sag is at most ``tol``;
+    each run is extended as far as it can go, which gives the fewest runs."""
+    k = len(sag)
+    runs, a = [], 0
+    while a < k - 1:
+        bad = np.nonzero(sag[a, a + 1 :] > tol)[0]
+        b = k - 1 if len(bad) == 0 else max(a + 1, a + int(bad[0]))
+        runs.append((a, b))
+        a = b
+    return runs
+
+
+def _min_tolerance(count, tol_min: float, tol_max: float, budget: int) -> float:
+    """The smallest tolerance in [tol_min, tol_max] with ``count(tol) <= budget`` (count is
+    non-increasing in tol), by bisection; ``tol_min`` when that already fits."""
+    if count(tol_min) <= budget:
+        return tol_min
+    if count(tol_max) > budget:
+        raise ValueError(f"cannot tile within {budget} convex pieces")
+    lo, hi = tol_min, tol_max
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if count(mid) <= budget else (mid, hi)
+    return hi
+
+
+def _revolved_points(profile_ry: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """(M, 3) points of (radius, height) pairs revolved to the angles ``theta``, in the convention of
+    :func:`revolve_y` ((r cos t, y, -r sin t)); points on the axis appear once."""
+    prof = np.asarray(profile_ry, dtype=np.float64)
+    axis = prof[:, 0] <= 1e-12
+    ring = np.stack(
+        [
+            prof[~axis, 0, None] * np.cos(theta)[None],
+            np.repeat(prof[~axis, 1, None], len(theta), axis=1),
+            -prof[~axis, 0, None] * np.sin(theta)[None],
+        ],
+        axis=-1,
+    ).reshape(-1, 3)
+    on_axis = np.stack([np.zeros(axis.sum()), prof[axis, 1], np.zeros(axis.sum())], axis=1)
+    return np.concatenate([ring, on_axis])
+
+
+def _inset(curve: np.ndarray, distance: float, side: float) -> np.ndarray:
+    """(K, 2) polyline moved ``distance`` along its unit normal (tangent rotated by -90 deg, times
+    ``side``)."""
+    tangent = np.gradient(curve, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    return curve + side * distance * np.stack([tangent[:, 1], -tangent[:, 0]], axis=1)
+
+
+def _band_fill_costs(inner: np.ndarray, cand: np.ndarray, sectors: np.ndarray, inset: float) -> np.ndarray:
+    """(C, C, S) estimated cavity volume (m^3) under the hulls of band [cand[a], cand[b]] of the
+    inset inner wall ``inner`` (K, 2) cut into ``sectors[s]`` angular sectors (inf where a >= b).
+
+    Within a band at profile point i the hull's face stands in front of the true surface by about
+    the profile chord sag plus the angular chord sag, which falls off as 1 - v^2 across a sector
+    (v in [-1, 1]), less the inset; the positive part, averaged over v in closed form, times the
+    surface area 2 pi r ds is the volume.
+    """
+    tangent = np.gradient(inner, axis=0)
+    ds = np.linalg.norm(tangent, axis=1)
+    # a sector of n at radius r sags r (1 - cos(pi / n)) radially; along the surface normal that is
+    # scaled by the normal's radial part, the unit tangent's vertical part
+    weight = inner[:, 0] * np.abs(tangent[:, 1]) / ds
+    area = 2.0 * np.pi * inner[:, 0] * ds
+    k = len(inner)
+    i = np.arange(k)
+    v = inner[None, :, :] - inner[:, None, :]  # [a, i] = p_i - p_a
+    u = v / np.maximum(np.linalg.norm(v, axis=-1), 1e-300)[..., None]
+    # [a, b, i]: how far p_i lies behind the chord a -> b, on the wall's side (its right)
+    behind = u[:, :, None, 1] * v[:, None, :, 0] - u[:, :, None, 0] * v[:, None, :, 1]
+    # A bump toward the cavity (a lip bead) carries the hull's face over it: take the face as the
+    # two chords through the point most in front of the chord.
+    within = (i[None, None, :] >= i[:, None, None]) & (i[None, None, :] <= i[None, :, None])
+    apex = np.where(within, behind, np.inf).argmin(axis=2)  # [a, b]
+    a_, b_ = np.meshgrid(i, i, indexing="ij")
+    bump = behind[a_, b_, apex] < 0.0
+    two = np.where(i[None, None, :] <= apex[..., None], behind[a_, apex], behind[apex, b_])
+    profile_sag = np.maximum(np.where(bump[..., None], two, behind), 0.0)[np.ix_(cand, cand)]  # C, C, K
+    in_band = (i[None, None, :] >= cand[:, None, None]) & (i[None, None, :] <= cand[None, :, None])
+    ends = (i[None, None, :] == cand[:, None, None]) | (i[None, None, :] == cand[None, :, None])
+    w_area = np.where(in_band, np.where(ends, 0.5, 1.0) * area[None, None, :], 0.0)
+    lo = profile_sag[..., None] - inset  # (C, C, K, 1): A
+    hi = weight[None, None, :, None] * (1.0 - np.cos(np.pi / sectors))[None, None, None, :]  # B
+    # mean over v in [0, 1] of max(A + B (1 - v^2), 0)
+    reach = np.sqrt(np.clip(1.0 + lo / np.maximum(hi, 1e-300), 0.0, 1.0))
+    mean = np.where(lo >= 0.0, lo + 2.0 * hi / 3.0, (lo + hi) * reach - hi * reach**3 / 3.0)
+    cost = np.einsum("abk,abks->abs", w_area, mean)
+    a, b = np.meshgrid(np.arange(len(cand)), np.arange(len(cand)), indexing="ij")
+    cost[a >= b] = np.inf
+    return cost
+
+
+def _chord_depth(inner: np.ndarray, sectors: np.ndarray) -> np.ndarray:
+    """(K, S) how far a chord of ``sectors[s]`` sectors through inner-wall point i stands from the
+    surface: r (1 - cos(pi / n)) inward, or less where the wall or floor lies under the cut point
+    (the highest lower point of ``inner`` (K, 2) at or inside the cut radius, else the floor)."""
+    r, y = inner[:, 0], inner[:, 1]
+    cut = r[:, None] * (1.0 - np.cos(np.pi / sectors))[None, :]  # (K, S)
+    below = np.tril(np.ones((len(r), len(r)), dtype=bool), k=-1)  # [i, j]: j below i
+    under = below[:, :, None] & (r[None, :, None] <= (r[:, None] - cut)[:, None, :])  # (K, K, S)
+    support = np.maximum(np.where(under, y[None, :, None], -np.inf).max(axis=1), y[0])
+    return np.minimum(cut, y[:, None] - support)
+
+
+def revolved_shell_pieces(
+    floor_ry: np.ndarray,
+    outer_ry: np.ndarray,
+    inner_ry: np.ndarray,
+    *,
+    sections: int = 64,
+    max_pieces: int = 40,
+    inset: float = 0.0,
+    min_gain: float = 1e-3,
+    max_depth: float = 0.003,
+) -> list[trimesh.Trimesh]:
+    """Convex pieces of a hollow solid of revolution (bowl, cup), in the frame of :func:`revolve_y`.
+
+    The closed profile given to ``revolve_y`` is ``floor_ry`` (axis, foot, base) -> ``outer_ry``
+    (outer wall bottom-up, over the lip to its top point) -> ``inner_ry`` reversed (from the lip's
+    top down the inner wall) -> back to the floor. Pieces: one hull of the floor revolved all round
+    (it fills a foot recess under the floor: harmless for physics), then the wall in bands along
+    the profile, each band cut into angular sectors whose edges are meridians of the mesh. Bands
+    and sector counts minimise the estimated cavity volume under the hulls within ``max_pieces``
+    (dynamic programming over the band ends), a piece being added only if it saves ``min_gain`` of
+    the cavity, and no sector's chord cutting more than ``max_depth`` into the cavity.
+
+    The floor, outer wall and lip top are hulls of the mesh's own vertices, so those faces lie in a
+    piece exactly; the inner wall's vertices are moved ``inset`` into the wall first, so a piece's
+    chord stands less far into the cavity and the inner surface lies within ``inset`` of a piece.
+
+    Args:
+        floor_ry: (F, 2) (radius, height) metres: the profile points before ``outer_ry[0]`` and
+            after ``inner_ry[0]`` (e.g. the axis points and the foot ring).
+        outer_ry: (K_o, 2) outer wall from its lowest point up to the lip's top point.
+        inner_ry: (K_i, 2) inner wall from the floor up to the lip, ending just before the lip's top
+            point (the last ``outer_ry`` point), with y increasing.
+        sections: the ``sections`` the mesh was revolved with.
+        max_pieces: budget including the floor piece, at least 4.
+        inset: metres the inner-wall points move into the wall; below the wall thickness.
+        min_gain: fraction of the cavity volume a piece must save to be worth adding.
+        max_depth: metres; the most a sector's chord may cut into a horizontal slice of the cavity.
+
+    Returns:
+        Convex, watertight trimeshes with outward faces: the floor first, then the bands bottom-up.
+    """
+    floor_ry, outer, inner = (
+        np.asarray(a, dtype=np.float64).reshape(-1, 2) for a in (floor_ry, outer_ry, inner_ry)
+    )
+    if len(outer) < 2 or len(inner) < 3:
+        raise ValueError("revolved_shell_pieces: outer_ry needs >= 2 points and inner_ry >= 3")
+    if np.any(np.diff(inner[:, 1]) <= 0):
+        raise ValueError("revolved_shell_pieces: inner_ry must rise strictly (bottom-up)")
+    if max_pieces < 4:
+        raise ValueError(f"revolved_shell_pieces: max_pieces must be >= 4, got {max_pieces}")
+    if inset < 0 or min_gain < 0 or max_depth <= 0:
+        raise ValueError("revolved_shell_pieces: needs inset >= 0, min_gain >= 0 and max_depth > 0")
+    # Walked bottom-up, the wall lies to the right of the inner wall (below it, or outward).
+    inner_in = _inset(inner, inset, side=1.0) if inset > 0 else inner
+    k = len(inner)
+    cand = np.unique(np.r_[np.arange(0, k, 2), k - 1])  # band ends: every other point suffices
+    budget = max_pieces - 1
+    # sector counts to choose from: every count up to 12, then coarser (the estimate is flat there)
+    choices = (*range(3, 13), 14, 16, 18, 20, 22, 24, 28, 32, 40, 48, 64)
+    sectors = np.array([n for n in choices if n <= min(sections, budget)])
+    cost = _band_fill_costs(inner_in, cand, sectors, inset)
+    # A sector's chord cuts r (1 - cos(pi / n)) into the horizontal slice of the cavity at each
+    # height of the band, whatever the wall's slope: a thin band (a lip) cut into few sectors is a
+    # small volume but a ledge across the cavity. Where the wall below reaches under the cut (the
+    # floor, a fillet, a wall flaring out) the cut only raises that surface, by the height between.
+    depth = _chord_depth(inner_in, sectors)  # (K, S)
+    i = np.arange(k)
+    in_band = (i[None, None, :] >= cand[:, None, None]) & (i[None, None, :] <= cand[None, :, None])
+    band_depth = np.where(in_band[..., None], depth[None, None], 0.0).max(axis=2)
+    cost[band_depth > max_depth] = np.inf
+    cavity = float(np.sum(np.pi * 0.5 * (inner[1:, 0] ** 2 + inner[:-1, 0] ** 2) * np.diff(inner[:, 1])))
+    # best[c, m]: least fill of the wall up to cand[c] using m pieces
+    c_n = len(cand)
+    best = np.full((c_n, budget + 1), np.inf)
+    best[0, 0] = 0.0
+    came_from = np.zeros((c_n, budget + 1, 2), dtype=np.int64)
+    used = np.arange(budget + 1)[None, :] - sectors[:, None]  # (S, M) pieces before the band
+    valid = used >= 0
+    for b in range(1, c_n):
+        for a in range(b):
+            total = np.where(valid, best[a][np.maximum(used, 0)] + cost[a, b][:, None], np.inf)
+            s = np.argmin(total, axis=0)
+            value = total[s, np.arange(budget + 1)]
+            better = value < best[b]
+            best[b, better] = value[better]
+            came_from[b, better] = np.stack([np.full(better.sum(), a), s[better]], axis=1)
+    m = int(np.argmin(best[-1] + min_gain * cavity * np.arange(budget + 1)))
+    if not np.isfinite(best[-1, m]):
+        raise ValueError(f"revolved_shell_pieces: cannot tile the wall within {max_pieces} pieces")
+    bands, b = [], c_n - 1
+    while b > 0:
+        a, s = came_from[b, m]
+        bands.append((int(cand[a]), int(cand[b]), int(sectors[s])))
+        b, m = int(a), m - int(sectors[s])
+    theta = 2.0 * np.pi * np.arange(sections + 1) / sections
+    pieces = [_hull(_revolved_points(np.concatenate([floor_ry, outer[:1], inner[:1]]), theta[:-1]))]
+    # Outer-wall runs follow the inner-wall runs at the same fraction of arc length.
+    s_in = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(inner, axis=0), axis=1))])
+    s_out = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(outer, axis=0), axis=1))])
+    to_outer = np.abs(s_out[None, :] / s_out[-1] - s_in[:, None] / s_in[-1]).argmin(axis=1)
+    to_outer[-1] = len(outer) - 1
+    for a, b, n in reversed(bands):
+        band = np.concatenate([outer[to_outer[a] : to_outer[b] + 1], inner_in[a : b + 1]])
+        edges = np.round(np.linspace(0, sections, n + 1)).astype(int)
+        for j0, j1 in zip(edges[:-1], edges[1:]):
+            pieces.append(_hull(_revolved_points(band, theta[j0 : j1 + 1])))
+    return pieces
+
+
+def tube_convex_pieces(rings: np.ndarray, max_sag: float, max_pieces: int = 8) -> list[trimesh.Trimesh]:
+    """Convex pieces of a swept tube: hulls of runs of consecutive cross-section rings.
+
+    Args:
+        rings: (N, M, 3) the tube's cross-section rings in path order (N >= 2); consecutive runs
+            share their end ring, so every side face of the tube lies in a piece.
+        max_sag: metres; a run ends where the centre line leaves the run's chord by more than this
+            (the hull fills about that much of the inside of a bend).
+        max_pieces: budget; the sag tolerance grows until the runs fit.
+
+    Returns:
+        Convex, watertight trimeshes with outward faces, in path order.
+    """
+    rings = np.asarray(rings, dtype=np.float64)
+    if rings.ndim != 3 or rings.shape[2] != 3 or len(rings) < 2:
+        raise ValueError(f"rings must be (N >= 2, M, 3), got {rings.shape}")
+    if max_pieces < 1 or max_sag < 0:
+        raise ValueError("tube_convex_pieces: needs max_pieces >= 1 and max_sag >= 0")
+    sag = _chord_sag(rings.mean(axis=1))
+    span = float(np.ptp(rings.reshape(-1, 3), axis=0).max())
+    tol = _min_tolerance(lambda t: len(_greedy_runs(sag, t)), max(max_sag, 1e-9), 4.0 * span, max_pieces)
+    return [_hull(rings[a : b + 1].reshape(-1, 3)) for a, b in _greedy_runs(sag, tol)]

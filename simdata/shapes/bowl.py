@@ -7,14 +7,25 @@ wall is the same curve with semi-axes reduced by the wall thickness, so the prof
 over itself. Closed profile (axis at the underside -> foot ring -> outer wall -> lip -> inner wall ->
 inner floor -> axis), hence watertight. Families: ``cereal``, ``soup`` (deep), ``salad`` (wide and
 shallow), ``rice`` (small). Rotationally symmetric about y. Parts: ``bowl`` and ``rim`` (the lip bead).
+
+Collision pieces (:func:`convex_pieces`) come from the profile in tens of milliseconds: the floor
+and foot, and the wall in profile bands times angular sectors (about 44 hulls) that take 1-4.5 %
+of the cavity, where V-HACD took 1.5-2.5 s and filled 14-30 % of it.
 """
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
 from simdata import categories
 from simdata.shapes import Built
-from simdata.shapes._geometry import arc_points, paint_faces, random_color, revolve_y
+from simdata.shapes._geometry import (
+    arc_points,
+    paint_faces,
+    random_color,
+    revolve_y,
+    revolved_shell_pieces,
+)
 
 CATEGORY = "bowl"
 FAMILIES = ("cereal", "soup", "salad", "rice")
@@ -33,6 +44,8 @@ PARAM_RANGES = {
 }
 
 _SECTIONS = 64
+_MAX_PIECES = 44  # convex collision pieces: the cavity layer shrinks about as 1 / count
+_INSET_M = 0.0009  # inner-wall tolerance of the pieces (< 1 mm, the coverage tolerance)
 
 
 def _u(rng, lo, hi) -> float:
@@ -111,22 +124,52 @@ def _dims(p: dict) -> dict[str, float]:
     return d
 
 
-def profile(p: dict) -> np.ndarray:
-    """(N, 2) closed (radius, height) outline in metres, axis -> foot -> outer wall -> lip -> inner
-    wall -> floor -> axis. The foot ring stands on y = 0."""
+def profile_parts(p: dict) -> dict[str, np.ndarray]:
+    """The profile's pieces, (K, 2) (radius, height) metres each: ``foot`` (the axis point under the
+    floor -> foot ring), ``outer`` (outer wall, foot up to the lip), ``lip`` (the bead,
+    strictly between the walls), ``inner`` (inner wall, floor up to the lip) and ``floor`` (the
+    inner floor's axis point). :func:`profile` joins them."""
     d = _dims(p)
     t, fh, fw, r0 = p["wall_thickness"], d["fh"], p["foot_width"], d["r0"]
     bevel = 0.3 * min(fw, fh)
-    pts = [np.array([[0.0, fh], [r0 - fw, fh], [r0 - fw + bevel, 0.0], [r0 - bevel, 0.0]])]
-    pts.append(_wall(r0, fh, d["a_out"], d["b_out"], p["wall_exponent"], p["flare"], 40))
+    foot = np.array([[0.0, fh], [r0 - fw, fh], [r0 - fw + bevel, 0.0], [r0 - bevel, 0.0]])
+    outer = _wall(r0, fh, d["a_out"], d["b_out"], p["wall_exponent"], p["flare"], 40)
     # Lip: a circular bead centred in the wall's thickness, joined to both walls.
     centre = (p["radius"] - 0.5 * d["t_h"], d["rim_y"])
     ang = np.arctan2(d["join"], 0.5 * d["t_h"])
-    pts.append(arc_points(centre, d["rb"], -ang, np.pi + ang, 13)[1:-1])
+    lip = arc_points(centre, d["rb"], -ang, np.pi + ang, 13)[1:-1]
     inner = _wall(r0, fh + t, d["a_in"], d["b_in"], p["wall_exponent"], p["flare"], 40)
-    pts.append(inner[::-1])
-    pts.append(np.array([[0.0, fh + t]]))
-    return np.concatenate(pts)
+    return {"foot": foot, "outer": outer, "lip": lip, "inner": inner, "floor": np.array([[0.0, fh + t]])}
+
+
+def profile(p: dict) -> np.ndarray:
+    """(N, 2) closed (radius, height) outline in metres, axis -> foot -> outer wall -> lip -> inner
+    wall -> floor -> axis. The foot ring stands on y = 0."""
+    parts = profile_parts(p)
+    return np.concatenate([parts["foot"], parts["outer"], parts["lip"], parts["inner"][::-1], parts["floor"]])
+
+
+def convex_pieces(p: dict, max_pieces: int = _MAX_PIECES) -> list[trimesh.Trimesh]:
+    """Convex collision pieces of the bowl :func:`build` makes (same metric frame).
+
+    One piece is the floor with the foot ring (the recess under the floor is filled); the wall,
+    lip included, is tiled into profile bands times angular sectors that leave the least cavity
+    volume under the hulls within ``max_pieces``
+    (:func:`~simdata.shapes._geometry.revolved_shell_pieces`). The inner side, up to the lip's top,
+    is inset by ``_INSET_M`` (at most 40 % of the wall), so it lies within that distance of a piece
+    while the pieces' chords reach less far into the cavity; the outer side and rim top are exact.
+    """
+    parts = profile_parts(p)
+    lip = parts["lip"]
+    top = int(np.argmax(lip[:, 1]))  # the lip runs from the outer wall over the top to the inner wall
+    return revolved_shell_pieces(
+        np.concatenate([parts["floor"], parts["foot"]]),
+        np.concatenate([parts["outer"], lip[: top + 1]]),
+        np.concatenate([parts["inner"], lip[top + 1 :][::-1]]),
+        sections=_SECTIONS,
+        max_pieces=max_pieces,
+        inset=min(_INSET_M, 0.4 * p["wall_thickness"]),
+    )
 
 
 def build(p: dict, rng: np.random.Generator) -> Built:
@@ -145,4 +188,5 @@ def build(p: dict, rng: np.random.Generator) -> Built:
         face_parts=label,
         part_names=("bowl", "rim"),
         material={"metallic": 0.0, "roughness": float(rng.uniform(0.15, 0.7))},
+        convex_pieces=convex_pieces(p),
     )

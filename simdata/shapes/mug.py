@@ -16,10 +16,15 @@ face provenance labels the parts ``body`` / ``handle`` exactly.
 
 The mug is mirror-symmetric through the xy-plane (z -> -z), with the body axis on the metric y axis
 (x = z = 0): ``Built.body_axis_x = body_axis_z = 0``.
+
+Collision pieces (:func:`convex_pieces`) come from the profile and the handle's rings in tens of
+milliseconds: the base, the wall in bands times angular sectors, and up to five hulls of runs of
+the handle's rings; they take under 1 % of a straight cup's cavity (3.5 % of a barrel's).
 """
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
 from simdata import categories
 from simdata.shapes import Built
@@ -29,6 +34,8 @@ from simdata.shapes._geometry import (
     paint_faces,
     random_color,
     revolve_y,
+    revolved_shell_pieces,
+    tube_convex_pieces,
     union_labelled,
 )
 
@@ -55,6 +62,10 @@ PARAM_RANGES = {
 
 _SECTIONS = 64  # even, so the revolved body is mirror-symmetric through the xy-plane
 _TUBE_SECTIONS = 16
+_MAX_PIECES = 44  # convex collision pieces, handle included (the cavity layer shrinks as 1 / count)
+_MAX_HANDLE_PIECES = 5
+_HANDLE_SAG_M = 0.0015  # how far a handle piece may bulge into the finger hole
+_INSET_M = 0.0009  # inner-wall tolerance of the cup's pieces (< 1 mm, the coverage tolerance)
 
 
 def _u(rng, lo, hi) -> float:
@@ -134,25 +145,93 @@ def outer_radius(p: dict, y: np.ndarray) -> np.ndarray:
     return p["radius_bottom"] + (p["radius_top"] - p["radius_bottom"]) * s + p["bulge"] * np.sin(np.pi * s)
 
 
+def profile_parts(p: dict) -> dict[str, np.ndarray]:
+    """The profile's pieces, (K, 2) (radius, height) metres each: ``base`` (the axis under the cup),
+    ``outer`` (bottom fillet and outer wall, up to the lip), ``lip`` (strictly between the walls),
+    ``inner`` (floor fillet and inner wall, bottom-up) and ``floor`` (the inner floor's axis
+    point). :func:`profile` joins them."""
+    h, t, tb, f = p["height"], p["wall_thickness"], p["base_thickness"], p["bottom_fillet"]
+    lip_y = h - 0.5 * t
+    rb = float(outer_radius(p, np.array([f]))[0])
+    y_out = np.linspace(f, lip_y, 28)
+    bottom = arc_points((rb - f, f), f, -0.5 * np.pi, 0.0, 7)[:-1]
+    outer = np.concatenate([bottom, np.stack([outer_radius(p, y_out), y_out], axis=1)])
+    r_lip = float(outer_radius(p, np.array([lip_y]))[0])
+    lip = arc_points((r_lip - 0.5 * t, lip_y), 0.5 * t, 0.0, np.pi, 11)[1:-1]
+    fi = min(0.006, 0.5 * tb)  # inner floor fillet
+    y_in = np.linspace(lip_y, tb + fi, 26)
+    r_floor = float(outer_radius(p, np.array([tb + fi]))[0]) - t
+    fillet = arc_points((r_floor - fi, tb + fi), fi, 0.0, -0.5 * np.pi, 7)[1:]
+    inner_down = np.concatenate([np.stack([outer_radius(p, y_in) - t, y_in], axis=1), fillet])
+    return {
+        "base": np.array([[0.0, 0.0]]),
+        "outer": outer,
+        "lip": lip,
+        "inner": inner_down[::-1],
+        "floor": np.array([[0.0, tb]]),
+    }
+
+
 def profile(p: dict) -> np.ndarray:
     """(N, 2) closed (radius, height) outline in metres: axis -> base -> outer wall -> lip ->
     inner wall -> floor -> axis. The base stands on y = 0."""
-    h, t, tb, f = p["height"], p["wall_thickness"], p["base_thickness"], p["bottom_fillet"]
-    lip_y = h - 0.5 * t
-    pts = [np.array([[0.0, 0.0]])]
-    rb = float(outer_radius(p, np.array([f]))[0])
-    pts.append(arc_points((rb - f, f), f, -0.5 * np.pi, 0.0, 7)[:-1])
-    y_out = np.linspace(f, lip_y, 28)
-    pts.append(np.stack([outer_radius(p, y_out), y_out], axis=1))
-    r_lip = float(outer_radius(p, np.array([lip_y]))[0])
-    pts.append(arc_points((r_lip - 0.5 * t, lip_y), 0.5 * t, 0.0, np.pi, 11)[1:-1])
-    fi = min(0.006, 0.5 * tb)  # inner floor fillet
-    y_in = np.linspace(lip_y, tb + fi, 26)
-    pts.append(np.stack([outer_radius(p, y_in) - t, y_in], axis=1))
-    r_floor = float(outer_radius(p, np.array([tb + fi]))[0]) - t
-    pts.append(arc_points((r_floor - fi, tb + fi), fi, 0.0, -0.5 * np.pi, 7)[1:])
-    pts.append(np.array([[0.0, tb]]))
-    return np.concatenate(pts)
+    parts = profile_parts(p)
+    return np.concatenate([parts["base"], parts["outer"], parts["lip"], parts["inner"][::-1], parts["floor"]])
+
+
+def body_convex_pieces(p: dict, max_pieces: int) -> list[trimesh.Trimesh]:
+    """Convex pieces of the revolved cup (metric frame of :func:`build`): the base, then the wall
+    and lip in bands times angular sectors that leave the least cavity volume under the hulls
+    (:func:`~simdata.shapes._geometry.revolved_shell_pieces`); the inner side is inset by
+    ``_INSET_M`` (at most 40 % of the wall) so that the chords reach less far into the cavity."""
+    parts = profile_parts(p)
+    lip = parts["lip"]
+    top = int(np.argmax(lip[:, 1]))  # the lip runs from the outer wall over the top to the inner wall
+    return revolved_shell_pieces(
+        np.concatenate([parts["floor"], parts["base"]]),
+        np.concatenate([parts["outer"], lip[: top + 1]]),
+        np.concatenate([parts["inner"], lip[top + 1 :][::-1]]),
+        sections=_SECTIONS,
+        max_pieces=max_pieces,
+        inset=min(_INSET_M, 0.4 * p["wall_thickness"]),
+    )
+
+
+def handle_convex_pieces(tube: trimesh.Trimesh, n_rings: int) -> list[trimesh.Trimesh]:
+    """Hulls of runs of the handle tube's cross-section rings, split where the centre line bends
+    more than ``_HANDLE_SAG_M`` away from a run's chord (so the finger hole stays open), the
+    tolerance growing if that needs more than ``_MAX_HANDLE_PIECES``.
+
+    ``tube`` is :func:`~simdata.shapes._geometry.elliptic_tube`'s output, whose vertices are the
+    ``n_rings`` rings of ``_TUBE_SECTIONS`` points in path order, then the two cap centres.
+    """
+    if len(tube.vertices) != n_rings * _TUBE_SECTIONS + 2:
+        raise ValueError("mug: the handle tube's vertices are not rings of _TUBE_SECTIONS points")
+    rings = np.asarray(tube.vertices[: n_rings * _TUBE_SECTIONS]).reshape(n_rings, _TUBE_SECTIONS, 3)
+    return tube_convex_pieces(rings, max_sag=_HANDLE_SAG_M, max_pieces=_MAX_HANDLE_PIECES)
+
+
+def convex_pieces(p: dict, max_pieces: int = _MAX_PIECES) -> list[trimesh.Trimesh]:
+    """Convex collision pieces of the mug :func:`build` makes (same metric frame): the handle's
+    (:func:`handle_convex_pieces`) and the cup's (:func:`body_convex_pieces`) within the rest of
+    ``max_pieces``."""
+    path = handle_path(p)
+    handle = handle_convex_pieces(_handle_tube(p, path), len(path))
+    if max_pieces - len(handle) < 4:
+        raise ValueError(
+            f"mug: max_pieces={max_pieces} leaves {max_pieces - len(handle)} pieces for the cup after "
+            f"{len(handle)} for the handle; the cup needs at least 4"
+        )
+    return body_convex_pieces(p, max_pieces - len(handle)) + handle
+
+
+def _handle_tube(p: dict, path: np.ndarray) -> trimesh.Trimesh:
+    return elliptic_tube(
+        path,
+        side=np.array([0.0, 0.0, 1.0]),
+        half_widths=(0.5 * p["handle_thickness"], 0.5 * p["handle_width"]),
+        sections=_TUBE_SECTIONS,
+    )
 
 
 def _attachment_x(p: dict, y: float) -> float:
@@ -232,12 +311,7 @@ def build(p: dict, rng: np.random.Generator) -> Built:
     """Metric mug (y up, base on y = 0, body axis on y, handle toward +x) with parts body / handle."""
     _check(p)
     body = revolve_y(profile(p), sections=_SECTIONS)
-    tube = elliptic_tube(
-        handle_path(p),
-        side=np.array([0.0, 0.0, 1.0]),
-        half_widths=(0.5 * p["handle_thickness"], 0.5 * p["handle_width"]),
-        sections=_TUBE_SECTIONS,
-    )
+    tube = _handle_tube(p, handle_path(p))
     mesh, source = union_labelled([body, tube])
     if len(mesh.faces) == 0 or not mesh.is_watertight:
         raise ValueError("mug: the body/handle union is not a closed solid for these parameters")
@@ -256,4 +330,5 @@ def build(p: dict, rng: np.random.Generator) -> Built:
         material={"metallic": 0.0, "roughness": float(rng.uniform(0.1, 0.6))},
         body_axis_x=0.0,
         body_axis_z=0.0,
+        convex_pieces=convex_pieces(p),
     )
