@@ -240,7 +240,8 @@ def _one_sided_diff(points: np.ndarray, valid: np.ndarray, axis: int) -> tuple[n
 def _normals(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(normals (H, W, 3), has_normal (H, W), points (H, W, 3)) of validated inputs."""
     valid = depth > 0
-    points = _rays(depth.shape, K) * depth[..., None]
+    # float32 is ample for an incidence angle and halves the memory traffic of this hot path
+    points = (_rays(depth.shape, K) * depth[..., None]).astype(np.float32)
     du, ok_u = _one_sided_diff(points, valid, axis=1)
     dv, ok_v = _one_sided_diff(points, valid, axis=0)
     # du x dv written out: np.cross is several times slower on (H, W, 3) arrays.
