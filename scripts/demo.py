@@ -3,15 +3,21 @@
 
 1. Shapes: instances of every category -> a contact sheet (one row per category), their meshes
    (.obj, metres) and a JSON manifest.
-2. Scenes: a small held-out (test-split) CAMERA25-style scene set in the NOCS layout, and a preview
-   image (colour, depth, mask and NOCS side by side for a few frames).
+2. Scenes: a small held-out (test-split, unseen instances) CAMERA25-style scene set in the NOCS
+   layout, and a preview image (colour, depth, mask and NOCS side by side for a few frames).
+3. Pose: the shipped SSP-Pose checkpoint evaluated on that set with the NOCS protocol
+   (scripts/eval.py: metrics table, precision plots, overlays).
+4. Grasping: a few episodes of the gt, ssp and heuristic policies (scripts/rollout.py).
+5. A report folder: OUT/report.md with the metric table, the success table and the plots.
 
-    python scripts/demo.py --out out/demo [--per-category 6] [--scenes 2] [--frames 3] [--seed 0]
+    python scripts/demo.py --out out/demo [--per-category 6] [--scenes 4] [--frames 5] [--episodes 1] [--seed 0]
 """
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -96,12 +102,59 @@ def preview(root: Path, split: str, path: Path, n_frames: int = 3) -> None:
     nocs_io.atomic_write_bytes(path, cv2.imencode(".png", img)[1].tobytes())
 
 
+SCRIPTS = Path(__file__).resolve().parent
+METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
+
+
+def _script(name: str, *args) -> None:
+    cmd = [sys.executable, str(SCRIPTS / name), *map(str, args)]
+    print("$", " ".join(cmd[1:]), flush=True)
+    subprocess.run(cmd, check=True)
+
+
+def _fmt(v) -> str:
+    return f"{v:.1f}" if isinstance(v, (int, float)) else str(v)
+
+
+def write_report(out: Path, metrics: dict | None, rollouts: dict[str, dict], checkpoint: Path) -> Path:
+    """OUT/report.md: what was run, the NOCS metric table, the grasp success table, the plots."""
+    lines = ["# Demo report", "", f"Output folder: `{out.resolve()}`", "",
+             "## Shapes and scenes", "", "![contact sheet](contact_sheet.png)", "",
+             "![scenes](scenes_preview.png)", ""]
+    if metrics is not None:
+        lines += ["## Pose (NOCS protocol, GT masks, held-out test split)", "",
+                  f"Checkpoint: `{checkpoint}`; {metrics.get('label', '')}; "
+                  f"mean over {', '.join(metrics.get('classes', []))}"
+                  + (f"; absent: {', '.join(metrics['absent'])}" if metrics.get("absent") else ""), "",
+                  "| class | " + " | ".join(METRICS) + " |", "|---" * (len(METRICS) + 1) + "|"]
+        lines.append("| **mean** | " + " | ".join(_fmt(metrics["mean"][m]) for m in METRICS) + " |")
+        for name, row in metrics["per_class"].items():
+            cells = [_fmt(row[m]) if isinstance(row, dict) else "absent" for m in METRICS]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines += ["", "![precision](eval/precision.png)", ""]
+    if rollouts:
+        cats = sorted({c for s in rollouts.values() for c in s["per_category"]})
+        lines += ["## Grasping (grasp_env/CategoryGrasp-v0)", "",
+                  "| policy | overall | " + " | ".join(cats) + " | failures |", "|---" * (len(cats) + 3) + "|"]
+        for policy, s in rollouts.items():
+            cells = [f"{s['per_category'][c]['success_rate']:.2f}" if c in s["per_category"] else "-" for c in cats]
+            fails = ", ".join(f"{k} {v}" for k, v in s["failure_reasons"].items() if v) or "none"
+            lines.append(f"| {policy} | {s['success_rate']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}] "
+                         f"(n={s['episodes']}) | " + " | ".join(cells) + f" | {fails} |")
+        lines += [""] + [f"![{p}](rollout_{p}/success.png)" for p in rollouts] + [""]
+    path = out / "report.md"
+    nocs_io.atomic_write_bytes(path, "\n".join(lines).encode())
+    return path
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="out/demo")
     ap.add_argument("--per-category", type=int, default=6)
-    ap.add_argument("--scenes", type=int, default=2)
-    ap.add_argument("--frames", type=int, default=3)
+    ap.add_argument("--scenes", type=int, default=4)
+    ap.add_argument("--frames", type=int, default=5)
+    ap.add_argument("--episodes", type=int, default=1, help="grasp episodes per category and policy")
+    ap.add_argument("--checkpoint", default=None, help="pose checkpoint (default: the shipped one)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     out = Path(args.out)
@@ -114,7 +167,27 @@ def main(argv=None) -> None:
     result = run(data, args.scenes, args.frames, args.seed, "test", resume=(data / "CAMERA" / "test").exists())
     preview(data, "test", out / "scenes_preview.png")
     print(f"[scenes] {result['frames']} frames of {args.scenes} test scenes -> {data} "
-          f"({result['fps']:.2f} frames/s); preview {out / 'scenes_preview.png'}")
+          f"({result['fps']:.2f} frames/s); preview {out / 'scenes_preview.png'}", flush=True)
+
+    from ssp_pose.infer import SHIPPED_CHECKPOINT
+
+    checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
+    metrics = None
+    policies = ["gt", "heuristic"]
+    if checkpoint.exists():
+        _script("eval.py", "--checkpoint", checkpoint, "--data", data, "--split", "test", "--out", out / "eval")
+        metrics = json.loads((out / "eval" / "metrics.json").read_text())
+        policies.insert(1, "ssp")
+    else:
+        print(f"[pose] no checkpoint at {checkpoint}: skipping the pose evaluation and the ssp policy")
+    rollouts = {}
+    for policy in policies:
+        extra = ["--checkpoint", checkpoint] if policy == "ssp" else []
+        _script("rollout.py", "--policy", policy, "--episodes", args.episodes, "--seed", args.seed,
+                "--out", out / f"rollout_{policy}", *extra)
+        rollouts[policy] = json.loads((out / f"rollout_{policy}" / "summary.json").read_text())
+    report = write_report(out, metrics, rollouts, checkpoint)
+    print(f"[report] {report}")
     print(f"demo output: {out.resolve()}")
 
 

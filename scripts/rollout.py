@@ -184,7 +184,7 @@ def parse_args(argv=None) -> RolloutConfig:
     ap.add_argument("--episodes", type=int, default=10, help="episodes per category")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", required=True)
-    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--checkpoint", default=None, help="ssp policy: checkpoint (default: the shipped one)")
     ap.add_argument("--categories", default=",".join(categories.NAMES))
     ap.add_argument("--noise-rot", type=float, default=0.0, help="degrees")
     ap.add_argument("--noise-trans", type=float, default=0.0, help="cm")
@@ -207,6 +207,10 @@ def parse_args(argv=None) -> RolloutConfig:
         w, h = (int(v) for v in a.image_size.lower().split("x"))
     except ValueError:
         ap.error("--num-objects must be MIN,MAX and --image-size WxH")
+    if a.policy == "ssp" and a.checkpoint is None:
+        from ssp_pose.infer import SHIPPED_CHECKPOINT
+
+        a.checkpoint = str(SHIPPED_CHECKPOINT)
     return RolloutConfig(a.policy, a.episodes, a.seed, a.out, cats, a.checkpoint, a.noise_rot, a.noise_trans,
                          a.noise_size, a.sweep, (lo, hi), w, h, a.device)
 

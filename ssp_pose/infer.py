@@ -53,6 +53,8 @@ from ssp_pose.model import SSPPose
 
 #: SPD's evaluate.py gives detections with fewer foreground points than this an identity pose.
 MIN_POINTS = 32
+#: The checkpoint shipped with the package (model card beside it), trained on simdata scenes.
+SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "ssp_pose_d_cpu.pt"
 
 
 # --------------------------------------------------------------------------------------------
