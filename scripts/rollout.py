@@ -18,9 +18,8 @@ import argparse
 import collections
 import dataclasses
 import json
-import os
 import sys
-import tempfile
+import io
 import time
 from pathlib import Path
 
@@ -34,6 +33,7 @@ import grasp_env  # noqa: E402,F401  (registers the environment)
 from grasp_env.env import FAILURE_REASONS  # noqa: E402
 from grasp_env.policies import POLICIES, make_policy  # noqa: E402
 from simdata import categories  # noqa: E402
+from simdata.nocs_io import atomic_write_bytes  # noqa: E402
 
 SWEEP_ROT_DEG = (0.0, 5.0, 10.0, 20.0, 30.0, 45.0)
 SWEEP_TRANS_CM = (0.0, 1.0, 2.0, 3.0, 5.0, 8.0)
@@ -77,18 +77,13 @@ def rate(successes: int, n: int) -> dict:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+    atomic_write_bytes(path, text.encode())
 
 
 def atomic_savefig(fig, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".png")
-    os.close(fd)
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def run_episodes(cfg: RolloutConfig, policy_kwargs: dict, log=print) -> list[dict]:

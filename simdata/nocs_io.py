@@ -83,32 +83,43 @@ _FRAME_TMP = re.compile(r"^\.(\d{4})_.+\.tmp$")
 
 # ----------------------------------------------------------------------------- atomic writing
 
-def _write_temp(path: Path, data: bytes) -> Path:
-    """Write ``data`` to a new hidden temporary file beside ``path``; return its path."""
+def _write_temp(path: Path, data: bytes, fsync: bool = False) -> Path:
+    """Write ``data`` to a new hidden temporary file beside ``path``; return its path.
+
+    The file gets the permissions a plain ``open`` would give (mkstemp's are 0600).
+    """
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=_TMP_SUFFIX)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
     except BaseException:
         os.unlink(tmp)
         raise
     return Path(tmp)
 
 
-def atomic_write_bytes(path: PathLike, data: bytes) -> None:
+def atomic_write_bytes(path: PathLike, data: bytes, fsync: bool = False) -> Path:
     """Write ``data`` to ``path`` atomically: a temporary file in the same folder, then os.replace.
 
     A reader sees the old file or the new one, never a half-written one (against a killed
-    process; surviving a power cut would also need an fsync).
+    process); ``fsync=True`` also makes it survive a power cut (checkpoints). Returns ``path``.
+    This is the project's one atomic writer: every module writes through it.
     """
     path = Path(path)
-    tmp = _write_temp(path, bytes(data))
+    tmp = _write_temp(path, bytes(data), fsync)
     try:
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    return path
 
 
 def _encode_png(img: np.ndarray, path: Path) -> bytes:

@@ -41,7 +41,6 @@ import os
 import random
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -56,6 +55,7 @@ import yaml
 from torch.utils.data import ConcatDataset, DataLoader, Sampler
 
 from simdata.dataset import SOURCES, AugmentConfig, MixedSampler, PoseDataset, collate
+from simdata.nocs_io import atomic_write_bytes
 from simdata.prior import load_prior, subsample_prior
 from ssp_pose.config import Config, TrainConfig
 from ssp_pose.losses import ssp_pose_loss
@@ -337,42 +337,15 @@ def _to_device(batch: dict, device: torch.device) -> dict:
 
 # --------------------------------------------------------------------------------------------
 # Checkpoints, RNG, logs
-def _mkstemp_beside(path: Path) -> tuple[int, str]:
-    """A temporary file next to ``path`` with the permissions a plain ``open`` would give."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".tmp_{path.name}.")
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-    return fd, tmp
-
-
 def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temporary file in the same folder, then ``os.replace``."""
-    path = Path(path)
-    fd, tmp = _mkstemp_beside(path)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """``torch.save`` written atomically and fsync'ed (temporary file beside it, then rename)."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return atomic_write_bytes(path, buf.getvalue(), fsync=True)
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    fd, tmp = _mkstemp_beside(path)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, text.encode("utf-8"))
 
 
 def rng_state() -> dict[str, Any]:
