@@ -97,7 +97,7 @@ def main(argv=None) -> None:
         f"- parameters: {n_params / 1e6:.2f} M, stored in fp16 ({(out / f'{args.name}.pt').stat().st_size / 1e6:.1f} MB)",
         f"- config: {json.dumps(cfg['model'])}", "",
         "## Held-out test metrics (NOCS protocol, GT masks)", "",
-        f"Test set: `{metrics['data']}` split {metrics['split']}, {metrics['n_images']} images, {metrics['n_gt']}"
+        f"Test set: `{metrics['data']}` split {metrics['split']}, {metrics['n_images']} images, {sum(metrics['n_gt'].values())}"
         f" objects ({test.get('num_scenes')} scenes x {test.get('frames_per_scene')} frames, seed {test.get('seed')}),"
         f" unseen test-split instances; {metrics.get('label', '')}; "
         f"mean over {', '.join(metrics.get('classes', []))}.", "",
