@@ -24,7 +24,7 @@ train:
   lr: 1.0e-3
   optimizer: ranger
   epochs: 3
-  steps_per_epoch: 500
+  steps_per_epoch: 300
   anneal_start: 0.72
   grad_clip: 5.0
   num_workers: 0
