@@ -266,18 +266,12 @@ def test_mug_handle_pieces_leave_the_finger_hole_open():
         assert _inside_pieces(hole, pieces).mean() < 0.1
 
 
-def test_revolved_pieces_are_quick_and_reject_a_tiny_budget():
-    import time
-
+def test_revolved_pieces_reject_a_tiny_budget():
+    # (their speed, ~50 ms against V-HACD's 1-2 s, is a benchmark figure: bench/shapes.py)
     from simdata.shapes import mug as mug_module
 
-    params = [shapes.generate("bowl", s).params for s in (0, 1)] + [shapes.generate("mug", 1).params]
-    start = time.perf_counter()
-    for p in params[:2]:
-        bowl_module.convex_pieces(p)
-    mug_module.convex_pieces(params[2])
-    assert (time.perf_counter() - start) / 3 < 1.0  # tens of ms; V-HACD took 1.3-3.6 s a bowl
+    params = [shapes.generate("bowl", 0).params, shapes.generate("mug", 1).params]
     with pytest.raises(ValueError, match="max_pieces"):
         bowl_module.convex_pieces(params[0], max_pieces=3)
     with pytest.raises(ValueError, match="max_pieces"):
-        mug_module.convex_pieces(params[2], max_pieces=6)  # the handle leaves < 4 for the cup
+        mug_module.convex_pieces(params[1], max_pieces=6)  # the handle leaves < 4 for the cup
