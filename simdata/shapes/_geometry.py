@@ -633,3 +633,18 @@ def tube_convex_pieces(rings: np.ndarray, max_sag: float, max_pieces: int = 8) -
     span = float(np.ptp(rings.reshape(-1, 3), axis=0).max())
     tol = _min_tolerance(lambda t: len(_greedy_runs(sag, t)), max(max_sag, 1e-9), 4.0 * span, max_pieces)
     return [_hull(rings[a : b + 1].reshape(-1, 3)) for a, b in _greedy_runs(sag, tol)]
+
+
+def revolved_cup_pieces(floor_ry, outer_ry, inner_ry, lip_ry, *, sections: int, max_pieces: int,
+                        inset: float) -> list[trimesh.Trimesh]:
+    """:func:`revolved_shell_pieces` of a cup-like profile (bowl, mug) whose lip polyline runs from
+    the top of the outer wall over the rim to the top of the inner wall: the lip is split at its
+    highest point and each half joins its wall."""
+    lip_ry = np.asarray(lip_ry)
+    top = int(np.argmax(lip_ry[:, 1]))
+    return revolved_shell_pieces(
+        np.asarray(floor_ry),
+        np.concatenate([outer_ry, lip_ry[: top + 1]]),
+        np.concatenate([inner_ry, lip_ry[top + 1:][::-1]]),
+        sections=sections, max_pieces=max_pieces, inset=inset,
+    )

@@ -24,7 +24,7 @@ from simdata.shapes._geometry import (
     paint_faces,
     random_color,
     revolve_y,
-    revolved_shell_pieces,
+    revolved_cup_pieces,
 )
 
 CATEGORY = "bowl"
@@ -160,15 +160,9 @@ def convex_pieces(p: dict, max_pieces: int = _MAX_PIECES) -> list[trimesh.Trimes
     while the pieces' chords reach less far into the cavity; the outer side and rim top are exact.
     """
     parts = profile_parts(p)
-    lip = parts["lip"]
-    top = int(np.argmax(lip[:, 1]))  # the lip runs from the outer wall over the top to the inner wall
-    return revolved_shell_pieces(
-        np.concatenate([parts["floor"], parts["foot"]]),
-        np.concatenate([parts["outer"], lip[: top + 1]]),
-        np.concatenate([parts["inner"], lip[top + 1 :][::-1]]),
-        sections=_SECTIONS,
-        max_pieces=max_pieces,
-        inset=min(_INSET_M, 0.4 * p["wall_thickness"]),
+    return revolved_cup_pieces(
+        np.concatenate([parts["floor"], parts["foot"]]), parts["outer"], parts["inner"], parts["lip"],
+        sections=_SECTIONS, max_pieces=max_pieces, inset=min(_INSET_M, 0.4 * p["wall_thickness"]),
     )
 
 

@@ -34,7 +34,7 @@ from simdata.shapes._geometry import (
     paint_faces,
     random_color,
     revolve_y,
-    revolved_shell_pieces,
+    revolved_cup_pieces,
     tube_convex_pieces,
     union_labelled,
 )
@@ -185,15 +185,9 @@ def body_convex_pieces(p: dict, max_pieces: int) -> list[trimesh.Trimesh]:
     (:func:`~simdata.shapes._geometry.revolved_shell_pieces`); the inner side is inset by
     ``_INSET_M`` (at most 40 % of the wall) so that the chords reach less far into the cavity."""
     parts = profile_parts(p)
-    lip = parts["lip"]
-    top = int(np.argmax(lip[:, 1]))  # the lip runs from the outer wall over the top to the inner wall
-    return revolved_shell_pieces(
-        np.concatenate([parts["floor"], parts["base"]]),
-        np.concatenate([parts["outer"], lip[: top + 1]]),
-        np.concatenate([parts["inner"], lip[top + 1 :][::-1]]),
-        sections=_SECTIONS,
-        max_pieces=max_pieces,
-        inset=min(_INSET_M, 0.4 * p["wall_thickness"]),
+    return revolved_cup_pieces(
+        np.concatenate([parts["floor"], parts["base"]]), parts["outer"], parts["inner"], parts["lip"],
+        sections=_SECTIONS, max_pieces=max_pieces, inset=min(_INSET_M, 0.4 * p["wall_thickness"]),
     )
 
 
