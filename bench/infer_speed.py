@@ -12,7 +12,7 @@ detector + sampler would hand them over), on the same inputs, in one run:
 * umeyama - config A2 (``configs/A2.yaml``): encoder on the points and on the category prior,
   deformation + matching heads (NOCS = softmax(A) (P + D)), then per instance Umeyama + RANSAC
   (``solve_pose_from_nocs``, SPD's post-processing); its network part is also timed alone;
-* the same two for ``configs/tiny.yaml`` (and its no-Direct twin).
+* the same two for ``configs/D_cpu.yaml`` (the shipped model) and ``configs/tiny.yaml`` (with their no-Direct twins).
 
 Random weights (speed does not depend on them), random box-surface clouds at ~1 m, categories
 cycling through the six classes. Frames per second = batch / seconds per call (median of
@@ -232,7 +232,8 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="timed calls per measurement (median)")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     ap.add_argument("--devices", nargs="+", default=None, help="default: cpu, and cuda when present")
-    ap.add_argument("--configs", nargs="+", default=["D", "tiny"], choices=["D", "tiny"])
+    ap.add_argument("--configs", nargs="+", default=["D", "D_cpu", "tiny"], choices=["D", "D_cpu", "tiny"],
+                    help="D: paper widths; D_cpu: the shipped model's; tiny: tests'")
     ap.add_argument("--profile", action="store_true", help="profile the full direct path at batch 1")
     ap.add_argument("--options", action="store_true", help="time speed options of the full direct path")
     ap.add_argument("--json", default=None, help="also write the figures as JSON here")
@@ -247,6 +248,8 @@ def main(argv=None) -> int:
     pairs = {"D": (Config.from_yaml(ROOT / "configs" / "D.yaml"), Config.from_yaml(ROOT / "configs" / "A2.yaml"))}
     tiny = Config.from_yaml(ROOT / "configs" / "tiny.yaml")
     pairs["tiny"] = (tiny, no_direct_twin(tiny, "tiny-A2"))
+    shipped = Config.from_yaml(ROOT / "configs" / "D_cpu.yaml")
+    pairs["D_cpu"] = (shipped, no_direct_twin(shipped, "D_cpu-A2"))
     report: dict = {"torch": torch.__version__, "threads": torch.get_num_threads(), "rows": []}
     for device in devices:
         for name in args.configs:
@@ -254,7 +257,7 @@ def main(argv=None) -> int:
     print("\ntargets:")
     ok = True
     for r in report["rows"]:
-        if r["config"] != "D":
+        if r["config"] not in ("D", "D_cpu"):
             continue
         checks = [f"direct/umeyama {r['ratio']:.2f}x (target >= {TARGET_RATIO:.0f}x): "
                   f"{'met' if r['ratio'] >= TARGET_RATIO else 'NOT met'}"]

@@ -44,7 +44,8 @@ from grasp_env import robot as robot_mod
 from grasp_env.robot import FINGER_JOINTS, MAX_OPENING_M, Panda
 from simdata import categories as categories_mod
 from simdata.camera import CAMERA25_K, look_at, scale_intrinsics
-from simdata.scene import MAX_INSTANCES, Scene, SceneConfig, SceneObject, mass_properties, sample_scene
+from simdata.scene import (MAX_INSTANCES, Scene, SceneConfig, SceneObject, convex_body_args, mass_properties,
+                           sample_scene)
 
 CONTROL_MODES = ("grasp", "ee_delta")
 FAILURE_REASONS = ("missed", "slipped", "collision", "unreachable", "physics")
@@ -344,11 +345,9 @@ class CategoryGraspEnv(gym.Env):
         shape = obj.shape
         s = float(shape.scale_m)
         names = self._piece_paths(shape)
-        # One GEOM_MESH per convex piece (pybullet takes each file's convex hull), scaled to metres.
-        col = p.createCollisionShapeArray(
-            shapeTypes=[p.GEOM_MESH] * len(names), fileNames=names, meshScales=[[s, s, s]] * len(names),
-            physicsClientId=c,
-        )
+        # One GEOM_MESH per convex piece (pybullet takes each file's convex hull), scaled to metres,
+        # spread over fixed links in groups of 16 (pybullet's compound limit).
+        shape_args = convex_body_args(c, names, s)
         colors = np.asarray(shape.mesh.visual.face_colors, dtype=np.float64)[:, :4] / 255.0
         vis = p.createVisualShape(
             p.GEOM_MESH, vertices=shape.mesh.vertices.tolist(), indices=shape.mesh.faces.reshape(-1).tolist(),
@@ -362,7 +361,7 @@ class CategoryGraspEnv(gym.Env):
         # createMultiBody takes the link frame's pose (here the metric NOCS frame);
         # getBasePositionAndOrientation returns the inertial frame's (see _pose).
         body = p.createMultiBody(
-            baseMass=mass, baseCollisionShapeIndex=col, baseVisualShapeIndex=vis,
+            baseMass=mass, baseVisualShapeIndex=vis, **shape_args,
             basePosition=T[:3, 3].tolist(), baseOrientation=Rotation.from_matrix(T[:3, :3]).as_quat().tolist(),
             baseInertialFramePosition=com.tolist(),
             baseInertialFrameOrientation=Rotation.from_matrix(evecs).as_quat().tolist(),

@@ -46,6 +46,8 @@ from simdata.shapes import SPLITS, ShapeInstance
 
 #: Most instances a frame may hold (the NOCS loader reads fewer than 20 mask values per frame).
 MAX_INSTANCES = 18
+#: pybullet's limit of children in one compound collision shape (MAX_COMPOUND_COLLISION_SHAPES).
+MAX_COMPOUND_CHILDREN = 16
 LIGHT_TYPES = ("directional", "point", "spot")
 SUPPORT_TYPES = ("table", "floor")
 TEXTURES = ("plain", "wood", "checker", "noise", "tiles")
@@ -661,6 +663,32 @@ def mass_properties(shape: ShapeInstance, density: float | None = None):
     return mass, com, inertia * (mass / vols.sum())
 
 
+def convex_body_args(client: int, piece_files: list[str], scale: float) -> dict[str, Any]:
+    """``p.createMultiBody`` keyword arguments holding every convex piece of an object.
+
+    pybullet keeps at most 16 children in one compound collision shape and silently drops the
+    rest, so the first 16 pieces form the base's compound and each further 16 a fixed link of
+    negligible mass whose frame coincides with the base's link frame (the pieces' own frame).
+    """
+    import pybullet as p
+
+    chunks = [piece_files[i:i + MAX_COMPOUND_CHILDREN] for i in range(0, len(piece_files), MAX_COMPOUND_CHILDREN)]
+    cols = [p.createCollisionShapeArray(shapeTypes=[p.GEOM_MESH] * len(c), fileNames=c,
+                                        meshScales=[[scale] * 3] * len(c), physicsClientId=client)
+            for c in chunks]
+    args: dict[str, Any] = {"baseCollisionShapeIndex": cols[0]}
+    n = len(cols) - 1
+    if n:
+        args.update(
+            linkMasses=[1e-4] * n, linkCollisionShapeIndices=cols[1:], linkVisualShapeIndices=[-1] * n,
+            linkPositions=[[0.0, 0.0, 0.0]] * n, linkOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
+            linkInertialFramePositions=[[0.0, 0.0, 0.0]] * n,
+            linkInertialFrameOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
+            linkParentIndices=[0] * n, linkJointTypes=[p.JOINT_FIXED] * n, linkJointAxis=[[0.0, 0.0, 1.0]] * n,
+        )
+    return args
+
+
 class _Physics:
     """A private pybullet DIRECT client with the support surface and dropped objects."""
 
@@ -700,12 +728,6 @@ class _Physics:
                 f.write("".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in piece.faces))
             names.append(name)
         s = shape.scale_m
-        col = p.createCollisionShapeArray(
-            shapeTypes=[p.GEOM_MESH] * len(names),
-            fileNames=names,
-            meshScales=[[s, s, s]] * len(names),
-            physicsClientId=self.cid,
-        )
         mass, com, inertia = mass_properties(shape)
         evals, evecs = np.linalg.eigh(inertia)
         if np.linalg.det(evecs) < 0:
@@ -713,7 +735,7 @@ class _Physics:
         q_inertial = Rotation.from_matrix(evecs).as_quat()
         body = p.createMultiBody(
             baseMass=mass,
-            baseCollisionShapeIndex=col,
+            **convex_body_args(self.cid, names, s),
             basePosition=pos.tolist(),
             baseOrientation=rot.as_quat().tolist(),
             baseInertialFramePosition=com.tolist(),

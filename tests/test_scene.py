@@ -220,3 +220,30 @@ def test_image_backgrounds_are_drawn_from_the_folder(tmp_path, cache):
                       instances_per_category=2, background="images", background_dir=str(tmp_path))
     seen = {sample_scene(np.random.default_rng(s), "train", cfg, cache).background.path for s in range(6)}
     assert seen <= {str(tmp_path / "a.png"), str(tmp_path / "b.jpg")} and len(seen) == 2
+
+
+def test_bodies_keep_every_convex_piece_beyond_the_compound_limit(tmp_path):
+    """pybullet drops compound children past 16; a bowl has more pieces, spread over fixed links."""
+    import pybullet as pb
+
+    from simdata import shapes
+    from simdata.scene import MAX_COMPOUND_CHILDREN, convex_body_args
+
+    bowl = shapes.generate("bowl", 0)
+    assert len(bowl.collision_parts) > MAX_COMPOUND_CHILDREN
+    names = []
+    for k, piece in enumerate(bowl.collision_parts):
+        names.append(str(tmp_path / f"{k}.obj"))
+        piece.export(names[-1])
+    c = pb.connect(pb.DIRECT)
+    try:
+        body = pb.createMultiBody(baseMass=1.0, **convex_body_args(c, names, bowl.scale_m), physicsClientId=c)
+        links = range(-1, pb.getNumJoints(body, physicsClientId=c))
+        kept = sum(len(pb.getCollisionShapeData(body, link, physicsClientId=c)) for link in links)
+        assert kept == len(bowl.collision_parts)
+        # the pieces stay where they belong: the body's box is the bowl's metric box
+        lo = np.min([pb.getAABB(body, link, physicsClientId=c)[0] for link in links], axis=0)
+        hi = np.max([pb.getAABB(body, link, physicsClientId=c)[1] for link in links], axis=0)
+        np.testing.assert_allclose(hi - lo, bowl.size_m, atol=0.006)
+    finally:
+        pb.disconnect(c)
