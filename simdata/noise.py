@@ -41,6 +41,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from simdata._config import from_dict
 from scipy import ndimage
 
 __all__ = [
@@ -66,14 +68,7 @@ _DEPTH_COMPONENTS = (
 
 
 def _from_dict(cls, values: dict):
-    if not isinstance(values, dict):
-        raise ValueError(f"{cls.__name__}.from_dict expects a dict, got {type(values).__name__}")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown field(s) {unknown}; known: {sorted(names)}")
-    kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-    return cls(**kwargs)
+    return from_dict(cls, values, cls.__name__)
 
 
 def _check_range(name: str, value, lo: float, hi: float, lo_open=False, hi_open=False):

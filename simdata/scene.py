@@ -40,6 +40,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from simdata import categories
+from simdata._config import from_dict
 from simdata import shapes as shapes_mod
 from simdata.camera import check_intrinsics, look_at
 from simdata.shapes import SPLITS, ShapeInstance
@@ -281,13 +282,7 @@ class SceneConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "SceneConfig":
         """Build from a mapping (e.g. parsed YAML); unknown keys raise ``ValueError``."""
-        if not isinstance(d, dict):
-            raise ValueError(f"scene config must be a mapping, got {type(d).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown scene config key(s) {unknown}; known: {sorted(known)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        return from_dict(cls, d, "scene config")
 
     @classmethod
     def from_yaml(cls, path: str | os.PathLike) -> "SceneConfig":

@@ -29,14 +29,7 @@ from typing import Any
 
 import yaml
 
-
-def _check_keys(cls, data: dict, where: str) -> None:
-    if not isinstance(data, dict):
-        raise ValueError(f"{where}: expected a mapping, got {type(data).__name__}")
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; known keys are {sorted(known)}")
+from simdata._config import check_keys as _check_keys
 
 
 def _tuple_of_ints(value, where: str) -> tuple[int, ...]:
