@@ -29,7 +29,6 @@ one of ``FAILURE_REASONS``; a physics blow-up ends the episode with ``info["phys
 """
 from __future__ import annotations
 
-import os
 import shutil
 import tempfile
 from dataclasses import replace
@@ -45,7 +44,7 @@ from grasp_env.robot import FINGER_JOINTS, MAX_OPENING_M, Panda
 from simdata import categories as categories_mod
 from simdata.camera import CAMERA25_K, look_at, scale_intrinsics
 from simdata.scene import (MAX_INSTANCES, Scene, SceneConfig, SceneObject, convex_body_args, mass_properties,
-                           sample_scene)
+                           sample_scene, write_piece_files)
 
 CONTROL_MODES = ("grasp", "ee_delta")
 FAILURE_REASONS = ("missed", "slipped", "collision", "unreachable", "physics")
@@ -327,17 +326,7 @@ class CategoryGraspEnv(gym.Env):
     def _piece_paths(self, shape) -> list[str]:
         key = shape.instance_id
         if key not in self._piece_files:
-            names = []
-            for k, piece in enumerate(shape.collision_parts):
-                name = os.path.join(self._tmpdir, f"{key}_{k}.obj")
-                text = "".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in piece.vertices)
-                text += "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in piece.faces)
-                tmp = name + ".tmp"
-                with open(tmp, "w") as f:
-                    f.write(text)
-                os.replace(tmp, name)
-                names.append(name)
-            self._piece_files[key] = names
+            self._piece_files[key] = write_piece_files(shape, self._tmpdir, key)
         return self._piece_files[key]
 
     def _add_object(self, obj: SceneObject, friction: float) -> int:

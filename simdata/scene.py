@@ -658,6 +658,21 @@ def mass_properties(shape: ShapeInstance, density: float | None = None):
     return mass, com, inertia * (mass / vols.sum())
 
 
+def write_piece_files(shape: ShapeInstance, folder: str, prefix: str) -> list[str]:
+    """One small OBJ per convex piece of ``shape`` (NOCS frame) in ``folder``: pybullet builds its
+    compound collision shapes from mesh files (see :func:`convex_body_args`)."""
+    from simdata.nocs_io import atomic_write_bytes
+
+    names = []
+    for k, piece in enumerate(shape.collision_parts):
+        name = os.path.join(folder, f"{prefix}_{k}.obj")
+        text = "".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in piece.vertices)
+        text += "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in piece.faces)
+        atomic_write_bytes(name, text.encode())
+        names.append(name)
+    return names
+
+
 def convex_body_args(client: int, piece_files: list[str], scale: float) -> dict[str, Any]:
     """``p.createMultiBody`` keyword arguments holding every convex piece of an object.
 
@@ -714,14 +729,8 @@ class _Physics:
     def add(self, shape: ShapeInstance, rot: Rotation, pos: np.ndarray, friction: float) -> int:
         p = self.p
         # pybullet builds a compound of convex hulls from mesh files; one small OBJ per piece.
-        names = []
-        for piece in shape.collision_parts:
-            name = os.path.join(self.tmpdir, f"piece{self._files}.obj")
-            self._files += 1
-            with open(name, "w") as f:
-                f.write("".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in piece.vertices))
-                f.write("".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in piece.faces))
-            names.append(name)
+        names = write_piece_files(shape, self.tmpdir, f"piece{self._files}")
+        self._files += 1
         s = shape.scale_m
         mass, com, inertia = mass_properties(shape)
         evals, evecs = np.linalg.eigh(inertia)
