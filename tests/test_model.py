@@ -234,6 +234,22 @@ def test_bad_inputs_raise_clear_value_errors():
         SSPPose(tiny(Config.from_yaml(CONFIGS / "A2.yaml"))).forward_pose(batch["points"], batch["category"])
 
 
+@pytest.mark.parametrize("row", ["A1", "A2", "A3", "B1", "B2", "C"])
+def test_cpu_ablation_rows_differ_from_d_cpu_only_in_the_switches(row):
+    """configs/<row>_cpu.yaml: the paper row's switches on D_cpu's widths, points and schedule, so
+    the CPU ablation compares components under one budget."""
+    paper, cpu, d_cpu = (Config.from_yaml(CONFIGS / f"{n}.yaml").to_dict() for n in (row, f"{row}_cpu", "D_cpu"))
+    switches = {("model", "direct"), ("model", "prior"), ("model", "sym_recon"), ("loss", "sym_loss"),
+                ("loss", "removal")}
+    for section in ("model", "loss", "train"):
+        for key, value in cpu[section].items():
+            if (section, key) in switches:
+                assert value == paper[section][key], (section, key)
+            else:
+                assert value == d_cpu[section][key], (section, key)
+    assert cpu["name"] == f"{row}_cpu"
+
+
 def test_config_yaml_round_trip_and_validation(tmp_path):
     cfg = Config.from_yaml(CONFIGS / "C.yaml")
     assert (cfg.model.direct, cfg.model.prior, cfg.loss.sym_loss, cfg.model.sym_recon, cfg.loss.removal) == \
