@@ -30,6 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-steps", type=int, default=None,
                     help="stop after this many optimiser steps in total (schedule unchanged)")
     ap.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.pt")
+    ap.add_argument("--init", default=None, metavar="CKPT",
+                    help="start from this checkpoint's weights (fresh optimiser and schedule)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                     help="override a config value, e.g. train.lr=1e-3 (repeatable)")
     ap.add_argument("--seed", type=int, default=None, help="shorthand for --set train.seed=S")
@@ -64,7 +66,7 @@ def main(argv=None) -> int:
         cfg = load_config(args.config, overrides)
         ratio = parse_ratio(args.ratio) if args.ratio is not None else None
         options = TrainOptions(
-            data=args.data, out=args.out, ratio=ratio, max_steps=args.max_steps, resume=args.resume,
+            data=args.data, out=args.out, ratio=ratio, max_steps=args.max_steps, resume=args.resume, init=args.init,
             num_workers=args.num_workers, device=args.device, log_every=args.log_every,
             ckpt_every=args.ckpt_every, real_source=args.real_source, augment=not args.no_augment,
             mask_mode=args.mask_mode, depth=args.depth, prior=args.prior, progress=not args.no_progress,

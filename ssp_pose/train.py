@@ -83,6 +83,8 @@ class TrainOptions:
         max_steps: stop once this many optimiser steps are done in total (the schedule still
             spans ``train.epochs * train.steps_per_epoch``); None = the whole schedule.
         resume: continue from ``out/last.pt``.
+        init: start from the model weights of this checkpoint (``final.pt``/``last.pt`` of a run
+            with the same model config) with a fresh optimiser and schedule: a warm restart.
         num_workers: DataLoader workers; None = ``train.num_workers``.
         device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``.
         log_every: steps per row of ``log.csv`` (each row is the mean over those steps).
@@ -102,6 +104,7 @@ class TrainOptions:
     ratio: Sequence[int] | None = None
     max_steps: int | None = None
     resume: bool = False
+    init: str | os.PathLike | None = None
     num_workers: int | None = None
     device: str = "auto"
     log_every: int = 10
@@ -123,6 +126,8 @@ class TrainOptions:
         for root in self.data:
             if not Path(root).is_dir():
                 raise ValueError(f"--data {root}: not a directory")
+        if self.init is not None and not Path(self.init).is_file():
+            raise ValueError(f"--init {self.init}: no such checkpoint file")
         if self.ratio is None:
             self.ratio = DEFAULT_RATIO if len(self.data) == 2 else (1,)
         self.ratio = tuple(self.ratio)
@@ -163,6 +168,8 @@ class TrainOptions:
         d["data"] = [str(Path(p).resolve()) for p in self.data]
         d["ratio"] = list(self.ratio)
         d["prior"] = None if self.prior is None else str(Path(self.prior).resolve())
+        if self.init is not None:  # absent without --init: older runs resume as before
+            d["init"] = str(Path(self.init).resolve())
         return d
 
 
@@ -454,6 +461,21 @@ class TrainResult:
     model: torch.nn.Module | None = None
 
 
+def _init_weights(path, cfg: Config, device) -> dict:
+    """The model weights of checkpoint ``path`` (fp16 shipped ones cast back), checked against ``cfg``."""
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unreadable file
+        raise ValueError(f"--init {path}: not a readable checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+        raise ValueError(f"--init {path}: not an ssp_pose checkpoint (no 'model' and 'config')")
+    diff = _config_diff(cfg.to_dict()["model"], ckpt["config"].get("model", {}))
+    if diff:
+        raise ValueError(f"--init {path}: its model config differs ({'; '.join(diff)})")
+    reference = SSPPose(cfg).state_dict()
+    return {k: v.to(reference[k].dtype) if k in reference else v for k, v in ckpt["model"].items()}
+
+
 def train(cfg: Config, options: TrainOptions) -> TrainResult:
     """Train ``cfg`` on ``options.data`` into ``options.out`` (see the module docstring).
 
@@ -505,6 +527,8 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
         torch.manual_seed(int(np.random.SeedSequence([tc.seed, dd.rank]).generate_state(1)[0]))
     optimizer = build_optimizer(model, tc)
     step = 0
+    if options.init is not None and not options.resume:
+        model.load_state_dict(_init_weights(options.init, cfg, device))
     if options.resume:
         ckpt = torch.load(last_path, map_location=device, weights_only=False)
         if ckpt.get("version") != CHECKPOINT_VERSION:

@@ -284,6 +284,28 @@ def test_two_roots_mixed(data_root, tmp_path):
     assert (run / "final.pt").is_file() and (run / "last.pt").is_file()
 
 
+def test_init_warm_starts_from_a_checkpoint(straight_run, tmp_path, capsys):
+    """--init loads a run's weights into a fresh schedule: one warm step lands next to the old
+    weights (far nearer than a fresh initialisation); a checkpoint of another model config is refused."""
+    run_a, args = straight_run
+    run_b = tmp_path / "warm"
+    assert cli(*args, "--out", run_b, "--init", run_a / "final.pt", "--max-steps", 1) == 0
+    a = torch.load(run_a / "final.pt", weights_only=False)["model"]
+    b = torch.load(run_b / "final.pt", weights_only=False)
+    assert b["step"] == 1 and a.keys() == b["model"].keys()
+    assert json.loads((run_b / "run.json").read_text())["init"] == str((run_a / "final.pt").resolve())
+    torch.manual_seed(0)
+    fresh = SSPPose(load_config(run_a / "config.yaml")).state_dict()
+    dist = lambda m: sum(float((m[k].float() - a[k].float()).norm()) for k in a if a[k].is_floating_point())  # noqa: E731
+    assert 0 < dist(b["model"]) < 0.1 * dist(fresh)
+    capsys.readouterr()
+    assert cli(*args, "--out", tmp_path / "x", "--init", run_a / "final.pt", "--set", "model.dropout=0.3") == 2
+    msg = capsys.readouterr().err
+    assert "--init" in msg and "model config differs" in msg and "dropout" in msg
+    assert cli(*args, "--out", tmp_path / "y", "--init", tmp_path / "none.pt") == 2
+    assert "no such checkpoint file" in capsys.readouterr().err
+
+
 def test_bad_input(data_root, tmp_path, capsys, straight_run):
     base = ["--config", TINY, "--out", tmp_path / "run", "--no-progress"]
 
