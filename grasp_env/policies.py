@@ -23,9 +23,14 @@ from scipy.spatial.transform import Rotation
 
 from grasp_env.env import WORKSPACE_HIGH, WORKSPACE_LOW
 from grasp_env.planner import GraspPlanner, PlanResult, mug_body_to_box
+from grasp_env.refine import refine_pose
 from grasp_env.robot import MAX_OPENING_M, matrix_to_quat
 from simdata import categories
 from simdata.camera import backproject
+from simdata.prior import load_prior
+
+#: Depth refinement of the ssp policy's estimate: none, or the prior fit of grasp_env.refine.
+REFINE_MODES = ("none", "icp")
 
 
 def _planner_from_info(info: dict) -> GraspPlanner:
@@ -182,10 +187,14 @@ class SSPPosePolicy(_PlannerPolicy):
     """
 
     def __init__(self, checkpoint: str | None = None, device: str = "cpu", mug_frame: str = "body",
-                 planner: GraspPlanner | None = None, predictor=None):
+                 planner: GraspPlanner | None = None, predictor=None, refine: str = "none"):
         super().__init__(planner)
         if mug_frame not in ("body", "box"):
             raise ValueError(f"mug_frame must be 'body' or 'box', got {mug_frame!r}")
+        if refine not in REFINE_MODES:
+            raise ValueError(f"refine must be one of {REFINE_MODES}, got {refine!r}")
+        self.refine = refine
+        self._prior = load_prior() if refine == "icp" else None
         if predictor is None:
             if checkpoint is None:
                 raise ValueError("SSPPosePolicy needs a checkpoint (or a predictor)")
@@ -213,10 +222,22 @@ class SSPPosePolicy(_PlannerPolicy):
         t = T[:3, :3] @ np.asarray(pred["t"], dtype=np.float64) + T[:3, 3]
         size = np.asarray(pred["size"], dtype=np.float64)
         R = Rotation.from_matrix(R).as_matrix()
+        R_est, t_est, size_est = (mug_body_to_box(R, t, size) if category == "mug" and self.mug_frame == "body"
+                                  else (R, t, size))
+        refined = None
+        if self.refine == "icp":
+            pts = observed_points_world(obs, target)
+            refined = refine_pose(category, R, t, size, pts, self._prior[class_id - 1],
+                                  support_z=info["table_top_z_m"], viewpoint=obs["camera_pose"][:3, 3])
+            R, t, size = refined.R, refined.t, refined.size
         if category == "mug" and self.mug_frame == "body":
             R, t, size = mug_body_to_box(R, t, size)
         action, meta = self._plan(info, category, R, t, size, obstacles)
         meta["score"] = float(pred.get("score", 1.0))
+        meta["estimate_R"], meta["estimate_t"], meta["estimate_size"] = R_est, t_est, size_est
+        if refined is not None:
+            meta["refine"] = {"accepted": refined.accepted, "cost": refined.cost,
+                              "cost_initial": refined.cost_initial, "yaw_deg": refined.yaw_deg}
         return action, meta
 
 
@@ -224,7 +245,7 @@ POLICIES = ("gt", "ssp", "heuristic", "noisy")
 
 
 def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float = 0.0, noise_trans_cm: float = 0.0,
-                noise_size_frac: float = 0.0, seed: int = 0, device: str = "cpu"):
+                noise_size_frac: float = 0.0, seed: int = 0, device: str = "cpu", refine: str = "none"):
     """A policy by name (``POLICIES``)."""
     if name == "gt":
         return GroundTruthPolicy()
@@ -235,5 +256,5 @@ def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float =
     if name == "ssp":
         if not checkpoint:
             raise ValueError("the ssp policy needs a checkpoint (--checkpoint)")
-        return SSPPosePolicy(checkpoint, device=device)
+        return SSPPosePolicy(checkpoint, device=device, refine=refine)
     raise ValueError(f"unknown policy {name!r}: expected one of {POLICIES}")

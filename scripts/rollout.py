@@ -2,6 +2,7 @@
 
     python scripts/rollout.py --policy gt --episodes 10 --seed 0 --out out/grasp_gt
     python scripts/rollout.py --policy ssp --checkpoint ckpt.pt --episodes 10 --out out/grasp_ssp
+    python scripts/rollout.py --policy ssp --refine icp --episodes 10 --out out/grasp_ssp_icp
     python scripts/rollout.py --policy noisy --noise-rot 10 --noise-trans 1 --episodes 10 --out out/n
     python scripts/rollout.py --policy noisy --sweep --episodes 5 --out out/sweep
 
@@ -10,7 +11,11 @@ category uses seed S + i, so every policy sees the same scenes). Writes ``OUT/su
 (success rate overall and per category with Wilson 95 % intervals, failure reasons, planner
 verdicts, the config), ``OUT/episodes.jsonl`` and a plot (``OUT/success.png``, or ``OUT/sweep.png``
 with ``--sweep``: success against rotation error at zero translation error and against
-translation error at zero rotation error).
+translation error at zero rotation error). Each episode of a pose-driven policy also records the
+errors of the pose the planner used against the ground truth (``rot_err_deg``: the y-axis angle
+for bottle, bowl and can; ``trans_err_cm``; ``size_err``: mean relative error of the three
+extents), and for ``ssp --refine icp`` those of the estimate before the refinement (``est_*``);
+``summary.json`` has their medians per category.
 """
 from __future__ import annotations
 
@@ -31,7 +36,7 @@ import gymnasium as gym  # noqa: E402
 
 import grasp_env  # noqa: E402,F401  (registers the environment)
 from grasp_env.env import FAILURE_REASONS  # noqa: E402
-from grasp_env.policies import POLICIES, make_policy  # noqa: E402
+from grasp_env.policies import POLICIES, REFINE_MODES, _gt_target_and_obstacles, make_policy  # noqa: E402
 from simdata import categories  # noqa: E402
 from simdata.nocs_io import atomic_write_bytes  # noqa: E402
 
@@ -55,6 +60,31 @@ class RolloutConfig:
     image_width: int = 640
     image_height: int = 480
     device: str = "cpu"
+    refine: str = "none"
+
+
+def pose_errors(category: str, R, t, size, gt: tuple) -> dict:
+    """Errors of a box pose (R, t, size) against the ground-truth one ``gt`` = (R, t, size)."""
+    R_gt, t_gt, size_gt = (np.asarray(v, dtype=np.float64) for v in gt)
+    R, t, size = (np.asarray(v, dtype=np.float64) for v in (R, t, size))
+    if categories.is_y_symmetric(category):
+        cos = R[:, 1] @ R_gt[:, 1]
+    else:
+        cos = (np.trace(R @ R_gt.T) - 1) / 2
+    return {"rot_err_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))),
+            "trans_err_cm": float(100 * np.linalg.norm(t - t_gt)),
+            "size_err": float(np.mean(np.abs(size / size_gt - 1)))}
+
+
+def _episode_errors(category: str, meta: dict, info: dict) -> dict:
+    if "pose_R" not in meta:
+        return {}
+    (gt, _) = _gt_target_and_obstacles(info)
+    out = pose_errors(category, meta["pose_R"], meta["pose_t"], meta["pose_size"], gt)
+    if "refine" in meta:
+        est = pose_errors(category, meta["estimate_R"], meta["estimate_t"], meta["estimate_size"], gt)
+        out.update({f"est_{k}": v for k, v in est.items()}, refine_accepted=bool(meta["refine"]["accepted"]))
+    return out
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -93,19 +123,20 @@ def run_episodes(cfg: RolloutConfig, policy_kwargs: dict, log=print) -> list[dic
         env = gym.make("grasp_env/CategoryGrasp-v0", categories=(cat,), num_objects=cfg.num_objects,
                        image_width=cfg.image_width, image_height=cfg.image_height)
         policy = make_policy(cfg.policy, checkpoint=cfg.checkpoint, seed=cfg.seed, device=cfg.device,
-                             **policy_kwargs)
+                             refine=cfg.refine, **policy_kwargs)
         try:
             for i in range(cfg.episodes):
                 t0 = time.perf_counter()
                 obs, info = env.reset(seed=cfg.seed + i)
                 action, meta = policy.act(obs, info)
+                errors = _episode_errors(cat, meta, info)
                 obs, reward, terminated, truncated, info = env.step(action)
                 rec = {
                     "category": cat, "seed": cfg.seed + i, "success": bool(info["success"]),
                     "failure_reason": info["failure_reason"], "lift_height_m": float(info["lift_height_m"]),
                     "planner": meta.get("planner"), "template": meta.get("template"),
                     "physics_error": bool(info["physics_error"]), "wall_s": time.perf_counter() - t0,
-                    **{k: v for k, v in policy_kwargs.items()},
+                    **errors, **{k: v for k, v in policy_kwargs.items()},
                 }
                 records.append(rec)
                 log(f"{cat} seed={rec['seed']} success={rec['success']} reason={rec['failure_reason']} "
@@ -125,6 +156,12 @@ def summarise(records: list[dict]) -> dict:
     reasons = collections.Counter(r["failure_reason"] for r in records if not r["success"])
     out["failure_reasons"] = {k: reasons.get(k, 0) for k in FAILURE_REASONS}
     out["planner_verdicts"] = dict(collections.Counter(str(r["planner"]) for r in records))
+    keys = [k for k in ("rot_err_deg", "trans_err_cm", "size_err", "est_rot_err_deg", "est_trans_err_cm",
+                        "est_size_err") if any(k in r for r in records)]
+    if keys:
+        out["median_pose_errors"] = {
+            c: {k: float(np.median([r[k] for r in rs if k in r])) for k in keys if any(k in r for r in rs)}
+            for c, rs in by_cat.items()}
     return out
 
 
@@ -188,6 +225,9 @@ def parse_args(argv=None) -> RolloutConfig:
     ap.add_argument("--num-objects", default="1,3", help="min,max objects per scene")
     ap.add_argument("--image-size", default="640x480", help="WxH")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--refine", default="none", choices=REFINE_MODES,
+                    help="ssp policy: refine the estimate on the depth image before planning "
+                         "(icp: fit the category prior to the target's points, grasp_env.refine)")
     a = ap.parse_args(argv)
     if a.episodes < 1:
         ap.error("--episodes must be >= 1")
@@ -197,6 +237,8 @@ def parse_args(argv=None) -> RolloutConfig:
             ap.error(f"--categories: unknown category {c!r}; known: {list(categories.NAMES)}")
     if a.sweep and a.policy != "noisy":
         ap.error("--sweep needs --policy noisy")
+    if a.refine != "none" and a.policy != "ssp":
+        ap.error("--refine applies to --policy ssp only")
     try:
         lo, hi = (int(v) for v in a.num_objects.split(","))
         w, h = (int(v) for v in a.image_size.lower().split("x"))
@@ -207,7 +249,7 @@ def parse_args(argv=None) -> RolloutConfig:
 
         a.checkpoint = str(SHIPPED_CHECKPOINT)
     return RolloutConfig(a.policy, a.episodes, a.seed, a.out, cats, a.checkpoint, a.noise_rot, a.noise_trans,
-                         a.noise_size, a.sweep, (lo, hi), w, h, a.device)
+                         a.noise_size, a.sweep, (lo, hi), w, h, a.device, a.refine)
 
 
 def main(argv=None) -> dict:
@@ -238,7 +280,8 @@ def main(argv=None) -> dict:
     if cfg.sweep:
         plot_sweep(summary["sweep"], out / "sweep.png", f"noisy GT poses, {', '.join(cfg.categories)}")
     else:
-        plot_success(summary, out / "success.png", f"policy {cfg.policy}")
+        plot_success(summary, out / "success.png",
+                     f"policy {cfg.policy}" + (f" (refine {cfg.refine})" if cfg.refine != "none" else ""))
     print(json.dumps({k: summary[k] for k in ("success_rate", "ci95", "failure_reasons")}))
     for c, s in summary["per_category"].items():
         print(f"  {c:7s} {s['success_rate']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}] n={s['episodes']}")

@@ -204,6 +204,42 @@ def test_ssp_policy_maps_camera_estimates_to_the_world(category):
         e.close()
 
 
+@pytest.mark.parametrize("category", ["can", "mug"])
+def test_ssp_policy_icp_refinement_keeps_a_true_estimate_and_fixes_an_offset(category):
+    """With --refine icp a true estimate stays within a centimetre, and an estimate 2 cm off and
+    25 % too wide comes back nearer the truth (the prior fitted to the target's depth points)."""
+    e = gym.make(grasp_env.ENV_ID, categories=(category,), **SMALL)
+    try:
+        obs, info = e.reset(seed=0)
+        tgt = _target(info)
+        oracle = _OraclePredictor(info, obs)
+        policy = SSPPosePolicy(predictor=oracle, refine="icp")
+        _, meta = policy.act(obs, info)
+        assert meta["refine"]["cost"] <= meta["refine"]["cost_initial"]
+        assert np.allclose(meta["estimate_t"], tgt["pose_world"][:3, 3], atol=1e-9)
+        assert np.linalg.norm(meta["pose_t"] - tgt["pose_world"][:3, 3]) < 0.01
+
+        class Offset(_OraclePredictor):
+            def predict(self, *a):
+                out = super().predict(*a)
+                cam = self.obs["camera_pose"][:3, :3]
+                out[0]["t"] = out[0]["t"] + cam.T @ np.array([0.015, 0.0, 0.013])  # world offset
+                out[0]["size"] = out[0]["size"] * 1.25
+                return out
+
+        _, meta = SSPPosePolicy(predictor=Offset(info, obs), refine="icp").act(obs, info)
+        t_gt = tgt["pose_world"][:3, 3]
+        before = np.linalg.norm(meta["estimate_t"] - t_gt)
+        after = np.linalg.norm(meta["pose_t"] - t_gt)
+        assert after < 0.6 * before, (before, after)
+        assert np.abs(meta["pose_size"] / tgt["size_m"] - 1).mean() < 0.15
+        with pytest.raises(ValueError, match="refine"):
+            SSPPosePolicy(predictor=oracle, refine="magic")
+        policy.close()
+    finally:
+        e.close()
+
+
 def _rollout_module():
     import importlib.util
     import sys
@@ -239,4 +275,7 @@ def test_rollout_writes_a_consistent_summary(tmp_path):
     assert len(records) == 2 and on_disk["episodes"] == 2
     assert on_disk["success_rate"] == np.mean([r["success"] for r in records]) == summary["success_rate"]
     assert sum(on_disk["failure_reasons"].values()) == sum(not r["success"] for r in records)
+    # the planner's pose is the ground truth: zero pose errors, recorded per episode and as medians
+    assert all(r["rot_err_deg"] < 1e-3 and r["trans_err_cm"] < 1e-6 and r["size_err"] < 1e-9 for r in records)
+    assert on_disk["median_pose_errors"]["can"]["trans_err_cm"] < 1e-6
     assert (tmp_path / "success.png").stat().st_size > 0
