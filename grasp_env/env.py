@@ -74,6 +74,9 @@ class CategoryGraspEnv(gym.Env):
         pregrasp_offset_m, lift_height_m, success_height_m, hold_time_s: grasp execution.
         ik_tolerance_m, ik_tolerance_rad: largest IK residual of a reachable grasp.
         time_step_s: physics step; ``shadows``: render shadows in the camera image.
+        min_target_fraction: the target covers at least this fraction of the image (0.2 % is
+            614 pixels at 640 x 480): the camera is resampled, and the target drawn among the
+            objects it sees, until one does (10 tries; then the most visible object).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -104,6 +107,7 @@ class CategoryGraspEnv(gym.Env):
         ik_tolerance_rad: float = 0.1,
         time_step_s: float = 1.0 / 240.0,
         shadows: bool = True,
+        min_target_fraction: float = 0.002,
     ):
         super().__init__()
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -118,9 +122,12 @@ class CategoryGraspEnv(gym.Env):
                         ("ik_tolerance_m", ik_tolerance_m), ("ik_tolerance_rad", ik_tolerance_rad)):
             if not np.isfinite(v) or v <= 0:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not 0.0 <= min_target_fraction < 1.0:
+            raise ValueError(f"min_target_fraction must be in [0, 1), got {min_target_fraction!r}")
         if lift_height_m < success_height_m:
             raise ValueError(f"lift_height_m ({lift_height_m}) must be >= success_height_m ({success_height_m})")
         self.render_mode = render_mode
+        self.min_target_pixels = int(np.ceil(min_target_fraction * image_width * image_height))
         self.control_mode = control_mode
         self.max_attempts = int(max_attempts)
         self.max_episode_steps = int(max_episode_steps)
@@ -203,17 +210,28 @@ class CategoryGraspEnv(gym.Env):
             if reachable(scene.objects):
                 break
         self._build_sim(scene, rng)
-        # Targets are category objects, never distractors.
+        # Targets are category objects, never distractors, and the camera must see them.
         candidates = reachable(self._scene.objects) or [o for o in self._scene.objects if o.class_id != 0]
-        self.target = candidates[int(rng.integers(len(candidates)))]
+        best = None
+        for _ in range(10):
+            camera = self._sample_camera(rng)
+            frame = self._render(camera)
+            pixels = np.bincount(frame.instance.ravel(), minlength=256)
+            seen = [o for o in candidates if pixels[o.instance_id] >= self.min_target_pixels]
+            if seen:
+                best = (camera, frame, seen[int(rng.integers(len(seen)))])
+                break
+            most = max(candidates, key=lambda o: pixels[o.instance_id])
+            if best is None or pixels[most.instance_id] > best[3]:
+                best = (camera, frame, most, pixels[most.instance_id])
+        self._camera_pose, frame, self.target = best[:3]
         self._target_body = self._bodies[self.target.instance_id]
         self._rest_z = self._com_z(self._target_body)
-        self._camera_pose = self._sample_camera(rng)
         self._attempts = 0
         self._steps = 0
         self._held_s = 0.0
         self._max_lift = 0.0
-        obs = self._observe()
+        obs = self._observe(frame)
         return obs, self._info({})
 
     def step(self, action):
@@ -389,7 +407,8 @@ class CategoryGraspEnv(gym.Env):
     # Observation
     # ---------------------------------------------------------------------------------------
 
-    def _observe(self) -> dict:
+    def _render(self, camera_pose: np.ndarray):
+        """Render the scene as the physics has it now from ``camera_pose``."""
         if self._renderer is None:
             from simdata.render import Renderer  # OSMesa context: created once per environment
 
@@ -397,7 +416,12 @@ class CategoryGraspEnv(gym.Env):
         objects = [SceneObject(o.shape, o.instance_id, self._pose(self._bodies[o.instance_id]))
                    for o in self._scene.objects]
         self._scene = replace(self._scene, objects=objects)
-        frame = self._renderer.render(self._scene, self._camera_pose)
+        return self._renderer.render(self._scene, camera_pose)
+
+    def _observe(self, frame=None) -> dict:
+        """The observation; ``frame``: an already rendered frame of the current state."""
+        if frame is None:
+            frame = self._render(self._camera_pose)
         depth_mm = np.clip(np.round(frame.depth_m * 1000.0), 0, 65535).astype(np.uint16)
         pos, quat = self.robot.grasp_pose()
         return {

@@ -126,9 +126,10 @@ def _side_grasps(name, part, y, width, prior, n_yaw, tilts_deg=(0.0, 35.0, 70.0)
     return out
 
 
-def _top_grasps(name, part, point, width, prior, n_yaw, opening=None):
-    """Top-down (along -y) at ``point`` with the closing axis at n_yaw angles over 180°."""
-    return [_t(name, part, point, [0, -1, 0], [np.cos(th), 0, np.sin(th)], width, prior, opening)
+def _top_grasps(name, part, point, width, prior, n_yaw, opening=None, approach=(0, -1, 0)):
+    """Top-down (along -y; ``approach`` (0, 1, 0): from the bottom) at ``point`` with the closing
+    axis at n_yaw angles over 180°."""
+    return [_t(name, part, point, approach, [np.cos(th), 0, np.sin(th)], width, prior, opening)
             for th in _yaws(n_yaw, full=False)]
 
 
@@ -175,6 +176,8 @@ def category_templates(category: str, size, n_yaw: int = 12) -> list[Template]:
     if cat == "can":
         d_top = min(0.025, 0.3 * sy)
         out += _top_grasps("body_top", "body", [0, h - d_top, 0], diam, 1.0, n_yaw)
+        # A can is nearly the same at both ends: an estimate upside down still gets a grasp from above.
+        out += _top_grasps("body_bottom", "body", [0, -h + d_top, 0], diam, 1.0, n_yaw, approach=(0, 1, 0))
         out += _side_grasps("body_side", "body", 0.0, diam, 0.8, n_yaw)
     elif cat == "bottle":
         cap_w = float(np.clip(0.45 * diam, 0.02, 0.05))

@@ -279,3 +279,19 @@ def test_rollout_writes_a_consistent_summary(tmp_path):
     assert all(r["rot_err_deg"] < 1e-3 and r["trans_err_cm"] < 1e-6 and r["size_err"] < 1e-9 for r in records)
     assert on_disk["median_pose_errors"]["can"]["trans_err_cm"] < 1e-6
     assert (tmp_path / "success.png").stat().st_size > 0
+
+
+def test_the_target_is_always_visible():
+    """The camera is resampled (and the target drawn among what it sees) until the target covers
+    min_target_fraction of the image: a vision policy always has something to look at."""
+    e = gym.make(grasp_env.ENV_ID, categories=("bowl", "mug"), **{**SMALL, "num_objects": (3, 3)})
+    try:
+        need = e.unwrapped.min_target_pixels
+        assert need == int(np.ceil(0.002 * SMALL["image_width"] * SMALL["image_height"]))
+        for seed in range(4):
+            obs, info = e.reset(seed=seed)
+            assert (obs["mask"] == obs["target_id"]).sum() >= need, seed
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="min_target_fraction"):
+        grasp_env.env.CategoryGraspEnv(min_target_fraction=1.5)
