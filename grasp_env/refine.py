@@ -90,6 +90,7 @@ class _Fit:
         self.support_z, self.support_weight = support_z, support_weight
         self.n = len(points)
         self.n_low = max(1, len(model) // 100)  # the lowest 1 % of model points stand for its bottom
+        self.top_z = float(np.percentile(points[:, 2], 99)) if support_z is not None else None
 
     def world(self, x, R0, t0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rotvec, dt, ls = _unpack(x, self.tie_xz)
@@ -108,10 +109,14 @@ class _Fit:
         # soft priors, scaled as if each were a few points' worth of residual
         k = np.sqrt(self.n) * LOSS_SCALE_M
         extra = [k * self.rot_weight * x[:3], k * self.scale_weight * x[6:]]
-        if self.support_z is not None:  # the object rests on the support: its lowest points touch it
+        if self.support_z is not None:
+            # The object rests on the support: its lowest points touch it; and a camera above the
+            # support sees the object's top: its highest points are as high as the observed ones.
             z = (self.model * np.exp(ls)) @ R[2] + t[2]
             low = np.partition(z, self.n_low)[: self.n_low].mean()
-            extra.append([np.sqrt(self.n) * self.support_weight * (low - self.support_z)])
+            high = -np.partition(-z, self.n_low)[: self.n_low].mean()
+            w = np.sqrt(self.n) * self.support_weight
+            extra.append([w * (low - self.support_z), w * (high - self.top_z)])
         return np.concatenate([r, *extra])
 
     def correspondences(self, x, R0, t0) -> np.ndarray:
@@ -162,7 +167,9 @@ def refine_pose(category: str, R, t, size, points: np.ndarray, prior: np.ndarray
         yaw_hypotheses: starting turns about y in degrees (default ``YAW_HYPOTHESES`` or ``(0,)``).
         support_z: height of the surface the object rests on, with +z up in the frame of
             ``points`` (the table top in the world frame): the fit's lowest points are pulled
-            onto it, which fixes the height and the bottom a camera above the table never sees.
+            onto it, which fixes the height and the bottom a camera above the table never sees;
+            and, the camera being above the table, the fit's highest points are pulled to the
+            observed top (99th percentile of the points' z).
         support_weight: strength of that pull (per observed point's worth of residual).
         viewpoint: the camera's position in the frame of ``points``: the model's side visible
             from it (hidden point removal) must be near observed points too, so the fit cannot
