@@ -1,0 +1,71 @@
+"""Print the ablation table (paper Table II layout): our rows from ``scripts/eval.py`` outputs beside
+the paper's REAL275 rows (different data: real images, Mask R-CNN masks, 150 GPU epochs).
+
+    python bench/ablation_table.py A1=out/eval_A1 A2=out/eval_A2 D=out/eval_D
+
+Each ``ROW=DIR`` names a row of Table II and an evaluation folder holding ``metrics.json``; the
+switches (Direct, Prior, ...) are read from the row name's config, ``configs/<ROW>_cpu.yaml`` or
+``configs/<ROW>.yaml``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from ssp_pose.config import Config  # noqa: E402
+
+KEYS = ("IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg5cm", "10deg10cm")
+HEAD = ("IoU50", "IoU75", "5°2cm", "5°5cm", "10°5cm", "10°10cm")
+#: Table II of the paper (REAL275, Mask R-CNN masks), same columns as KEYS.
+PAPER_TABLE_II = {
+    "A1": (82.9, 62.3, 26.9, 34.6, 72.7, 74.3),
+    "A2": (81.1, 48.3, 10.6, 19.8, 55.9, 59.3),
+    "A3": (83.3, 63.7, 27.5, 38.3, 72.0, 73.6),
+    "B1": (83.2, 58.7, 30.5, 41.0, 71.2, 73.3),
+    "B2": (78.3, 64.0, 31.1, 40.5, 74.7, 76.6),
+    "C": (83.1, 66.0, 33.3, 42.1, 76.1, 78.0),
+    "D": (82.3, 66.3, 34.7, 44.6, 77.8, 79.7),
+}
+
+
+def switches(row: str) -> str:
+    for name in (f"{row}_cpu", row):
+        path = REPO / "configs" / f"{name}.yaml"
+        if path.is_file():
+            c = Config.from_yaml(path)
+            flags = (c.model.direct, c.model.prior, c.loss.sym_loss, c.model.sym_recon, c.loss.removal)
+            return " | ".join("✓" if f else "" for f in flags)
+    raise SystemExit(f"error: no configs/{row}_cpu.yaml or configs/{row}.yaml for row {row!r}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("rows", nargs="+", metavar="ROW=DIR")
+    args = ap.parse_args(argv)
+    lines = ["| row | Direct | Prior | Sym. L | Sym. recon | Removal | " + " | ".join(HEAD) + " |",
+             "|---" * (6 + len(HEAD)) + "|"]
+    for spec in args.rows:
+        row, sep, folder = spec.partition("=")
+        if not sep:
+            raise SystemExit(f"error: {spec!r}: expected ROW=DIR")
+        path = Path(folder) / "metrics.json"
+        try:
+            mean = json.loads(path.read_text())["mean"]
+        except (OSError, ValueError, KeyError) as e:
+            raise SystemExit(f"error: {path}: cannot read the mean metrics ({e})")
+        ours = " | ".join(f"{mean[k]:.1f}" for k in KEYS)
+        lines.append(f"| **{row}** ours | {switches(row)} | {ours} |")
+        if row in PAPER_TABLE_II:
+            paper = " | ".join(f"{v:.1f}" for v in PAPER_TABLE_II[row])
+            lines.append(f"| {row} paper (REAL275) | {switches(row)} | {paper} |")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
