@@ -7,7 +7,8 @@
    layout, and a preview image (colour, depth, mask and NOCS side by side for a few frames).
 3. Pose: the shipped SSP-Pose checkpoint evaluated on that set with the NOCS protocol
    (scripts/eval.py: metrics table, precision plots, overlays).
-4. Grasping: a few episodes of the gt, ssp and heuristic policies (scripts/rollout.py).
+4. Grasping: a few episodes of the gt, ssp, ssp + depth refinement (``--refine icp``) and
+   heuristic policies (scripts/rollout.py).
 5. A report folder: OUT/report.md with the metric table, the success table and the plots.
 
     python scripts/demo.py --out out/demo [--per-category 6] [--scenes 4] [--frames 5] [--episodes 1] [--seed 0]
@@ -141,7 +142,7 @@ def write_report(out: Path, metrics: dict | None, rollouts: dict[str, dict], che
             fails = ", ".join(f"{k} {v}" for k, v in s["failure_reasons"].items() if v) or "none"
             lines.append(f"| {policy} | {s['success_rate']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}] "
                          f"(n={s['episodes']}) | " + " | ".join(cells) + f" | {fails} |")
-        lines += [""] + [f"![{p}](rollout_{p}/success.png)" for p in rollouts] + [""]
+        lines += [""] + [f"![{p}](rollout_{p.replace('+', '_')}/success.png)" for p in rollouts] + [""]
     path = out / "report.md"
     nocs_io.atomic_write_bytes(path, "\n".join(lines).encode())
     return path
@@ -177,15 +178,17 @@ def main(argv=None) -> None:
     if checkpoint.exists():
         _script("eval.py", "--checkpoint", checkpoint, "--data", data, "--split", "test", "--out", out / "eval")
         metrics = json.loads((out / "eval" / "metrics.json").read_text())
-        policies.insert(1, "ssp")
+        policies[1:1] = ["ssp", "ssp+icp"]
     else:
         print(f"[pose] no checkpoint at {checkpoint}: skipping the pose evaluation and the ssp policy")
     rollouts = {}
     for policy in policies:
-        extra = ["--checkpoint", checkpoint] if policy == "ssp" else []
-        _script("rollout.py", "--policy", policy, "--episodes", args.episodes, "--seed", args.seed,
-                "--out", out / f"rollout_{policy}", *extra)
-        rollouts[policy] = json.loads((out / f"rollout_{policy}" / "summary.json").read_text())
+        name, _, refine = policy.partition("+")
+        extra = ["--checkpoint", checkpoint] if name == "ssp" else []
+        extra += ["--refine", refine] if refine else []
+        _script("rollout.py", "--policy", name, "--episodes", args.episodes, "--seed", args.seed,
+                "--out", out / f"rollout_{policy.replace('+', '_')}", *extra)
+        rollouts[policy] = json.loads((out / f"rollout_{policy.replace('+', '_')}" / "summary.json").read_text())
     report = write_report(out, metrics, rollouts, checkpoint)
     print(f"[report] {report}")
     print(f"demo output: {out.resolve()}")
