@@ -50,6 +50,20 @@ def training_wall_s(log_csv: Path, batch_size: int) -> float:
     return total
 
 
+def run_chain(run: Path) -> list[Path]:
+    """The run and, for a warm restart (``run.json`` "init"), the runs it started from, oldest first."""
+    chain = [run]
+    while True:
+        init = json.loads((chain[-1] / "run.json").read_text()).get("init")
+        if not init:
+            return chain[::-1]
+        parent = Path(init).parent
+        if parent in chain or not (parent / "run.json").exists() or not (parent / "log.csv").exists():
+            raise SystemExit(f"error: {chain[-1] / 'run.json'}: its --init {init} is not in a run folder "
+                             f"with run.json and log.csv (needed for the model card)")
+        chain.append(parent)
+
+
 def _fmt(v) -> str:
     return f"{v:.1f}" if isinstance(v, (int, float)) else str(v)
 
@@ -79,18 +93,24 @@ def main(argv=None) -> None:
     test = json.loads(test_meta.read_text())["splits"].get(metrics["split"], {}) if test_meta.exists() else {}
     cfg = ckpt["config"]
     n_params = sum(v.numel() for v in ckpt["model"].values())
-    wall = training_wall_s(run / "log.csv", cfg["train"]["batch_size"])
+    chain = run_chain(run)
+    walls = [training_wall_s(r / "log.csv", cfg["train"]["batch_size"]) for r in chain]
+    steps = [int(torch.load(r / "final.pt", map_location="cpu", weights_only=True)["step"]) for r in chain]
+    wall = sum(walls)
+    stages = "; ".join(f"`{r.name}` {n} steps, {w / 3600:.2f} h" for r, n, w in zip(chain, steps, walls))
     lines = [
         f"# Model card: `{args.name}.pt`", "",
         f"SSP-Pose, config `{cfg['name']}` (row D of the paper's Table II: Direct, Prior, Sym. loss, Sym. recon,"
-        " Removal), trained from scratch on synthetic simdata scenes only.", "",
+        " Removal), trained on synthetic simdata scenes only"
+        + (f", in {len(chain)} stages (each a warm restart of the one before: `scripts/train.py --init`)."
+           if len(chain) > 1 else ", from scratch."), "",
         "## Training", "",
         f"- data: {stats['frames']} frames, **{stats['observations']} object observations** of "
         f"**{stats['distinct_shapes']} distinct training-split shapes** (`scripts/generate_scenes.py --seed "
         f"{stats['seed']} --split train`, 640x480, default noise; code {stats['code_version']})",
-        f"- steps: {ckpt.get('step')} of {ckpt.get('total_steps')} at batch {cfg['train']['batch_size']} "
-        f"({ckpt.get('step', 0) * cfg['train']['batch_size']} samples), Ranger lr {cfg['train']['lr']}, "
-        f"flat then cosine from {cfg['train']['anneal_start']:.0%}",
+        f"- steps: {sum(steps)} at batch {cfg['train']['batch_size']} ({sum(steps) * cfg['train']['batch_size']} "
+        f"samples; {stages}), Ranger lr {cfg['train']['lr']}, flat then cosine from "
+        f"{cfg['train']['anneal_start']:.0%} in each stage",
         f"- training time: {wall / 3600:.2f} h (summed from log.csv; data loading included)",
         f"- hardware: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, no GPU"
         f" (torch {torch.__version__})",
@@ -108,7 +128,7 @@ def main(argv=None) -> None:
         lines.append(f"| {name} | " + " | ".join(_fmt(row[m]) if isinstance(row, dict) else "absent" for m in METRICS) + " |")
     lines += ["", "Trained on a 2-core CPU for as long as was practical in one session: far fewer steps than the"
               " paper's 150 epochs x 1000 batches, at a quarter of its width and 256 points; it is a working"
-              " baseline, not a reproduction of the paper's numbers. Continue it with `scripts/train.py --resume`.", ""]
+              " baseline, not a reproduction of the paper's numbers. Continue it with `scripts/train.py --init`.", ""]
     nocs_io.atomic_write_bytes(out / "MODEL_CARD.md", "\n".join(lines).encode())
     print(f"wrote {out / (args.name + '.pt')} and {out / 'MODEL_CARD.md'}")
 

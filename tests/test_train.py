@@ -334,3 +334,25 @@ def test_bad_input(data_root, tmp_path, capsys, straight_run):
     msg = err(*args, "--out", run, "--resume", "--set", "train.lr=0.5")
     assert "config differs" in msg and "train.lr" in msg
     assert not (tmp_path / "run").exists()  # nothing written on bad input
+
+
+def test_ship_model_card_covers_warm_restarts(straight_run, data_root, tmp_path):
+    """ship_model.py on a warm-restarted run: fp16 checkpoint the Predictor loads, and a model card
+    that counts both stages' steps and time."""
+    run_a, args = straight_run
+    run_b = tmp_path / "warm"
+    assert cli(*args, "--out", run_b, "--init", run_a / "final.pt", "--max-steps", 2) == 0
+    ev = tmp_path / "eval"
+    subprocess.run([sys.executable, str(REPO / "scripts" / "eval.py"), "--checkpoint", str(run_b / "final.pt"),
+                    "--data", str(data_root), "--split", "train", "--out", str(ev), "--overlays", "0",
+                    "--threads", "1"], check=True, capture_output=True)
+    out = tmp_path / "ship"
+    subprocess.run([sys.executable, str(REPO / "scripts" / "ship_model.py"), "--run", str(run_b), "--data",
+                    str(data_root), "--eval", str(ev), "--out", str(out)], check=True, capture_output=True)
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "in 2 stages" in card and "- steps: 10 at batch" in card, card
+    assert f"`{run_a.name}` 8 steps" in card and "`warm` 2 steps" in card
+    from ssp_pose.infer import Predictor
+
+    pred = Predictor.from_checkpoint(out / "ssp_pose_d_cpu.pt")
+    assert pred is not None
