@@ -9,7 +9,11 @@ box, to the target's observed points by a robust ICP over a small pose correctio
 log-scale (x and z tied for y-symmetric categories):
 
 * correspondences: each observed point to its nearest model point (the right direction for a
-  partial view: the hidden side of the model is never asked to match anything);
+  partial view: the hidden side of the model is never asked to match anything), and each model
+  point visible from the camera (hidden point removal) to its nearest observed point, so the fit
+  cannot grow where the camera sees nothing;
+* support: with the table height given, the fit's lowest points lie on the table and its highest
+  ones as high as the observed top (a camera above the table sees the top, never the bottom);
 * step: ``scipy.optimize.least_squares`` with a soft-L1 loss (depth outliers and prior/instance
   shape differences do not drag the fit), with weak penalties that keep the rotation and scale
   near the estimate where the view does not constrain them;
