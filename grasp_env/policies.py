@@ -237,7 +237,7 @@ class SSPPosePolicy(_PlannerPolicy):
         meta["estimate_R"], meta["estimate_t"], meta["estimate_size"] = R_est, t_est, size_est
         if refined is not None:
             meta["refine"] = {"accepted": refined.accepted, "cost": refined.cost,
-                              "cost_initial": refined.cost_initial, "yaw_deg": refined.yaw_deg}
+                              "cost_initial": refined.cost_initial, "hypothesis": refined.hypothesis}
         return action, meta
 
 

@@ -17,9 +17,11 @@ log-scale (x and z tied for y-symmetric categories):
 * step: ``scipy.optimize.least_squares`` with a soft-L1 loss (depth outliers and prior/instance
   shape differences do not drag the fit), with weak penalties that keep the rotation and scale
   near the estimate where the view does not constrain them;
-* for categories whose estimate may be off by a quarter or half turn about y (camera, laptop,
-  mug), the fit also starts from the estimate turned by 90, 180 and 270 degrees about y, and the
-  lowest robust cost wins.
+* hypotheses: a category-level estimate is sometimes off by a quarter or half turn (an object
+  lying down taken for standing, a bottle upside down, a laptop or camera turned about y), which
+  no local fit undoes; the fit also starts from the estimate turned by such turns
+  (:data:`HYPOTHESES`), and a turned start wins only when its robust cost is at least
+  ``switch_margin`` (15 %) below the unturned fit's: the estimator's own answer is the default.
 
 The refinement is an option of the ``ssp`` policy (``--refine icp``); with ``--refine none`` the
 planner sees the estimator's pose as it is. Frames: ``p_world = R (c * size / (2 max|c|)) + t``
@@ -38,8 +40,27 @@ from simdata import categories
 
 #: The robust loss's scale (m): residuals beyond it count linearly.
 LOSS_SCALE_M = 0.004
-#: Categories whose estimate is also tried turned about y by a quarter, half and three quarter turn.
-YAW_HYPOTHESES = {"camera": (0.0, 90.0, 180.0, 270.0), "laptop": (0.0, 180.0), "mug": (0.0, 90.0, 180.0, 270.0)}
+#: Turns of the up (y) axis onto every other object axis: (axis, degrees) in the object frame.
+_UP_TURNS = ((None, 0.0), ("x", 180.0), ("x", 90.0), ("x", -90.0), ("z", 90.0), ("z", -90.0))
+#: Starting turns per category, each ((tilt axis, degrees), yaw about y in degrees), applied as
+#: R0 @ R_tilt @ R_y(yaw). y-symmetric categories: the up axis on each of the six axis directions;
+#: cameras and mugs: quarter turns about y (upside-down starts picked wrong cameras, whose prior is
+#: nearly a box); laptops: half turns, upright or upside down.
+HYPOTHESES = {
+    **{c: tuple((turn, 0.0) for turn in _UP_TURNS) for c in ("bottle", "bowl", "can")},
+    **{c: tuple((_UP_TURNS[0], yaw) for yaw in (0.0, 90.0, 180.0, 270.0)) for c in ("camera", "mug")},
+    "laptop": tuple((turn, yaw) for turn in _UP_TURNS[:2] for yaw in (0.0, 180.0)),
+}
+#: Bounds of the fit's correction: rotation vector (rad), translation (m), log-scale.
+_BOUNDS = (np.pi / 2, 0.15, np.log(2.0))
+
+
+def _turn(hypothesis) -> tuple[np.ndarray, str]:
+    (axis, deg), yaw = hypothesis
+    R = np.eye(3) if axis is None else Rotation.from_euler(axis, deg, degrees=True).as_matrix()
+    R = R @ Rotation.from_euler("y", yaw, degrees=True).as_matrix()
+    name = " ".join(p for p in ((f"{axis}{deg:+.0f}" if axis else ""), (f"y{yaw:+.0f}" if yaw else "")) if p)
+    return R, name or "none"
 
 
 @dataclass
@@ -52,7 +73,7 @@ class RefineResult:
     cost: float  # mean robust cost per observed point at the end (m^2 units of the soft-L1 loss)
     cost_initial: float  # the same for the estimate as given
     num_points: int
-    yaw_deg: float  # the hypothesis that won
+    hypothesis: str  # the starting turn that won ("none": the estimate as given; e.g. "x+180 y+90")
     accepted: bool  # False: too few points or the fit got worse; R, t, size are the input
 
 
@@ -144,10 +165,11 @@ class _Fit:
 
     def run(self, R0, t0, iterations: int) -> np.ndarray:
         x = np.zeros(8 if self.tie_xz else 9)
+        hi = np.array([_BOUNDS[0]] * 3 + [_BOUNDS[1]] * 3 + [_BOUNDS[2]] * (len(x) - 6))
         for _ in range(iterations):
             corr = self.correspondences(x, R0, t0)
             sol = least_squares(self.residuals, x, args=(R0, t0, corr), loss="soft_l1", f_scale=LOSS_SCALE_M,
-                                max_nfev=30, x_scale="jac")
+                                max_nfev=30, x_scale="jac", bounds=(-hi, hi))
             step = np.abs(sol.x - x).max()
             x = sol.x
             if step < 1e-5:
@@ -157,7 +179,7 @@ class _Fit:
 
 def refine_pose(category: str, R, t, size, points: np.ndarray, prior: np.ndarray, *, max_points: int = 400,
                 iterations: int = 8, rot_weight: float = 0.3, scale_weight: float = 0.5, seed: int = 0,
-                yaw_hypotheses: tuple[float, ...] | None = None, support_z: float | None = None,
+                hypotheses: tuple | None = None, switch_margin: float = 0.15, support_z: float | None = None,
                 support_weight: float = 5.0, viewpoint=None) -> RefineResult:
     """Refine (R, t, size) of one object by fitting the category prior to its observed points.
 
@@ -168,7 +190,9 @@ def refine_pose(category: str, R, t, size, points: np.ndarray, prior: np.ndarray
         prior: (P, 3) the category's prior points in the NOCS frame (``simdata.prior.load_prior``).
         max_points: observed points used (a seeded random subset of them).
         rot_weight, scale_weight: strength of the soft priors keeping the fit near the estimate.
-        yaw_hypotheses: starting turns about y in degrees (default ``YAW_HYPOTHESES`` or ``(0,)``).
+        hypotheses: starting turns (default ``HYPOTHESES[category]``); each
+            ``((axis or None, degrees), yaw_degrees)``; the first should be the identity.
+        switch_margin: a turned start must beat the unturned fit's cost by this fraction.
         support_z: height of the surface the object rests on, with +z up in the frame of
             ``points`` (the table top in the world frame): the fit's lowest points are pulled
             onto it, which fixes the height and the bottom a camera above the table never sees;
@@ -190,7 +214,7 @@ def refine_pose(category: str, R, t, size, points: np.ndarray, prior: np.ndarray
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     prior = np.asarray(prior, dtype=np.float64).reshape(-1, 3)
-    unchanged = RefineResult(R0, t0, size0, float("nan"), float("nan"), len(pts), 0.0, False)
+    unchanged = RefineResult(R0, t0, size0, float("nan"), float("nan"), len(pts), "none", False)
     if len(pts) < 30:
         return unchanged
     if len(pts) > max_points:
@@ -200,18 +224,18 @@ def refine_pose(category: str, R, t, size, points: np.ndarray, prior: np.ndarray
                None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64).reshape(3))
     x0 = np.zeros(8 if tie else 9)
     cost0 = fit.cost(x0, R0, t0)
-    best = (cost0, None, 0.0, R0)
-    hyps = yaw_hypotheses if yaw_hypotheses is not None else YAW_HYPOTHESES.get(name, (0.0,))
-    for yaw in hyps:
-        Rs = R0 @ Rotation.from_euler("y", yaw, degrees=True).as_matrix()
+    fits = []  # (cost, x, name, starting rotation)
+    for hyp in hypotheses if hypotheses is not None else HYPOTHESES.get(name, (((None, 0.0), 0.0),)):
+        H, label = _turn(hyp)
+        Rs = R0 @ H
         x = fit.run(Rs, t0, iterations)
-        c = fit.cost(x, Rs, t0)
-        if c < best[0]:
-            best = (c, x, yaw, Rs)
-    cost, x, yaw, Rs = best
-    if x is None:
+        fits.append((fit.cost(x, Rs, t0), x, label, Rs))
+    turned = min(fits[1:], key=lambda f: f[0], default=None)
+    best = turned if turned is not None and turned[0] < (1.0 - switch_margin) * fits[0][0] else fits[0]
+    cost, x, label, Rs = best
+    if not cost < cost0:
         unchanged.cost = unchanged.cost_initial = cost0
         return unchanged
     R1, t1, ls = fit.world(x, Rs, t0)
     return RefineResult(Rotation.from_matrix(R1).as_matrix(), t1, size0 * np.exp(ls), cost, cost0, len(pts),
-                        float(yaw), True)
+                        label, True)
