@@ -1,7 +1,7 @@
 """Print the ablation table (paper Table II layout): our rows from ``scripts/eval.py`` outputs beside
 the paper's REAL275 rows (different data: real images, Mask R-CNN masks, 150 GPU epochs).
 
-    python bench/ablation_table.py A1=out/eval_A1 A2=out/eval_A2 D=out/eval_D
+    python scripts/ablation_table.py A1=out/eval_A1 A2=out/eval_A2 D=out/eval_D
 
 Each ``ROW=DIR`` names a row of Table II and an evaluation folder holding ``metrics.json``; the
 switches (Direct, Prior, ...) are read from the row name's config, ``configs/<ROW>_cpu.yaml`` or
