@@ -213,3 +213,19 @@ def test_errors_name_the_file(data, checkpoint, tmp_path, capsys):
     (res / "results_test_00000_0000.pkl").write_bytes(b"not a pickle")
     fails(["--results", str(res), "--out", out], "results_test_00000_0000.pkl")
     fails(["--results", str(tmp_path / "none.pkl"), "--out", out], "none.pkl")
+
+
+def test_ablation_table_prints_ours_beside_the_paper(tmp_path, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("ablation_table", ROOT / "scripts" / "ablation_table.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    keys = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
+    (tmp_path / "metrics.json").write_text(json.dumps({"mean": {k: 12.345 for k in keys}}))
+    assert mod.main([f"A2={tmp_path}"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[2] == "| **A2** ours |  | ✓ |  |  |  | " + " | ".join(["12.3"] * 6) + " |"
+    assert out[3].startswith("| A2 paper (REAL275) |") and "81.1 | 48.3 | 10.6 | 19.8 | 55.9 | 59.3" in out[3]
+    with pytest.raises(SystemExit, match="metrics.json"):
+        mod.main([f"A1={tmp_path / 'none'}"])
