@@ -97,7 +97,9 @@ def main(argv=None) -> None:
     walls = [training_wall_s(r / "log.csv", cfg["train"]["batch_size"]) for r in chain]
     steps = [int(torch.load(r / "final.pt", map_location="cpu", weights_only=True)["step"]) for r in chain]
     wall = sum(walls)
-    stages = "; ".join(f"`{r.name}` {n} steps, {w / 3600:.2f} h" for r, n, w in zip(chain, steps, walls))
+    seeds = [torch.load(r / "final.pt", map_location="cpu", weights_only=True)["config"]["train"]["seed"] for r in chain]
+    stages = "; ".join(f"`{r.name}` {n} steps, seed {sd}, {w / 3600:.2f} h"
+                       for r, n, sd, w in zip(chain, steps, seeds, walls))
     lines = [
         f"# Model card: `{args.name}.pt`", "",
         f"SSP-Pose, config `{cfg['name']}` (row D of the paper's Table II: Direct, Prior, Sym. loss, Sym. recon,"
@@ -126,7 +128,7 @@ def main(argv=None) -> None:
     ]
     for name, row in metrics["per_class"].items():
         lines.append(f"| {name} | " + " | ".join(_fmt(row[m]) if isinstance(row, dict) else "absent" for m in METRICS) + " |")
-    lines += ["", "Trained on a 2-core CPU for as long as was practical in one session: far fewer steps than the"
+    lines += ["", "Trained on a 2-core CPU for as long as was practical: far fewer steps than the"
               " paper's 150 epochs x 1000 batches, at a quarter of its width and 256 points; it is a working"
               " baseline, not a reproduction of the paper's numbers. Continue it with `scripts/train.py --init`.", ""]
     nocs_io.atomic_write_bytes(out / "MODEL_CARD.md", "\n".join(lines).encode())

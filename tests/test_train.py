@@ -351,7 +351,7 @@ def test_ship_model_card_covers_warm_restarts(straight_run, data_root, tmp_path)
                     str(data_root), "--eval", str(ev), "--out", str(out)], check=True, capture_output=True)
     card = (out / "MODEL_CARD.md").read_text()
     assert "in 2 stages" in card and "- steps: 10 at batch" in card, card
-    assert f"`{run_a.name}` 8 steps" in card and "`warm` 2 steps" in card
+    assert f"`{run_a.name}` 8 steps, seed 0" in card and "`warm` 2 steps, seed 0" in card
     from ssp_pose.infer import Predictor
 
     pred = Predictor.from_checkpoint(out / "ssp_pose_d_cpu.pt")
