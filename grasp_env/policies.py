@@ -184,6 +184,8 @@ class SSPPosePolicy(_PlannerPolicy):
         device: torch device string.
         mug_frame: ``"body"`` if the estimator returns SPD's body-centred mug poses (the contract
             of ssp_pose's training data), ``"box"`` if box-centred.
+        refine: ``"none"`` or ``"icp"``: fit the category prior to the target's depth points
+            before planning (:func:`grasp_env.refine.refine_pose`; needs ``mug_frame="body"``).
     """
 
     def __init__(self, checkpoint: str | None = None, device: str = "cpu", mug_frame: str = "body",
@@ -193,6 +195,9 @@ class SSPPosePolicy(_PlannerPolicy):
             raise ValueError(f"mug_frame must be 'body' or 'box', got {mug_frame!r}")
         if refine not in REFINE_MODES:
             raise ValueError(f"refine must be one of {REFINE_MODES}, got {refine!r}")
+        if refine == "icp" and mug_frame != "body":
+            raise ValueError("refine='icp' fits the shipped prior, whose mugs are body-centred: it needs "
+                             "mug_frame='body'")
         self.refine = refine
         self._prior = load_prior() if refine == "icp" else None
         if predictor is None:

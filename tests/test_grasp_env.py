@@ -235,6 +235,8 @@ def test_ssp_policy_icp_refinement_keeps_a_true_estimate_and_fixes_an_offset(cat
         assert np.abs(meta["pose_size"] / tgt["size_m"] - 1).mean() < 0.15
         with pytest.raises(ValueError, match="refine"):
             SSPPosePolicy(predictor=oracle, refine="magic")
+        with pytest.raises(ValueError, match="mug_frame='body'"):
+            SSPPosePolicy(predictor=oracle, refine="icp", mug_frame="box")
         policy.close()
     finally:
         e.close()
