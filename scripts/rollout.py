@@ -39,6 +39,7 @@ from grasp_env.env import FAILURE_REASONS  # noqa: E402
 from grasp_env.policies import POLICIES, REFINE_MODES, _gt_target_and_obstacles, make_policy  # noqa: E402
 from simdata import categories  # noqa: E402
 from simdata.nocs_io import atomic_write_bytes  # noqa: E402
+from ssp_pose.evaluate import rotation_translation_error  # noqa: E402
 
 SWEEP_ROT_DEG = (0.0, 5.0, 10.0, 20.0, 30.0, 45.0)
 SWEEP_TRANS_CM = (0.0, 1.0, 2.0, 3.0, 5.0, 8.0)
@@ -64,16 +65,17 @@ class RolloutConfig:
 
 
 def pose_errors(category: str, R, t, size, gt: tuple) -> dict:
-    """Errors of a box pose (R, t, size) against the ground-truth one ``gt`` = (R, t, size)."""
+    """Errors of a box pose (R, t, size) against the ground-truth one ``gt`` = (R, t, size): the NOCS
+    protocol's rotation (y-axis angle for y-symmetric categories) and translation errors."""
+    def rt(R_, t_):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R_, t_
+        return T
+
     R_gt, t_gt, size_gt = (np.asarray(v, dtype=np.float64) for v in gt)
-    R, t, size = (np.asarray(v, dtype=np.float64) for v in (R, t, size))
-    if categories.is_y_symmetric(category):
-        cos = R[:, 1] @ R_gt[:, 1]
-    else:
-        cos = (np.trace(R @ R_gt.T) - 1) / 2
-    return {"rot_err_deg": float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))),
-            "trans_err_cm": float(100 * np.linalg.norm(t - t_gt)),
-            "size_err": float(np.mean(np.abs(size / size_gt - 1)))}
+    rot, trans = rotation_translation_error(rt(R, t), rt(R_gt, t_gt), category, clip=True)
+    return {"rot_err_deg": rot, "trans_err_cm": trans,
+            "size_err": float(np.mean(np.abs(np.asarray(size, dtype=np.float64) / size_gt - 1)))}
 
 
 def _episode_errors(category: str, meta: dict, info: dict) -> dict:
