@@ -59,10 +59,11 @@ def main(argv=None) -> int:
         except (OSError, ValueError, KeyError) as e:
             raise SystemExit(f"error: {path}: cannot read the mean metrics ({e})")
         ours = " | ".join(f"{mean[k]:.1f}" for k in KEYS)
-        lines.append(f"| **{row}** ours | {switches(row)} | {ours} |")
+        flags = switches(row)
+        lines.append(f"| **{row}** ours | {flags} | {ours} |")
         if row in PAPER_TABLE_II:
             paper = " | ".join(f"{v:.1f}" for v in PAPER_TABLE_II[row])
-            lines.append(f"| {row} paper (REAL275) | {switches(row)} | {paper} |")
+            lines.append(f"| {row} paper (REAL275) | {flags} | {paper} |")
     print("\n".join(lines))
     return 0
 

@@ -186,9 +186,10 @@ def main(argv=None) -> None:
         name, _, refine = policy.partition("+")
         extra = ["--checkpoint", checkpoint] if name == "ssp" else []
         extra += ["--refine", refine] if refine else []
+        folder = out / f"rollout_{policy.replace('+', '_')}"
         _script("rollout.py", "--policy", name, "--episodes", args.episodes, "--seed", args.seed,
-                "--out", out / f"rollout_{policy.replace('+', '_')}", *extra)
-        rollouts[policy] = json.loads((out / f"rollout_{policy.replace('+', '_')}" / "summary.json").read_text())
+                "--out", folder, *extra)
+        rollouts[policy] = json.loads((folder / "summary.json").read_text())
     report = write_report(out, metrics, rollouts, checkpoint)
     print(f"[report] {report}")
     print(f"demo output: {out.resolve()}")

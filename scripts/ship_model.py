@@ -95,9 +95,10 @@ def main(argv=None) -> None:
     n_params = sum(v.numel() for v in ckpt["model"].values())
     chain = run_chain(run)
     walls = [training_wall_s(r / "log.csv", cfg["train"]["batch_size"]) for r in chain]
-    steps = [int(torch.load(r / "final.pt", map_location="cpu", weights_only=True)["step"]) for r in chain]
+    finals = [ckpt if r == run else torch.load(r / "final.pt", map_location="cpu", weights_only=True) for r in chain]
+    steps = [int(c["step"]) for c in finals]
+    seeds = [c["config"]["train"]["seed"] for c in finals]
     wall = sum(walls)
-    seeds = [torch.load(r / "final.pt", map_location="cpu", weights_only=True)["config"]["train"]["seed"] for r in chain]
     stages = "; ".join(f"`{r.name}` {n} steps, seed {sd}, {w / 3600:.2f} h"
                        for r, n, sd, w in zip(chain, steps, seeds, walls))
     lines = [

@@ -461,7 +461,7 @@ class TrainResult:
     model: torch.nn.Module | None = None
 
 
-def _init_weights(path, cfg: Config, device) -> dict:
+def _init_weights(path, cfg: Config, model: torch.nn.Module, device) -> dict:
     """The model weights of checkpoint ``path`` (fp16 shipped ones cast back), checked against ``cfg``."""
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
@@ -472,7 +472,7 @@ def _init_weights(path, cfg: Config, device) -> dict:
     diff = _config_diff(cfg.to_dict()["model"], ckpt["config"].get("model", {}))
     if diff:
         raise ValueError(f"--init {path}: its model config differs ({'; '.join(diff)})")
-    reference = SSPPose(cfg).state_dict()
+    reference = model.state_dict()
     return {k: v.to(reference[k].dtype) if k in reference else v for k, v in ckpt["model"].items()}
 
 
@@ -528,7 +528,7 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
     optimizer = build_optimizer(model, tc)
     step = 0
     if options.init is not None and not options.resume:
-        model.load_state_dict(_init_weights(options.init, cfg, device))
+        model.load_state_dict(_init_weights(options.init, cfg, model, device))
     if options.resume:
         ckpt = torch.load(last_path, map_location=device, weights_only=False)
         if ckpt.get("version") != CHECKPOINT_VERSION:
