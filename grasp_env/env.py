@@ -212,19 +212,19 @@ class CategoryGraspEnv(gym.Env):
         self._build_sim(scene, rng)
         # Targets are category objects, never distractors, and the camera must see them.
         candidates = reachable(self._scene.objects) or [o for o in self._scene.objects if o.class_id != 0]
-        best = None
+        chosen, fallback = None, None  # fallback: (pixels, camera, frame, target) of the most visible
         for _ in range(10):
             camera = self._sample_camera(rng)
             frame = self._render(camera)
             pixels = np.bincount(frame.instance.ravel(), minlength=256)
             seen = [o for o in candidates if pixels[o.instance_id] >= self.min_target_pixels]
             if seen:
-                best = (camera, frame, seen[int(rng.integers(len(seen)))])
+                chosen = (camera, frame, seen[int(rng.integers(len(seen)))])
                 break
             most = max(candidates, key=lambda o: pixels[o.instance_id])
-            if best is None or pixels[most.instance_id] > best[3]:
-                best = (camera, frame, most, pixels[most.instance_id])
-        self._camera_pose, frame, self.target = best[:3]
+            if fallback is None or pixels[most.instance_id] > fallback[0]:
+                fallback = (pixels[most.instance_id], camera, frame, most)
+        self._camera_pose, frame, self.target = chosen or fallback[1:]
         self._target_body = self._bodies[self.target.instance_id]
         self._rest_z = self._com_z(self._target_body)
         self._attempts = 0

@@ -227,16 +227,18 @@ class SSPPosePolicy(_PlannerPolicy):
         t = T[:3, :3] @ np.asarray(pred["t"], dtype=np.float64) + T[:3, 3]
         size = np.asarray(pred["size"], dtype=np.float64)
         R = Rotation.from_matrix(R).as_matrix()
-        R_est, t_est, size_est = (mug_body_to_box(R, t, size) if category == "mug" and self.mug_frame == "body"
-                                  else (R, t, size))
+        def to_box(R, t, size):  # the planner's frame
+            return mug_body_to_box(R, t, size) if category == "mug" and self.mug_frame == "body" else (R, t, size)
+
+        R_est, t_est, size_est = to_box(R, t, size)
         refined = None
         if self.refine == "icp":
             pts = observed_points_world(obs, target)
             refined = refine_pose(category, R, t, size, pts, self._prior[class_id - 1],
                                   support_z=info["table_top_z_m"], viewpoint=obs["camera_pose"][:3, 3])
-            R, t, size = refined.R, refined.t, refined.size
-        if category == "mug" and self.mug_frame == "body":
-            R, t, size = mug_body_to_box(R, t, size)
+            R, t, size = to_box(refined.R, refined.t, refined.size)
+        else:
+            R, t, size = R_est, t_est, size_est
         action, meta = self._plan(info, category, R, t, size, obstacles)
         meta["score"] = float(pred.get("score", 1.0))
         meta["estimate_R"], meta["estimate_t"], meta["estimate_size"] = R_est, t_est, size_est
