@@ -12,8 +12,8 @@ Frames and units:
   world z);
 * camera poses are OpenCV camera-to-world transforms (:mod:`simdata.camera`).
 
-Physics: pybullet in ``p.DIRECT`` mode, one private client per call (disconnected at the end), so
-scenes can be sampled in parallel processes. Each object is one rigid body: a compound of the
+Physics (:class:`simdata.physics.PhysicsWorld`): pybullet in ``p.DIRECT`` mode, one private client
+per call (disconnected at the end), so scenes can be sampled in parallel processes. Each object is one rigid body: a compound of the
 shape's convex ``collision_parts`` (scaled by ``scale_m``) with mass = density x volume and the
 inertia tensor of the convex pieces. Objects are dropped from a few centimetres, mostly upright with
 a small tilt and sometimes in a random orientation, and settled; afterwards objects that left the
@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,32 +41,20 @@ from scipy.spatial.transform import Rotation
 from simdata import categories
 from simdata._config import from_dict
 from simdata import shapes as shapes_mod
-from simdata.camera import check_intrinsics, look_at
+from simdata.camera import check_intrinsics
+# The physics names are re-exported: scene.py held them before simdata.physics existed.
+from simdata.physics import (DENSITY_KG_M3, MASS_RANGE_KG, MAX_COMPOUND_CHILDREN, PhysicsWorld,  # noqa: F401
+                             convex_body_args, mass_properties, sample_hemisphere_pose, write_piece_files)
 from simdata.shapes import SPLITS, ShapeInstance
 
 #: Most instances a frame may hold (the NOCS loader reads fewer than 20 mask values per frame).
 MAX_INSTANCES = 18
-#: pybullet's limit of children in one compound collision shape (MAX_COMPOUND_COLLISION_SHAPES).
-MAX_COMPOUND_CHILDREN = 16
 LIGHT_TYPES = ("directional", "point", "spot")
 SUPPORT_TYPES = ("table", "floor")
 TEXTURES = ("plain", "wood", "checker", "noise", "tiles")
 BACKGROUND_MODES = ("procedural", "images")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
-#: Bulk density (kg/m^3) of each category's *solid* mesh volume. Containers are modelled as solid
-#: or thin-walled meshes by the generators; the values give typical real masses either way after
-#: the clip to ``MASS_RANGE_KG`` (a can of ~0.33 l: ~0.35 kg; a ceramic mug ~0.3 kg).
-DENSITY_KG_M3 = {
-    "bottle": 600.0,
-    "bowl": 1800.0,
-    "camera": 700.0,
-    "can": 800.0,
-    "laptop": 900.0,
-    "mug": 1800.0,
-    "distractor": 600.0,
-}
-MASS_RANGE_KG = (0.02, 3.0)
 _Y_UP_TO_Z_UP = Rotation.from_euler("x", 90, degrees=True)  # NOCS y -> world z
 
 
@@ -627,264 +614,75 @@ def _place(rng, shapes: list[ShapeInstance], support: SupportSurface, config: Sc
     return [(s, rot, pos) for s, rot, pos, _ in out]
 
 
-def mass_properties(shape: ShapeInstance, density: float | None = None):
-    """Mass (kg), centre of mass (3,) and (3, 3) inertia tensor about it, metric NOCS frame.
-
-    The mass is density x the mesh volume (the convex pieces' volume if the mesh is not
-    watertight), clipped to ``MASS_RANGE_KG``; the distribution (centre of mass and inertia) is
-    that of the convex pieces, which are closed by construction.
-    """
-    density = DENSITY_KG_M3.get(shape.category, 600.0) if density is None else density
-    s = shape.scale_m
-    vols, coms, inertias = [], [], []
-    for piece in shape.collision_parts:
-        m = piece.copy()
-        m.apply_scale(s)
-        vol = abs(float(m.volume))
-        if vol <= 0:
-            continue
-        vols.append(vol)
-        coms.append(m.center_mass)
-        inertias.append(np.asarray(m.moment_inertia) * np.sign(m.volume))  # density 1
-    vols = np.array(vols)
-    coms = np.array(coms)
-    com = (vols[:, None] * coms).sum(0) / vols.sum()
-    inertia = np.zeros((3, 3))
-    for vol, c, I in zip(vols, coms, inertias):
-        d = c - com
-        inertia += I + vol * (d @ d * np.eye(3) - np.outer(d, d))  # parallel axis, density 1
-    volume = abs(float(shape.mesh.volume)) * s**3 if shape.mesh.is_watertight else vols.sum()
-    mass = float(np.clip(density * volume, *MASS_RANGE_KG))
-    return mass, com, inertia * (mass / vols.sum())
-
-
-def write_piece_files(shape: ShapeInstance, folder: str, prefix: str) -> list[str]:
-    """One small OBJ per convex piece of ``shape`` (NOCS frame) in ``folder``: pybullet builds its
-    compound collision shapes from mesh files (see :func:`convex_body_args`)."""
-    from simdata.nocs_io import atomic_write_bytes
-
-    names = []
-    for k, piece in enumerate(shape.collision_parts):
-        name = os.path.join(folder, f"{prefix}_{k}.obj")
-        text = "".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in piece.vertices)
-        text += "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in piece.faces)
-        atomic_write_bytes(name, text.encode())
-        names.append(name)
-    return names
-
-
-def convex_body_args(client: int, piece_files: list[str], scale: float) -> dict[str, Any]:
-    """``p.createMultiBody`` keyword arguments holding every convex piece of an object.
-
-    pybullet keeps at most 16 children in one compound collision shape and silently drops the
-    rest, so the first 16 pieces form the base's compound and each further 16 a fixed link of
-    negligible mass whose frame coincides with the base's link frame (the pieces' own frame).
-    """
-    import pybullet as p
-
-    chunks = [piece_files[i:i + MAX_COMPOUND_CHILDREN] for i in range(0, len(piece_files), MAX_COMPOUND_CHILDREN)]
-    cols = [p.createCollisionShapeArray(shapeTypes=[p.GEOM_MESH] * len(c), fileNames=c,
-                                        meshScales=[[scale] * 3] * len(c), physicsClientId=client)
-            for c in chunks]
-    args: dict[str, Any] = {"baseCollisionShapeIndex": cols[0]}
-    n = len(cols) - 1
-    if n:
-        args.update(
-            linkMasses=[1e-4] * n, linkCollisionShapeIndices=cols[1:], linkVisualShapeIndices=[-1] * n,
-            linkPositions=[[0.0, 0.0, 0.0]] * n, linkOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
-            linkInertialFramePositions=[[0.0, 0.0, 0.0]] * n,
-            linkInertialFrameOrientations=[[0.0, 0.0, 0.0, 1.0]] * n,
-            linkParentIndices=[0] * n, linkJointTypes=[p.JOINT_FIXED] * n, linkJointAxis=[[0.0, 0.0, 1.0]] * n,
-        )
-    return args
-
-
-class _Physics:
-    """A private pybullet DIRECT client with the support surface and dropped objects."""
-
-    def __init__(self, support: SupportSurface, config: SceneConfig, tmpdir: str):
-        import pybullet as p
-
-        self.p = p
-        self.cid = p.connect(p.DIRECT)
-        self.tmpdir = tmpdir
-        self.config = config
-        p.setGravity(0, 0, -9.81, physicsClientId=self.cid)
-        p.setPhysicsEngineParameter(
-            fixedTimeStep=config.timestep_s, numSolverIterations=50, physicsClientId=self.cid
-        )
-        half = [support.size_m[0] / 2, support.size_m[1] / 2, support.thickness_m / 2]
-        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=self.cid)
-        self.table = p.createMultiBody(
-            0.0, col, basePosition=[0, 0, support.top_z_m - half[2]], physicsClientId=self.cid
-        )
-        p.changeDynamics(self.table, -1, lateralFriction=support.friction, restitution=0.1,
-                         physicsClientId=self.cid)
-        self.bodies: dict[int, tuple[ShapeInstance, np.ndarray]] = {}  # body -> (shape, T_link_com)
-        self._files = 0
-
-    def close(self):
-        self.p.disconnect(physicsClientId=self.cid)
-
-    def add(self, shape: ShapeInstance, rot: Rotation, pos: np.ndarray, friction: float) -> int:
-        p = self.p
-        # pybullet builds a compound of convex hulls from mesh files; one small OBJ per piece.
-        names = write_piece_files(shape, self.tmpdir, f"piece{self._files}")
-        self._files += 1
-        s = shape.scale_m
-        mass, com, inertia = mass_properties(shape)
-        evals, evecs = np.linalg.eigh(inertia)
-        if np.linalg.det(evecs) < 0:
-            evecs[:, 0] *= -1
-        q_inertial = Rotation.from_matrix(evecs).as_quat()
-        body = p.createMultiBody(
-            baseMass=mass,
-            **convex_body_args(self.cid, names, s),
-            basePosition=pos.tolist(),
-            baseOrientation=rot.as_quat().tolist(),
-            baseInertialFramePosition=com.tolist(),
-            baseInertialFrameOrientation=q_inertial.tolist(),
-            physicsClientId=self.cid,
-        )
-        p.changeDynamics(
-            body, -1,
-            localInertiaDiagonal=np.maximum(evals, 1e-9).tolist(),
-            lateralFriction=friction,
-            # ~1.5 mm rolling-resistance arm for a can: a can on its side rolls a little and stops
-            # within the settle time instead of rolling on (or off the table) for seconds.
-            rollingFriction=0.01 * s,
-            spinningFriction=0.01 * s,
-            restitution=0.1,
-            linearDamping=0.1,
-            angularDamping=0.3,
-            physicsClientId=self.cid,
-        )
-        T_link_com = np.eye(4)
-        T_link_com[:3, :3] = evecs
-        T_link_com[:3, 3] = com
-        self.bodies[body] = (shape, T_link_com)
-        return body
-
-    def remove(self, body: int):
-        self.p.removeBody(body, physicsClientId=self.cid)
-        del self.bodies[body]
-
-    def pose(self, body: int) -> np.ndarray:
-        """World pose of the body's link frame = the metric NOCS frame of its shape."""
-        pos, quat = self.p.getBasePositionAndOrientation(body, physicsClientId=self.cid)
-        T_world_com = np.eye(4)
-        T_world_com[:3, :3] = Rotation.from_quat(quat).as_matrix()
-        T_world_com[:3, 3] = pos
-        T_link_com = self.bodies[body][1]
-        inv = np.eye(4)
-        inv[:3, :3] = T_link_com[:3, :3].T
-        inv[:3, 3] = -T_link_com[:3, :3].T @ T_link_com[:3, 3]
-        T = T_world_com @ inv
-        # Re-orthonormalise: pybullet returns float32-rounded quaternions.
-        T[:3, :3] = Rotation.from_matrix(T[:3, :3]).as_matrix()
-        return T
-
-    def snap_to_support(self, support: SupportSurface, max_gap_m: float = 0.003) -> None:
-        """Move each body resting on the support vertically so its mesh's lowest point lies on it.
-
-        Bullet keeps convex shapes about a collision margin (~1 mm) apart, and the convex pieces
-        only approximate the render mesh; this removes the visible gap. Undone if it would make
-        any body break the rules (e.g. sink into a neighbour).
-        """
-        before = {}
-        for b, (shape, _) in self.bodies.items():
-            T = self.pose(b)
-            v = shape.mesh.vertices * shape.scale_m @ T[:3, :3].T + T[:3, 3]
-            gap = v[:, 2].min() - support.top_z_m
-            if abs(gap) <= max_gap_m:
-                pos, quat = self.p.getBasePositionAndOrientation(b, physicsClientId=self.cid)
-                before[b] = (pos, quat)
-                self.p.resetBasePositionAndOrientation(
-                    b, [pos[0], pos[1], pos[2] - gap], quat, physicsClientId=self.cid)
-        if self.violations(support, check_motion=False):
-            for b, (pos, quat) in before.items():
-                self.p.resetBasePositionAndOrientation(b, pos, quat, physicsClientId=self.cid)
-
-    def speeds(self, body: int) -> tuple[float, float]:
-        lin, ang = self.p.getBaseVelocity(body, physicsClientId=self.cid)
-        return float(np.linalg.norm(lin)), float(np.linalg.norm(ang))
-
-    def settle(self, min_s: float, max_s: float) -> float:
-        """Step until every body is at rest (after ``min_s``) or ``max_s``; simulated seconds."""
-        dt = self.config.timestep_s
-        chunk = max(1, int(round(0.05 / dt)))
-        steps = 0
-        while True:
-            for _ in range(chunk):
-                self.p.stepSimulation(physicsClientId=self.cid)
-            steps += chunk
-            t = steps * dt
-            if t >= max_s or (t >= min_s and all(self.at_rest(b) for b in self.bodies)):
-                return t
-
-    def at_rest(self, body: int) -> bool:
-        lin, ang = self.speeds(body)
-        return lin < 0.005 and ang < 0.05
-
-    def min_distance(self, a: int, b: int, distance: float = 0.0) -> float:
-        """Signed closest distance (m) between two bodies, capped at ``distance``."""
-        pts = self.p.getClosestPoints(a, b, distance, physicsClientId=self.cid)
-        return min((pt[8] for pt in pts), default=distance)
-
-    def violations(self, support: SupportSurface, check_motion: bool = True) -> list[int]:
-        """Bodies that break the scene's rules, the later of an interpenetrating pair."""
-        cfg = self.config
-        bad = []
-        half = np.array(support.size_m) / 2
-        bodies = list(self.bodies)
-        for b in bodies:
-            T = self.pose(b)
-            shape = self.bodies[b][0]
-            v = shape.mesh.vertices * shape.scale_m @ T[:3, :3].T + T[:3, 3]
-            centre = v.mean(axis=0)
-            if np.any(np.abs(centre[:2]) > half) or v[:, 2].min() < support.top_z_m - 0.02:
-                bad.append(b)  # fell off the table
-            elif check_motion and not self.at_rest(b):
+def _violations(world: PhysicsWorld, table: int, support: SupportSurface, config: SceneConfig,
+                check_motion: bool = True) -> list[int]:
+    """Bodies that break the scene's rules, the later of an interpenetrating pair."""
+    bad = []
+    half = np.array(support.size_m) / 2
+    bodies = list(world.shapes)
+    for b in bodies:
+        v = world.world_vertices(b)
+        centre = v.mean(axis=0)
+        if np.any(np.abs(centre[:2]) > half) or v[:, 2].min() < support.top_z_m - 0.02:
+            bad.append(b)  # fell off the table
+        elif check_motion and not world.at_rest(b):
+            bad.append(b)
+        elif world.min_distance(b, table, 0.0) < -config.penetration_tol_m:
+            bad.append(b)
+        elif not config.allow_stacking and world.min_distance(b, table, 0.004) >= 0.004:
+            bad.append(b)  # rests on something other than the table
+    for i, a in enumerate(bodies):
+        for b in bodies[i + 1:]:
+            if a in bad or b in bad:
+                continue
+            if world.min_distance(a, b, 0.0) < -config.penetration_tol_m:
                 bad.append(b)
-            elif self.min_distance(b, self.table, 0.0) < -cfg.penetration_tol_m:
-                bad.append(b)
-            elif not cfg.allow_stacking and self.min_distance(b, self.table, 0.004) >= 0.004:
-                bad.append(b)  # rests on something other than the table
-        for i, a in enumerate(bodies):
-            for b in bodies[i + 1:]:
-                if a in bad or b in bad:
-                    continue
-                if self.min_distance(a, b, 0.0) < -cfg.penetration_tol_m:
-                    bad.append(b)
-        return bad
+    return bad
+
+
+def _snap_to_support(world: PhysicsWorld, table: int, support: SupportSurface, config: SceneConfig,
+                     max_gap_m: float = 0.003) -> None:
+    """Move each body resting on the support vertically so its mesh's lowest point lies on it.
+
+    Bullet keeps convex shapes about a collision margin (~1 mm) apart, and the convex pieces
+    only approximate the render mesh; this removes the visible gap. Undone if it would make
+    any body break the rules (e.g. sink into a neighbour).
+    """
+    before = {}
+    for b in world.shapes:
+        gap = world.world_vertices(b)[:, 2].min() - support.top_z_m
+        if abs(gap) <= max_gap_m:
+            before[b] = world.base_state(b)
+            world.translate(b, (0.0, 0.0, -gap))
+    if _violations(world, table, support, config, check_motion=False):
+        for b, state in before.items():
+            world.restore_base_state(b, state)
 
 
 def _drop_and_settle(rng, wanted: list[ShapeInstance], support: SupportSurface, config: SceneConfig):
     """Drop ``wanted`` and settle; returns ([(shape, pose_world)], simulated s, number removed)."""
     releases = _place(rng, wanted, support, config)
     removed = len(wanted) - len(releases)
-    with tempfile.TemporaryDirectory(prefix="simdata_scene_") as tmp:
-        sim = _Physics(support, config, tmp)
-        try:
-            for shape, rot, pos in releases:
-                sim.add(shape, rot, pos, float(rng.uniform(*config.friction)))
-            sim_s = sim.settle(config.settle_time_s, config.max_settle_time_s)
-            for _ in range(4):
-                bad = sim.violations(support)
-                if not bad:
-                    break
-                for b in bad:
-                    sim.remove(b)
-                removed += len(bad)
-                # what rested on or leaned against a removed object has to settle again
-                sim_s += sim.settle(0.1, config.max_settle_time_s)
-            else:
-                if sim.violations(support):  # never return a scene that breaks the rules
-                    return [], sim_s, removed + len(sim.bodies)
-            sim.snap_to_support(support)
-            placed = [(shape, sim.pose(b)) for b, (shape, _) in sim.bodies.items()]
-        finally:
-            sim.close()
+    with PhysicsWorld(time_step=config.timestep_s, solver_iterations=50) as world:
+        table = world.add_table(support.size_m, support.thickness_m, support.top_z_m,
+                                friction=support.friction, restitution=0.1)
+        for shape, rot, pos in releases:
+            world.add_shape(shape, rot, pos, friction=float(rng.uniform(*config.friction)))
+        sim_s = world.settle(config.settle_time_s, config.max_settle_time_s)
+        for _ in range(4):
+            bad = _violations(world, table, support, config)
+            if not bad:
+                break
+            for b in bad:
+                world.remove(b)
+            removed += len(bad)
+            # what rested on or leaned against a removed object has to settle again
+            sim_s += world.settle(0.1, config.max_settle_time_s)
+        else:
+            if _violations(world, table, support, config):  # never return a scene that breaks the rules
+                return [], sim_s, removed + len(world.shapes)
+        _snap_to_support(world, table, support, config)
+        placed = [(shape, world.object_pose(b)) for b, shape in world.shapes.items()]
     return placed, sim_s, removed
 
 
@@ -904,17 +702,9 @@ def sample_camera_poses(
     centre = (lo + hi) / 2
     poses = []
     for _ in range(int(n)):
-        jitter = rng.normal(size=3)
-        jitter *= config.lookat_jitter_m * rng.uniform() ** (1 / 3) / max(np.linalg.norm(jitter), 1e-12)
-        target = centre + jitter
-        target[2] = max(target[2], scene.support.top_z_m)
-        azimuth = rng.uniform(0, 2 * np.pi)
-        elevation = np.deg2rad(rng.uniform(*config.elevation_deg))
-        distance = rng.uniform(*config.camera_distance_m)
-        direction = np.array(
-            [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
-        )
-        eye = target + distance * direction
-        roll = np.deg2rad(rng.uniform(-config.roll_deg, config.roll_deg))
-        poses.append(look_at(eye, target, up=(0.0, 0.0, 1.0), roll_rad=roll))
+        poses.append(sample_hemisphere_pose(
+            rng, centre, config.camera_distance_m, config.elevation_deg,
+            lookat_jitter_m=config.lookat_jitter_m, roll_deg=config.roll_deg,
+            min_target_z_m=scene.support.top_z_m,
+        ))
     return poses
