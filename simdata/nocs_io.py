@@ -51,6 +51,7 @@ import cv2
 import numpy as np
 
 from simdata import categories
+from simdata.utils import pickles
 
 PathLike = str | os.PathLike
 
@@ -166,15 +167,10 @@ def dumps_pickle(obj: Any) -> bytes:
 
 
 def read_pickle(path: PathLike) -> Any:
-    """Load a pickle; ``ValueError`` naming the file if it is missing or corrupt."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"{path}: file not found")
-    try:
-        with open(path, "rb") as f:
-            return pickle.load(f)
-    except Exception as e:  # unpickling raises many types on corrupt input
-        raise ValueError(f"{path}: corrupt pickle ({type(e).__name__}: {e})") from e
+    """Load a pickle of the formats above (NumPy arrays, scalars and dtypes in builtin containers)
+    with :func:`simdata.utils.pickles.load`: a pickle naming any other global (one that could run
+    code) is refused. ``ValueError`` naming the file if it is missing, corrupt or refused."""
+    return pickles.load(path)
 
 
 def write_pickle(path: PathLike, obj: Any) -> None:

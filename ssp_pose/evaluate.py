@@ -70,7 +70,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import pickle
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,6 +78,7 @@ from typing import Sequence
 import numpy as np
 
 from simdata import categories
+from simdata.utils import pickles
 
 #: Evaluated categories, row order of the AP arrays (row k = class id k + 1; row 6 = mean).
 CLASS_NAMES: tuple[str, ...] = categories.NAMES
@@ -680,15 +680,13 @@ def load_results(folder_or_files) -> list[dict]:
     ``folder_or_files``: a folder (all its ``results_*.pkl``, sorted), a file, or a list of
     either. A pickle holds one dict or a list of dicts (both occur publicly). Every dict is
     validated and coerced (see the module docstring); a missing, unreadable or malformed file
-    raises ValueError naming the file. Pickles run code when loaded: read only trusted files.
+    raises ValueError naming the file. Files are read with the restricted unpickler of
+    :mod:`simdata.utils.pickles` (NumPy arrays and builtin containers only): a pickle that names
+    any other global, one that could run code, is refused with an error naming the file.
     """
     out: list[dict] = []
     for path in _result_files(folder_or_files):
-        try:
-            with open(path, "rb") as f:
-                obj = pickle.load(f)
-        except Exception as e:  # corrupt, truncated, or not a pickle at all
-            raise ValueError(f"{path}: cannot read result pickle ({type(e).__name__}: {e})") from None
+        obj = pickles.load(path)
         if isinstance(obj, dict):
             out.append(normalise_result(obj, str(path)))
         elif isinstance(obj, list):
