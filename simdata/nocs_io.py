@@ -41,7 +41,6 @@ import os
 import pickle
 import pickletools
 import re
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,6 +50,8 @@ import cv2
 import numpy as np
 
 from simdata import categories
+# atomic_write_bytes is simdata.utils.atomic's, re-exported here for compatibility.
+from simdata.utils.atomic import TMP_SUFFIX, atomic_write_bytes, write_temp  # noqa: F401
 from simdata.utils import pickles
 
 PathLike = str | os.PathLike
@@ -77,50 +78,8 @@ FRAME_SUFFIXES = (
 )
 LABEL_KEYS = ("class_ids", "bboxes", "scales", "rotations", "translations", "instance_ids",
               "model_list")
-_TMP_SUFFIX = ".tmp"
 _FRAME_FILE = re.compile(r"^(\d{4})_(.+)$")
-_FRAME_TMP = re.compile(r"^\.(\d{4})_.+\.tmp$")
-
-
-# ----------------------------------------------------------------------------- atomic writing
-
-def _write_temp(path: Path, data: bytes, fsync: bool = False) -> Path:
-    """Write ``data`` to a new hidden temporary file beside ``path``; return its path.
-
-    The file gets the permissions a plain ``open`` would give (mkstemp's are 0600).
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=_TMP_SUFFIX)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return Path(tmp)
-
-
-def atomic_write_bytes(path: PathLike, data: bytes, fsync: bool = False) -> Path:
-    """Write ``data`` to ``path`` atomically: a temporary file in the same folder, then os.replace.
-
-    A reader sees the old file or the new one, never a half-written one (against a killed
-    process); ``fsync=True`` also makes it survive a power cut (checkpoints). Returns ``path``.
-    This is the project's one atomic writer: every module writes through it.
-    """
-    path = Path(path)
-    tmp = _write_temp(path, bytes(data), fsync)
-    try:
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+_FRAME_TMP = re.compile(r"^\.(\d{4})_.+" + re.escape(TMP_SUFFIX) + "$")  # simdata.utils.atomic's temporaries
 
 
 def _encode_png(img: np.ndarray, path: Path) -> bytes:
@@ -554,7 +513,7 @@ def write_frame(scene_dir: PathLike, frame_index: int, record: FrameRecord) -> N
     temps: dict[str, Path] = {}
     try:
         for suffix in FRAME_SUFFIXES:
-            temps[suffix] = _write_temp(Path(f"{prefix}_{suffix}"), payload[suffix])
+            temps[suffix] = write_temp(Path(f"{prefix}_{suffix}"), lambda f, b=payload[suffix]: f.write(b))
         Path(f"{prefix}_meta.txt").unlink(missing_ok=True)
         for suffix in FRAME_SUFFIXES:
             os.replace(temps.pop(suffix), f"{prefix}_{suffix}")

@@ -42,7 +42,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from simdata._config import from_dict
+from simdata.utils.checks import check_bool, check_integer, check_number, check_pair
+from simdata.utils.config import from_dict
 from scipy import ndimage
 
 __all__ = [
@@ -69,25 +70,6 @@ _DEPTH_COMPONENTS = (
 
 def _from_dict(cls, values: dict):
     return from_dict(cls, values, cls.__name__)
-
-
-def _check_range(name: str, value, lo: float, hi: float, lo_open=False, hi_open=False):
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-    ok = ok and np.isfinite(value)
-    if ok:
-        ok = (value > lo if lo_open else value >= lo) and (value < hi if hi_open else value <= hi)
-    if not ok:
-        lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
-        raise ValueError(f"{name} must be a number in {lb}{lo}, {hi}{rb}, got {value!r}")
-
-
-def _check_pair(name: str, value, lo: float, hi: float):
-    if not (isinstance(value, tuple) and len(value) == 2):
-        raise ValueError(f"{name} must be a (min, max) pair, got {value!r}")
-    _check_range(f"{name}[0]", value[0], lo, hi)
-    _check_range(f"{name}[1]", value[1], lo, hi)
-    if value[0] > value[1]:
-        raise ValueError(f"{name} must have min <= max, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -135,32 +117,28 @@ class DepthNoiseConfig:
 
     def __post_init__(self):
         for name in _DEPTH_COMPONENTS:
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise ValueError(f"{name} must be a bool, got {getattr(self, name)!r}")
+            check_bool(getattr(self, name), name)
         for name in ("axial_base_m", "axial_quad_m", "axial_angle_m", "axial_scale",
                      "lateral_base_px", "lateral_angle_px"):
-            _check_range(name, getattr(self, name), 0.0, np.inf, hi_open=True)
-        _check_range("hole_blob_sigma_px", self.hole_blob_sigma_px, 0.0, np.inf, lo_open=True, hi_open=True)
-        _check_range("axial_z0_m", self.axial_z0_m, -np.inf, np.inf, True, True)
-        _check_range("theta_max_deg", self.theta_max_deg, 0.0, 90.0, hi_open=True)
-        _check_range("baseline_m", self.baseline_m, 0.0, np.inf, lo_open=True, hi_open=True)
-        if isinstance(self.subpixel, bool) or not isinstance(self.subpixel, (int, np.integer)) or self.subpixel < 1:
-            raise ValueError(f"subpixel must be an integer >= 1, got {self.subpixel!r}")
-        _check_range("grazing_start_deg", self.grazing_start_deg, 0.0, 90.0)
-        _check_range("grazing_full_deg", self.grazing_full_deg, 0.0, 90.0)
+            check_number(getattr(self, name), name, 0.0)
+        check_number(self.hole_blob_sigma_px, "hole_blob_sigma_px", 0.0, lo_open=True)
+        check_number(self.axial_z0_m, "axial_z0_m")
+        check_number(self.theta_max_deg, "theta_max_deg", 0.0, 90.0, hi_open=True)
+        check_number(self.baseline_m, "baseline_m", 0.0, lo_open=True)
+        check_integer(self.subpixel, "subpixel", lo=1)
+        check_number(self.grazing_start_deg, "grazing_start_deg", 0.0, 90.0)
+        check_number(self.grazing_full_deg, "grazing_full_deg", 0.0, 90.0)
         if not self.grazing_start_deg < self.grazing_full_deg:
             raise ValueError(
                 f"grazing_start_deg ({self.grazing_start_deg}) must be < grazing_full_deg ({self.grazing_full_deg})"
             )
-        _check_range("grazing_max_prob", self.grazing_max_prob, 0.0, 1.0)
-        _check_range("hole_fraction", self.hole_fraction, 0.0, 1.0, hi_open=True)
-        _check_range("flying_min_jump_m", self.flying_min_jump_m, 0.0, np.inf, lo_open=True, hi_open=True)
-        if isinstance(self.flying_width_px, bool) or not isinstance(self.flying_width_px, (int, np.integer)) \
-                or self.flying_width_px < 1:
-            raise ValueError(f"flying_width_px must be an integer >= 1, got {self.flying_width_px!r}")
-        _check_range("flying_prob", self.flying_prob, 0.0, 1.0)
-        _check_range("min_depth_m", self.min_depth_m, 0.0, np.inf, hi_open=True)
-        _check_range("max_depth_m", self.max_depth_m, 0.0, np.inf, lo_open=True, hi_open=True)
+        check_number(self.grazing_max_prob, "grazing_max_prob", 0.0, 1.0)
+        check_number(self.hole_fraction, "hole_fraction", 0.0, 1.0, hi_open=True)
+        check_number(self.flying_min_jump_m, "flying_min_jump_m", 0.0, lo_open=True)
+        check_integer(self.flying_width_px, "flying_width_px", lo=1)
+        check_number(self.flying_prob, "flying_prob", 0.0, 1.0)
+        check_number(self.min_depth_m, "min_depth_m", 0.0)
+        check_number(self.max_depth_m, "max_depth_m", 0.0, lo_open=True)
         if not self.min_depth_m < self.max_depth_m:
             raise ValueError(f"min_depth_m ({self.min_depth_m}) must be < max_depth_m ({self.max_depth_m})")
 
@@ -434,19 +412,15 @@ class MaskPerturbConfig:
 
     def __post_init__(self):
         for name in ("lowres_prob", "dilate_prob", "erode_prob", "shift_prob", "boundary_irregularity"):
-            _check_range(name, getattr(self, name), 0.0, 1.0)
-        if isinstance(self.lowres_size, bool) or not isinstance(self.lowres_size, (int, np.integer)) \
-                or self.lowres_size < 2:
-            raise ValueError(f"lowres_size must be an integer >= 2, got {self.lowres_size!r}")
-        _check_pair("lowres_threshold", self.lowres_threshold, 0.0, 1.0)
+            check_number(getattr(self, name), name, 0.0, 1.0)
+        check_integer(self.lowres_size, "lowres_size", lo=2)
+        object.__setattr__(self, "lowres_threshold", check_pair(self.lowres_threshold, "lowres_threshold", 0.0, 1.0))
         if not (0.0 < self.lowres_threshold[0] and self.lowres_threshold[1] < 1.0):
             raise ValueError(f"lowres_threshold must lie strictly inside (0, 1), got {self.lowres_threshold!r}")
-        _check_pair("dilate_radius_px", self.dilate_radius_px, 0.0, np.inf)
-        _check_pair("erode_radius_px", self.erode_radius_px, 0.0, np.inf)
-        _check_range("boundary_noise_sigma_px", self.boundary_noise_sigma_px, 0.0, np.inf, True, True)
-        if isinstance(self.max_shift_px, bool) or not isinstance(self.max_shift_px, (int, np.integer)) \
-                or self.max_shift_px < 0:
-            raise ValueError(f"max_shift_px must be an integer >= 0, got {self.max_shift_px!r}")
+        object.__setattr__(self, "dilate_radius_px", check_pair(self.dilate_radius_px, "dilate_radius_px", 0.0))
+        object.__setattr__(self, "erode_radius_px", check_pair(self.erode_radius_px, "erode_radius_px", 0.0))
+        check_number(self.boundary_noise_sigma_px, "boundary_noise_sigma_px", 0.0, lo_open=True)
+        check_integer(self.max_shift_px, "max_shift_px", lo=0)
 
     @classmethod
     def from_dict(cls, values: dict) -> "MaskPerturbConfig":

@@ -39,7 +39,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from simdata import categories
-from simdata._config import from_dict
+from simdata.utils.checks import check_integer, check_number, check_pair
+from simdata.utils.config import from_dict
 from simdata import shapes as shapes_mod
 from simdata.camera import check_intrinsics
 # The physics names are re-exported: scene.py held them before simdata.physics existed.
@@ -61,37 +62,6 @@ _Y_UP_TO_Z_UP = Rotation.from_euler("x", 90, degrees=True)  # NOCS y -> world z
 # --------------------------------------------------------------------------------------------
 # Configuration
 # --------------------------------------------------------------------------------------------
-
-
-def _range(value, name: str, lo: float | None = None, hi: float | None = None, integer=False):
-    """Validate a (min, max) pair within [lo, hi]; return it as a tuple."""
-    try:
-        a, b = value
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a (min, max) pair, got {value!r}") from None
-    for v in (a, b):
-        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise ValueError(f"{name} must hold numbers, got {value!r}")
-        if integer and int(v) != v:
-            raise ValueError(f"{name} must hold integers, got {value!r}")
-        if not np.isfinite(v):
-            raise ValueError(f"{name} must be finite, got {value!r}")
-    if a > b:
-        raise ValueError(f"{name}: min {a} > max {b}")
-    if lo is not None and a < lo:
-        raise ValueError(f"{name} must lie within [{lo}, {hi}], got {value!r}")
-    if hi is not None and b > hi:
-        raise ValueError(f"{name} must lie within [{lo}, {hi}], got {value!r}")
-    return (int(a), int(b)) if integer else (float(a), float(b))
-
-
-def _number(value, name: str, lo: float, hi: float, lo_open=False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    if not np.isfinite(value) or value < lo or value > hi or (lo_open and value == lo):
-        bracket = "(" if lo_open else "["
-        raise ValueError(f"{name} must lie within {bracket}{lo}, {hi}], got {value!r}")
-    return float(value)
 
 
 @dataclass
@@ -179,48 +149,45 @@ class SceneConfig:
             if name not in categories.NAMES:
                 raise ValueError(f"categories: unknown category {name!r}; known: {list(categories.NAMES)}")
         self.categories = cats
-        self.num_objects = _range(self.num_objects, "num_objects", 1, 6, integer=True)
-        self.num_distractors = _range(self.num_distractors, "num_distractors", 0, MAX_INSTANCES, True)
+        self.num_objects = check_pair(self.num_objects, "num_objects", 1, 6, integer=True)
+        self.num_distractors = check_pair(self.num_distractors, "num_distractors", 0, MAX_INSTANCES, integer=True)
         if self.num_objects[1] + self.num_distractors[1] > MAX_INSTANCES:
             raise ValueError(
                 f"num_distractors: at most {MAX_INSTANCES} instances per scene, "
                 f"got up to {self.num_objects[1]} objects + {self.num_distractors[1]} distractors"
             )
         for name in ("instances_per_category", "distractor_pool"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
-            setattr(self, name, int(v))
-        self.p_upright = _number(self.p_upright, "p_upright", 0.0, 1.0)
-        self.upright_tilt_deg = _number(self.upright_tilt_deg, "upright_tilt_deg", 0.0, 45.0)
-        self.drop_height_m = _range(self.drop_height_m, "drop_height_m", 0.0, 0.5)
-        self.placement_radius_m = _number(self.placement_radius_m, "placement_radius_m", 0.0, 5.0, True)
+            setattr(self, name, check_integer(getattr(self, name), name, lo=1))
+        self.p_upright = check_number(self.p_upright, "p_upright", 0.0, 1.0)
+        self.upright_tilt_deg = check_number(self.upright_tilt_deg, "upright_tilt_deg", 0.0, 45.0)
+        self.drop_height_m = check_pair(self.drop_height_m, "drop_height_m", 0.0, 0.5)
+        self.placement_radius_m = check_number(self.placement_radius_m, "placement_radius_m", 0.0, 5.0, lo_open=True)
         self.allow_stacking = bool(self.allow_stacking)
-        self.timestep_s = _number(self.timestep_s, "timestep_s", 0.0, 0.02, lo_open=True)
-        self.settle_time_s = _number(self.settle_time_s, "settle_time_s", 0.0, 10.0, lo_open=True)
-        self.max_settle_time_s = _number(self.max_settle_time_s, "max_settle_time_s", 0.0, 30.0, True)
+        self.timestep_s = check_number(self.timestep_s, "timestep_s", 0.0, 0.02, lo_open=True)
+        self.settle_time_s = check_number(self.settle_time_s, "settle_time_s", 0.0, 10.0, lo_open=True)
+        self.max_settle_time_s = check_number(self.max_settle_time_s, "max_settle_time_s", 0.0, 30.0, lo_open=True)
         if self.max_settle_time_s < self.settle_time_s:
             raise ValueError(
                 f"max_settle_time_s ({self.max_settle_time_s}) < settle_time_s ({self.settle_time_s})"
             )
-        self.penetration_tol_m = _number(self.penetration_tol_m, "penetration_tol_m", 0.0, 0.05)
-        self.friction = _range(self.friction, "friction", 0.0, 2.0)
-        self.camera_distance_m = _range(self.camera_distance_m, "camera_distance_m", 0.1, 10.0)
-        self.elevation_deg = _range(self.elevation_deg, "elevation_deg", 1.0, 89.0)
-        self.lookat_jitter_m = _number(self.lookat_jitter_m, "lookat_jitter_m", 0.0, 1.0)
-        self.roll_deg = _number(self.roll_deg, "roll_deg", 0.0, 180.0)
-        self.num_lights = _range(self.num_lights, "num_lights", 1, 8, integer=True)
+        self.penetration_tol_m = check_number(self.penetration_tol_m, "penetration_tol_m", 0.0, 0.05)
+        self.friction = check_pair(self.friction, "friction", 0.0, 2.0)
+        self.camera_distance_m = check_pair(self.camera_distance_m, "camera_distance_m", 0.1, 10.0)
+        self.elevation_deg = check_pair(self.elevation_deg, "elevation_deg", 1.0, 89.0)
+        self.lookat_jitter_m = check_number(self.lookat_jitter_m, "lookat_jitter_m", 0.0, 1.0)
+        self.roll_deg = check_number(self.roll_deg, "roll_deg", 0.0, 180.0)
+        self.num_lights = check_pair(self.num_lights, "num_lights", 1, 8, integer=True)
         types = tuple(self.light_types) if not isinstance(self.light_types, str) else (self.light_types,)
         if not types or any(t not in LIGHT_TYPES for t in types):
             raise ValueError(f"light_types must be a non-empty subset of {LIGHT_TYPES}, got {types!r}")
         self.light_types = types
-        self.light_intensity_scale = _range(self.light_intensity_scale, "light_intensity_scale", 0.0, 100.0)
-        self.ambient = _range(self.ambient, "ambient", 0.0, 1.0)
-        self.light_color_jitter = _number(self.light_color_jitter, "light_color_jitter", 0.0, 1.0)
+        self.light_intensity_scale = check_pair(self.light_intensity_scale, "light_intensity_scale", 0.0, 100.0)
+        self.ambient = check_pair(self.ambient, "ambient", 0.0, 1.0)
+        self.light_color_jitter = check_number(self.light_color_jitter, "light_color_jitter", 0.0, 1.0)
         self.shadows = bool(self.shadows)
         if self.support_type not in SUPPORT_TYPES:
             raise ValueError(f"support_type must be one of {SUPPORT_TYPES}, got {self.support_type!r}")
-        self.table_size_m = _range(self.table_size_m, "table_size_m", 0.2, 10.0)
+        self.table_size_m = check_pair(self.table_size_m, "table_size_m", 0.2, 10.0)
         tex = self.table_textures
         tex = (tex,) if isinstance(tex, str) else tuple(tex)
         if not tex or any(t not in TEXTURES for t in tex):
@@ -237,10 +204,7 @@ class SceneConfig:
                     f"background_dir {self.background_dir!r} holds no images ({', '.join(IMAGE_SUFFIXES)})"
                 )
         for name in ("image_width", "image_height"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 8 <= v <= 8192:
-                raise ValueError(f"{name} must be an integer in [8, 8192], got {v!r}")
-            setattr(self, name, int(v))
+            setattr(self, name, check_integer(getattr(self, name), name, 8, 8192))
         try:
             fx, fy, cx, cy = (float(v) for v in self.intrinsics)
         except (TypeError, ValueError):

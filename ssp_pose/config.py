@@ -29,18 +29,16 @@ from typing import Any
 
 import yaml
 
-from simdata._config import check_keys as _check_keys
+from simdata.utils.atomic import atomic_write_text
+from simdata.utils.checks import check_bool, check_choice, check_integer
+from simdata.utils.config import bounded, check_bounds, check_keys
 
 
-def _tuple_of_ints(value, where: str) -> tuple[int, ...]:
+def _widths(value, where: str) -> tuple[int, ...]:
+    """A non-empty list of positive layer widths, as a tuple."""
     if not isinstance(value, (list, tuple)) or not value:
-        raise ValueError(f"{where}: expected a non-empty list of positive integers, got {value!r}")
-    out = []
-    for v in value:
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            raise ValueError(f"{where}: expected positive integers, got {value!r}")
-        out.append(int(v))
-    return tuple(out)
+        raise ValueError(f"{where} must be a non-empty list of positive integers, got {value!r}")
+    return tuple(check_integer(v, f"{where}[{k}]", lo=1) for k, v in enumerate(value))
 
 
 @dataclass
@@ -56,37 +54,33 @@ class ModelConfig:
     direct: bool = True
     prior: bool = True
     sym_recon: bool = True
-    n_points: int = 1024
-    n_prior_points: int = 1024
-    neighbor_num: int = 10
-    support_num: int = 7
-    pool_rate: int = 4
+    n_points: int = bounded(1024, lo=1, integer=True)
+    n_prior_points: int = bounded(1024, lo=1, integer=True)
+    neighbor_num: int = bounded(10, lo=1, integer=True)
+    support_num: int = bounded(7, lo=1, integer=True)
+    pool_rate: int = bounded(4, lo=1, integer=True)
     gcn_widths: tuple[int, ...] = (128, 128, 256, 256, 512)
     pose_widths: tuple[int, int, int] = (1024, 256, 256)
     recon_widths: tuple[int, ...] = (512, 256, 128)
     deform_widths: tuple[int, ...] = (512, 256)
     match_widths: tuple[int, ...] = (512, 256)
-    dropout: float = 0.2
+    dropout: float = bounded(0.2, lo=0.0, hi=1.0, hi_open=True)
     # Umeyama + RANSAC used by the rows without Direct (NOCS -> camera similarity transform).
-    ransac_iterations: int = 128
-    ransac_inlier_threshold: float | None = None  # NOCS units; None = SPD's 0.1 x NOCS diameter
-    ransac_seed: int = 0
+    ransac_iterations: int = bounded(128, lo=1, integer=True)
+    # NOCS units; None = SPD's 0.1 x NOCS diameter
+    ransac_inlier_threshold: float | None = bounded(None, lo=0.0, lo_open=True, optional=True)
+    ransac_seed: int = bounded(0, lo=0, integer=True)
 
     def __post_init__(self):
+        check_bounds(self, "model.")
+        for name in ("direct", "prior", "sym_recon"):
+            check_bool(getattr(self, name), f"model.{name}")
         for name in ("gcn_widths", "pose_widths", "recon_widths", "deform_widths", "match_widths"):
-            setattr(self, name, _tuple_of_ints(getattr(self, name), f"model.{name}"))
+            setattr(self, name, _widths(getattr(self, name), f"model.{name}"))
         if len(self.gcn_widths) != 5:
             raise ValueError(f"model.gcn_widths: expected 5 widths, got {self.gcn_widths}")
         if len(self.pose_widths) != 3:
             raise ValueError(f"model.pose_widths: expected 3 widths, got {self.pose_widths}")
-        for name in ("direct", "prior", "sym_recon"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"model.{name}: expected true/false, got {getattr(self, name)!r}")
-        for name in ("n_points", "n_prior_points", "neighbor_num", "support_num", "pool_rate",
-                     "ransac_iterations"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                raise ValueError(f"model.{name}: expected a positive integer, got {v!r}")
         if not (self.direct or self.prior):
             raise ValueError("model: at least one of direct and prior must be true "
                              "(without both there is no way to obtain a pose)")
@@ -94,11 +88,6 @@ class ModelConfig:
         if self.n_points // (self.pool_rate ** 2) < 2 or self.n_prior_points // (self.pool_rate ** 2) < 2:
             raise ValueError(f"model: n_points={self.n_points} / n_prior_points={self.n_prior_points} "
                              f"too small for two poolings by {self.pool_rate}")
-        thr = self.ransac_inlier_threshold
-        if thr is not None and (isinstance(thr, bool) or not isinstance(thr, (int, float)) or not thr > 0):
-            raise ValueError(f"model.ransac_inlier_threshold: expected a positive number or null, got {thr!r}")
-        if not 0.0 <= float(self.dropout) < 1.0:
-            raise ValueError(f"model.dropout: expected a value in [0, 1), got {self.dropout!r}")
 
 
 @dataclass
@@ -114,34 +103,28 @@ class LossConfig:
 
     sym_loss: bool = True
     removal: bool = True
-    lambda_pose: float = 8.0
-    lambda_sp: float = 10.0
-    lambda_mask: float = 1.0
-    lambda_recon: float = 1.0
-    lambda_con: float = 1.0
-    corr_wt: float = 1.0
-    cd_wt: float = 5.0
-    entropy_wt: float = 1e-4
-    deform_wt: float = 0.01
-    sym_shape_wt: float = 1.0
-    corr_threshold: float = 0.1
-    n_sym_rotations: int = 30
-    conf_k: float = 13.7
+    lambda_pose: float = bounded(8.0, lo=0.0)
+    lambda_sp: float = bounded(10.0, lo=0.0)
+    lambda_mask: float = bounded(1.0, lo=0.0)
+    lambda_recon: float = bounded(1.0, lo=0.0)
+    lambda_con: float = bounded(1.0, lo=0.0)
+    corr_wt: float = bounded(1.0, lo=0.0)
+    cd_wt: float = bounded(5.0, lo=0.0)
+    entropy_wt: float = bounded(1e-4, lo=0.0)
+    deform_wt: float = bounded(0.01, lo=0.0)
+    sym_shape_wt: float = bounded(1.0, lo=0.0)
+    corr_threshold: float = bounded(0.1, lo=0.0)
+    n_sym_rotations: int = bounded(30, lo=1, integer=True)
+    conf_k: float = bounded(13.7, lo=0.0)
     recon_use_pred_pose: bool = False
 
     def __post_init__(self):
+        check_bounds(self, "loss.")
         for name in ("sym_loss", "removal", "recon_use_pred_pose"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"loss.{name}: expected true/false, got {getattr(self, name)!r}")
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            if f.type in ("float", float):
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                    raise ValueError(f"loss.{f.name}: expected a finite non-negative number, got {v!r}")
-                setattr(self, f.name, float(v))
-        if isinstance(self.n_sym_rotations, bool) or not isinstance(self.n_sym_rotations, int) \
-                or self.n_sym_rotations < 1:
-            raise ValueError(f"loss.n_sym_rotations: expected a positive integer, got {self.n_sym_rotations!r}")
+            check_bool(getattr(self, name), f"loss.{name}")
+
+
+OPTIMIZERS = ("ranger", "adam", "adamw")
 
 
 @dataclass
@@ -150,39 +133,21 @@ class TrainConfig:
     learning rate flat until 72 % of training then cosine-annealed; gradient-norm clip 5 as
     GPV-Pose's ``train.py``. ``steps_per_epoch`` follows GPV-Pose's ``train_steps`` = 1000."""
 
-    batch_size: int = 32
-    lr: float = 1e-4
+    batch_size: int = bounded(32, lo=1, integer=True)
+    lr: float = bounded(1e-4, lo=0.0, lo_open=True)
     optimizer: str = "ranger"
-    weight_decay: float = 0.0
-    epochs: int = 150
-    steps_per_epoch: int = 1000
-    anneal_start: float = 0.72
-    lr_final_factor: float = 0.0
-    grad_clip: float = 5.0
-    num_workers: int = 2
-    seed: int = 0
+    weight_decay: float = bounded(0.0, lo=0.0)
+    epochs: int = bounded(150, lo=1, integer=True)
+    steps_per_epoch: int = bounded(1000, lo=1, integer=True)
+    anneal_start: float = bounded(0.72, lo=0.0, hi=1.0)
+    lr_final_factor: float = bounded(0.0, lo=0.0, hi=1.0)
+    grad_clip: float | None = bounded(5.0, lo=0.0, optional=True)  # None: no clipping
+    num_workers: int = bounded(2, lo=0, integer=True)
+    seed: int = bounded(0, lo=0, integer=True)
 
     def __post_init__(self):
-        for name in ("batch_size", "epochs", "steps_per_epoch"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-                raise ValueError(f"train.{name}: expected a positive integer, got {v!r}")
-        if self.optimizer not in ("ranger", "adam", "adamw"):
-            raise ValueError(f"train.optimizer: expected 'ranger', 'adam' or 'adamw', got {self.optimizer!r}")
-        for name in ("lr", "weight_decay", "anneal_start", "lr_final_factor", "grad_clip"):
-            v = getattr(self, name)
-            if v is None and name == "grad_clip":
-                continue
-            # YAML reads "1e-3" (no dot) as a string: refuse it instead of comparing strings
-            if isinstance(v, (bool, str)) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"train.{name}: expected a number, got {v!r}")
-            setattr(self, name, float(v))
-        if not 0.0 <= self.anneal_start <= 1.0:
-            raise ValueError(f"train.anneal_start: expected a fraction in [0, 1], got {self.anneal_start!r}")
-        if not self.lr > 0:
-            raise ValueError(f"train.lr: expected a positive number, got {self.lr!r}")
-        if self.weight_decay < 0 or (self.grad_clip is not None and self.grad_clip < 0):
-            raise ValueError("train.weight_decay and train.grad_clip must be non-negative")
+        check_bounds(self, "train.")
+        check_choice(self.optimizer, "train.optimizer", OPTIMIZERS)
 
     @property
     def total_steps(self) -> int:
@@ -223,13 +188,13 @@ class Config:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "Config":
-        _check_keys(cls, data, "config")
+        check_keys(cls, data, "config")
         kwargs: dict[str, Any] = {}
         if "name" in data:
             kwargs["name"] = str(data["name"])
         for key, sub in (("model", ModelConfig), ("loss", LossConfig), ("train", TrainConfig)):
             part = data.get(key) or {}
-            _check_keys(sub, part, f"config.{key}")
+            check_keys(sub, part, f"config.{key}")
             kwargs[key] = sub(**part)
         return cls(**kwargs)
 
@@ -260,7 +225,5 @@ class Config:
         """The config as YAML text; written atomically to ``path`` when given."""
         text = yaml.safe_dump(self.to_dict(), sort_keys=False)
         if path is not None:
-            from simdata.nocs_io import atomic_write_bytes
-
-            atomic_write_bytes(path, text.encode("utf-8"))
+            atomic_write_text(path, text)
         return text
