@@ -17,7 +17,7 @@ import numpy as np
 
 SYMMETRY_TYPES = ("none", "rotational", "reflection")
 
-#: Symmetry mirror map of SSP-Pose Eq. 6, as a per-axis sign in the canonical frame.
+#: Symmetry mirror map of SSP-Pose Eq. 5, as a per-axis sign in the canonical frame.
 MIRROR_SIGNS: dict[str, tuple[float, float, float]] = {
     "none": (1.0, 1.0, 1.0),
     "rotational": (-1.0, 1.0, -1.0),
@@ -94,7 +94,7 @@ def is_y_symmetric(category: str | int, handle_visible: bool = True) -> bool:
 
 
 def mirror(points: np.ndarray, sym_type: str) -> np.ndarray:
-    """Apply the symmetry mirror map F_mir (SSP-Pose Eq. 6) to (..., 3) canonical-frame points."""
+    """Apply the symmetry mirror map F_mir (SSP-Pose Eq. 5) to (..., 3) canonical-frame points."""
     if sym_type not in MIRROR_SIGNS:
         raise ValueError(f"unknown symmetry type {sym_type!r}: expected one of {SYMMETRY_TYPES}")
     return np.asarray(points) * np.asarray(MIRROR_SIGNS[sym_type], dtype=np.float64)

@@ -1,8 +1,8 @@
 """Rotation and symmetry geometry on batched torch tensors (differentiable).
 
-Conventions (../shared/CONVENTIONS.md): a camera-frame point is ``p = s R c + t``; the rotation's
+Conventions (docs/CONVENTIONS.md): a camera-frame point is ``p = s R c + t``; the rotation's
 columns are ``r_x = R[:, 0]`` and ``r_y = R[:, 1]``; points are row vectors, so
-``c = (p - t) @ R / s`` for a batch ``(B, N, 3)``. The symmetry mirror map F_mir (Eq. 6) is
+``c = (p - t) @ R / s`` for a batch ``(B, N, 3)``. The symmetry mirror map F_mir (Eq. 5) is
 :data:`simdata.categories.MIRROR_SIGNS`, indexed by ``simdata.categories.SYMMETRY_TYPES``.
 """
 from __future__ import annotations
@@ -23,6 +23,14 @@ SYM_NONE, SYM_ROTATIONAL, SYM_REFLECTION = (categories.SYMMETRY_TYPES.index(s)
 #: (6,) bool, category index 0..5: the category itself is rotationally symmetric about y
 #: (bottle, bowl, can). The mug is symmetric only per frame (handle hidden).
 CATEGORY_IS_ROTATIONAL = torch.tensor([c.symmetry == "rotational" for c in categories.CATEGORIES])
+
+#: (6,) int64, category index 0..5: the symmetry type of the category's *shape* (SYMMETRY_TYPES
+#: index), whatever a frame shows: rotational for bottle, bowl, can; reflection for laptop and
+#: mug (a mug's handle is part of its shape even when a frame hides it); none for camera. The
+#: shape terms (L^SP_sym, Eq. 7) use it; the per-frame ``sym_type`` is for the terms that
+#: depend on what the camera sees (L_recon, L^SP_coor, r_x).
+CATEGORY_SHAPE_SYM = torch.tensor([categories.SYMMETRY_TYPES.index(
+    "reflection" if c.symmetry == "mug" else c.symmetry) for c in categories.CATEGORIES])
 
 
 def _check_vec3(x: torch.Tensor, name: str) -> None:
@@ -108,7 +116,7 @@ def rotation_from_axes(r_x: torch.Tensor, r_y: torch.Tensor, conf_x: torch.Tenso
 
 
 def mirror_signs(sym_type: torch.Tensor) -> torch.Tensor:
-    """(B, 3) per-axis signs of F_mir (Eq. 6) for (B,) int ``sym_type`` (SYMMETRY_TYPES index)."""
+    """(B, 3) per-axis signs of F_mir (Eq. 5) for (B,) int ``sym_type`` (SYMMETRY_TYPES index)."""
     sym_type = torch.as_tensor(sym_type)
     if sym_type.dtype.is_floating_point or ((sym_type < 0) | (sym_type > 2)).any():
         raise ValueError(f"sym_type: expected integers in 0..2 (none, rotational, reflection), got {sym_type}")
@@ -122,7 +130,7 @@ def mirror_points(points: torch.Tensor, sym_type: torch.Tensor) -> torch.Tensor:
 
 def mirror_in_camera(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                      sym_type: torch.Tensor) -> torch.Tensor:
-    """Eq. 7's target ``R F_mir(R^T (p - t)) + t`` for camera-frame (B, N, 3) ``points``.
+    """Eq. 6's target ``R F_mir(R^T (p - t)) + t`` for camera-frame (B, N, 3) ``points``.
 
     R (B, 3, 3), t (B, 3) m, sym_type (B,). The scale cancels (F_mir is linear), so none is needed.
     """

@@ -1,30 +1,44 @@
-"""SSP-Pose training objective (Eq. 10) and its terms, batched torch functions.
+"""SSP-Pose training objective (Eq. 9) and its terms, batched torch functions.
 
     L = λ1 L_pose + λ2 L_SP + λ3 L_mask + λ4 L_recon + λ5 L_con,    λ = (8, 10, 1, 1, 1)
+
+Equation numbers are the paper's own order: (1) C = M (P_prior + D), (2) c_p = R^T (p - t) / L,
+(3) L_con, (4) p_gt = R (L c) + t, (5) F_mir, (6) L_recon, (7) L^SP_sym, (8) L^SP_coor, (9) L.
 
 * L_pose (FS-Net / GPV-Pose, with L1): r_y, r_x (r_x skipped for rotationally symmetric samples),
   their confidences regressed to exp(-k |r - r_gt|^2) (GPV-Pose ``cal_loss_R_con``, k = 13.7),
   translation and size residual.
-* L_SP: with ``sym_loss`` the symmetry-aware coordinate loss (Eq. 9) and the symmetry-aware shape
-  deformation loss (Eq. 8); without, SPD's smooth-L1 correspondence loss on SPD's canonicalised
+* L_SP: with ``sym_loss`` the symmetry-aware coordinate loss (Eq. 8) and the symmetry-aware shape
+  deformation loss (Eq. 7); without, SPD's smooth-L1 correspondence loss on SPD's canonicalised
   NOCS. Both add SPD's other terms: Chamfer of the deformed prior to the instance model, entropy
   of the assignment, L2 regularisation of the deformation (SPD's weights 5, 1e-4, 0.01; the
   coordinate term has SPD's weight 1).
+  - Eq. 8's candidate set: rotations about y for rotationally symmetric samples (the paper lists
+    candidates "according to the symmetry type" and describes only the rotational case; RBP-Pose's
+    ``cal_corr_loss`` uses candidates for rotational samples only). Reflection-symmetric samples
+    (laptops, handle-visible mugs) get the identity alone: the mirror z -> -z is not a proper
+    rotation, so a NOCS map matched to the mirrored target is one no pose can produce.
+  - Eq. 7 takes the symmetry of the category's *shape* (:data:`CATEGORY_SHAPE_SYM`): reflection
+    for every mug, handle hidden or not (GPV-Pose skips handle-hidden mugs, RBP-Pose excludes
+    them); the per-frame type would impose a rotational symmetry the full mug model, handle
+    included, does not have, against the Chamfer term to that model.
 * L_mask: L1 between predicted inlier probability and the GT inlier label.
-* L_recon (Eq. 7): predicted mirrored points against R F_mir(R^T (p - t)) + t.
-* L_con (Eq. 3-4): NOCS implied by the regressed pose against the predicted NOCS. The pose's
+* L_recon (Eq. 6): predicted mirrored points against R F_mir(R^T (p - t)) + t.
+* L_con (Eq. 2-3): NOCS implied by the regressed pose against the predicted NOCS. The pose's
   rotation is ``R_full`` (both regressed axes, confidence-weighted), also for rotationally
   symmetric samples: their ``R`` is built from r_y alone with an arbitrary x, which would pin the
   predicted NOCS to an arbitrary angle about y; with ``R_full`` the unsupervised r_x is free to
-  agree with the NOCS instead.
+  agree with the NOCS instead. ``R_full``'s confidence weights are detached (GPV-Pose): the
+  geometric losses move the axes, the confidences learn only from their own target.
 
 With ``removal`` the point-wise terms of L_SP, L_con and L_recon are taken on GT inliers only
 (``batch["inlier"]``); otherwise L_con and L_recon use all points and the coordinate loss all
 points with a NOCS value (``nocs_valid``; elsewhere the NOCS target is undefined).
 
 Point-wise L1 terms use the L1 norm of the 3-vector (sum over x, y, z) averaged over points, as
-Eq. 7 and 9 write |p - q|; the pose L1 terms average over components (``nn.L1Loss``, GPV-Pose).
+Eq. 6 and 8 write |p - q|; the pose L1 terms average over components (``nn.L1Loss``, GPV-Pose).
 Every point-wise mean is per sample over its selected points, then over the samples that have any.
+Samples follow :class:`simdata.dataset.Sample`.
 """
 from __future__ import annotations
 
@@ -35,7 +49,7 @@ import torch.nn.functional as F
 
 from simdata import categories
 from ssp_pose.config import Config
-from ssp_pose.geometry import (CATEGORY_IS_ROTATIONAL, SYM_NONE, SYM_REFLECTION, SYM_ROTATIONAL,
+from ssp_pose.geometry import (CATEGORY_IS_ROTATIONAL, CATEGORY_SHAPE_SYM, SYM_NONE, SYM_ROTATIONAL,
                                mirror_in_camera, mirror_points, rotation_about_y,
                                spd_canonical_y_rotation)
 
@@ -102,28 +116,23 @@ def chamfer_distance(a: torch.Tensor, b: torch.Tensor, squared: bool = True) -> 
 
 def symmetry_transforms(sym_type: torch.Tensor, n_rotations: int = 30,
                         dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Candidate GT transforms of Eq. 9 in the canonical frame, (B, K, 3, 3), K = max(n, 2).
+    """Candidate GT transforms of Eq. 8 in the canonical frame, (B, K, 3, 3), K = n_rotations.
 
-    rotational: rotations about y by 2 pi k / n, k = 0..n-1; reflection: identity and the mirror
-    z -> -z (F_mir); none: identity. Lists shorter than K are padded with the identity (the min
-    over candidates is unchanged). A candidate NOCS is ``nocs @ T_k``.
+    rotational: rotations about y by 2 pi k / n, k = 0..n-1; reflection and none: the identity
+    alone (a reflection's mirror image is not a pose: see the module docstring). Lists shorter
+    than K are padded with the identity (the min over candidates is unchanged). A candidate
+    NOCS is ``nocs @ T_k``.
     """
     b = sym_type.shape[0]
-    k = max(int(n_rotations), 2)
-    out = torch.eye(3, dtype=torch.float64).expand(b, k, 3, 3).clone()
+    out = torch.eye(3, dtype=torch.float64).expand(b, int(n_rotations), 3, 3).clone()
     theta = 2.0 * math.pi * torch.arange(n_rotations, dtype=torch.float64) / n_rotations
-    rot = rotation_about_y(theta)  # (n, 3, 3)
-    is_rot = (sym_type == SYM_ROTATIONAL).cpu()
-    is_ref = (sym_type == SYM_REFLECTION).cpu()
-    out[is_rot, :n_rotations] = rot
-    mir = torch.diag(torch.tensor(categories.MIRROR_SIGNS["reflection"], dtype=torch.float64))
-    out[is_ref, 1] = mir
+    out[(sym_type == SYM_ROTATIONAL).cpu()] = rotation_about_y(theta)  # (n, 3, 3)
     return out.to(device=sym_type.device, dtype=dtype)
 
 
 def sym_aware_coord_loss(pred_nocs: torch.Tensor, gt_nocs: torch.Tensor, sym_type: torch.Tensor,
                          mask: torch.Tensor | None = None, n_rotations: int = 30):
-    """Symmetry-aware NOCS coordinate loss, Eq. 9, per sample.
+    """Symmetry-aware NOCS coordinate loss, Eq. 8, per sample.
 
     ``min_k mean_p |C_p - (N_gt T_k)_p|_1`` over the candidates of :func:`symmetry_transforms`.
     Args: pred_nocs, gt_nocs (B, N, 3); sym_type (B,); mask (B, N) bool.
@@ -164,12 +173,15 @@ def spd_coord_loss(pred_nocs: torch.Tensor, gt_nocs: torch.Tensor, R_gt: torch.T
     return masked_mean(spd_smooth_l1(pred_nocs - target, threshold).sum(-1), mask)
 
 
-def sym_shape_loss(deformed_prior: torch.Tensor, sym_type: torch.Tensor) -> torch.Tensor:
-    """Symmetry-aware shape deformation loss, Eq. 8: Chamfer distance (squared, as SPD's Chamfer
+def sym_shape_loss(deformed_prior: torch.Tensor, shape_sym: torch.Tensor) -> torch.Tensor:
+    """Symmetry-aware shape deformation loss, Eq. 7: Chamfer distance (squared, as SPD's Chamfer
     and GPV-Pose's ``cal_sym_loss``) between the deformed prior and its F_mir image.
+
+    ``shape_sym`` is the symmetry type of the category's shape (``CATEGORY_SHAPE_SYM[category]``),
+    not the frame's: a handle-hidden mug is still a reflection-symmetric shape.
     Args: (B, M, 3), (B,). Returns (B,) (exactly 0 for samples without symmetry)."""
-    cd = chamfer_distance(deformed_prior, mirror_points(deformed_prior, sym_type))
-    return torch.where(sym_type == SYM_NONE, torch.zeros_like(cd), cd)
+    cd = chamfer_distance(deformed_prior, mirror_points(deformed_prior, shape_sym))
+    return torch.where(shape_sym == SYM_NONE, torch.zeros_like(cd), cd)
 
 
 def assignment_entropy(assign_logits: torch.Tensor) -> torch.Tensor:
@@ -206,7 +218,7 @@ def pose_loss(out: dict, R_gt: torch.Tensor, t_gt: torch.Tensor, size_gt: torch.
 
 def recon_loss(mirrored: torch.Tensor, points: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
                sym_type: torch.Tensor, mask: torch.Tensor | None = None):
-    """Symmetry reconstruction loss, Eq. 7, per sample: mean over points of
+    """Symmetry reconstruction loss, Eq. 6, per sample: mean over points of
     |R F_mir(R^T (p - t)) + t - p_pred|_1. Pass the GT R, t (default in :func:`ssp_pose_loss`)
     or the predicted pose. Args: (B, N, 3) x2, (B, 3, 3), (B, 3), (B,), (B, N).
     Returns (loss (B,), has_points (B,))."""
@@ -215,19 +227,19 @@ def recon_loss(mirrored: torch.Tensor, points: torch.Tensor, R: torch.Tensor, t:
 
 
 def pose_nocs(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """Eq. 3: NOCS implied by a pose, c = R^T (p - t) / L. (B, N, 3), (B, 3, 3), (B, 3), (B,)."""
+    """Eq. 2: NOCS implied by a pose, c = R^T (p - t) / L. (B, N, 3), (B, 3, 3), (B, 3), (B,)."""
     return (points - t[:, None]) @ R / scale[:, None, None]
 
 
 def consistency_loss(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor, size: torch.Tensor,
                      pred_nocs: torch.Tensor, nocs_diagonal: torch.Tensor | None = None,
                      mask: torch.Tensor | None = None):
-    """Geometry-guided consistency loss, Eq. 3-4, per sample: |R^T (p - t) / L - C|_1 averaged
+    """Geometry-guided consistency loss, Eq. 2-3, per sample: |R^T (p - t) / L - C|_1 averaged
     over points, with the predicted pose and size and the predicted NOCS C.
 
     L is the predicted box diagonal ||size|| divided by the diagonal of the instance's box in NOCS
     units, ``nocs_diagonal`` (1 for every category except SPD-relabelled mugs, whose NOCS are
-    ``s0 (c + T0)`` with diagonal s0: contracts.md); None = 1.
+    ``s0 (c + T0)`` with diagonal s0: docs/CONVENTIONS.md); None = 1.
     Args: points (B, N, 3), R (B, 3, 3), t (B, 3), size (B, 3), pred_nocs (B, N, 3), (B,), (B, N).
     Returns (loss (B,), has_points (B,)).
     """
@@ -244,7 +256,7 @@ def ssp_pose_loss(outputs: dict, batch: dict, config: Config) -> dict[str, torch
 
     Args:
         outputs: :meth:`ssp_pose.model.SSPPose.forward`'s dict.
-        batch: collated Dataset samples (contracts.md); used keys: ``points, category, sym_type,
+        batch: collated :class:`simdata.dataset.Sample` dicts; used keys: ``points, category, sym_type,
             R, t, size`` (direct), ``nocs, nocs_valid, model, nocs_size`` (prior), ``inlier``
             (removal).
         config: the run's :class:`~ssp_pose.config.Config`.
@@ -289,7 +301,8 @@ def ssp_pose_loss(outputs: dict, batch: dict, config: Config) -> dict[str, torch
             per, has, _ = sym_aware_coord_loss(outputs["nocs"], nocs_gt, sym_type, coord_mask,
                                                lc.n_sym_rotations)
             terms["sp_coord"] = lc.corr_wt * _batch_mean(per, has)
-            terms["sp_sym_shape"] = lc.sym_shape_wt * sym_shape_loss(outputs["deformed_prior"], sym_type).mean()
+            shape_sym = CATEGORY_SHAPE_SYM.to(category.device)[category]
+            terms["sp_sym_shape"] = lc.sym_shape_wt * sym_shape_loss(outputs["deformed_prior"], shape_sym).mean()
         else:
             per, has = spd_coord_loss(outputs["nocs"], nocs_gt, R_gt, category, coord_mask,
                                       lc.corr_threshold)

@@ -135,10 +135,39 @@ def test_sym_coord_loss_matches_loop_over_candidates_with_mask():
     mask = rng.uniform(size=(2, 40)) > 0.3
     sym = torch.tensor([SYM["rotational"], SYM["reflection"]])
     got, _, _ = sym_aware_coord_loss(torch.tensor(pred), torch.tensor(gt), sym, torch.tensor(mask), 12)
-    cands = [[ry_np(2 * math.pi * k / 12) for k in range(12)], [np.eye(3), np.diag([1.0, 1.0, -1.0])]]
+    cands = [[ry_np(2 * math.pi * k / 12) for k in range(12)], [np.eye(3)]]  # reflection: identity only
     for b in range(2):
         vals = [np.abs(pred[b][mask[b]] - gt[b][mask[b]] @ Tk).sum(-1).mean() for Tk in cands[b]]
         np.testing.assert_allclose(got[b].item(), min(vals), rtol=1e-9)
+
+
+def test_sym_coord_loss_has_no_mirror_candidate_for_reflection_samples():
+    """Eq. 8's candidates are rotations: a laptop / handle-visible mug NOCS map matched to the
+    z -> -z mirror of its target (which no proper rotation produces) is penalised in full."""
+    rng = np.random.default_rng(11)
+    gt = rng.uniform(-0.3, 0.3, size=(1, 60, 3))
+    mirrored = gt * [1.0, 1.0, -1.0]
+    for name, handle in (("laptop", True), ("mug", True)):
+        sym = torch.tensor([SYM[categories.symmetry_type(name, handle)]])
+        val, _, best = sym_aware_coord_loss(torch.tensor(mirrored), torch.tensor(gt), sym)
+        np.testing.assert_allclose(val.item(), np.abs(mirrored - gt).sum(-1).mean(), rtol=1e-9)
+        assert val.item() > 0.1 and best.item() == 0
+
+
+def test_sym_shape_term_takes_the_shape_symmetry_for_handle_hidden_mugs():
+    """L^SP_sym (Eq. 7) on a mug whose handle the frame hides: the mug *shape* is reflection
+    symmetric, so a deformed prior symmetric under z -> -z (not about y) costs nothing."""
+    rng = np.random.default_rng(12)
+    batch = _batch()
+    out = _outputs(batch, rng)
+    half = rng.uniform(-0.3, 0.3, size=(batch["model"].shape[1] // 2, 3))
+    handle_mug = np.concatenate([half + [0.2, 0, 0], (half + [0.2, 0, 0]) * [1, 1, -1]])
+    out["deformed_prior"] = torch.tensor(np.stack([handle_mug] * 3), dtype=torch.float32)
+    batch = dict(batch, category=torch.tensor([CAT["mug"]] * 3),
+                 sym_type=torch.tensor([SYM[categories.symmetry_type("mug", False)]] * 3))
+    assert ssp_pose_loss(out, batch, Config())["sp_sym_shape"].item() < 1e-7  # float32 round-off
+    # the rotational map of the frame's symmetry type would have charged it
+    assert sym_shape_loss(out["deformed_prior"], batch["sym_type"]).min().item() > 1e-3
 
 
 def test_spd_coord_loss_canonicalises_only_rotational_categories():
