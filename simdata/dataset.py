@@ -44,25 +44,37 @@ _MIN_CROP_MARGIN_PX = 8
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """FS-Net-style geometric augmentation of one sample; each part can be switched off.
+    """Geometric augmentation of one sample (GPV-Pose / RBP-Pose's ``data_augment``); each part
+    can be switched off, and each is applied with probability ``prob`` (GPV/RBP: 0.3).
 
-    rotation: a random rotation of up to ``rotation_deg`` (random axis) about the object centre t,
-        applied to the points, R (R <- dR R), t unchanged.
+    box_cage: bowls and mugs only (``cage_categories``; GPV's ``defor_3D_bc``): x and z of the
+        object frame scaled by a factor that runs linearly from ``cage_range``-drawn ``f_bottom``
+        at the bottom of the model to ``f_top`` at its top, so the walls lean in or out.
+    box_scaling: per-axis factors in ``scale_range`` in the object frame about t (GPV's
+        ``defor_3D_bb``); x and z share one factor (their mean) when the sample is rotationally
+        symmetric, so a can stays round and the candidate rotations of Eq. 8 stay valid.
     translation: a shift of up to ``translation_m`` per axis of the points and t.
-    box_scaling: per-axis factors in ``scale_range`` applied in the object frame about t to the
-        points; NOCS targets, model points, scale and size follow so that p = s R c + t still
-        holds and NOCS stays box-normalised.
+    rotation: a random rotation of up to ``rotation_deg`` (random axis) about the *camera origin*
+        (GPV's ``defor_3D_rt``): points, R and t all turn (R <- dR R, t <- dR t), so the side of
+        the object the points show stays the side that faces the camera.
     jitter: Gaussian point noise (std ``jitter_std_m``, clipped at ``jitter_clip_m``).
     mask_morph: with probability ``mask_morph_prob`` erode or dilate the observed mask by
         1..``mask_morph_max_px`` pixels before sampling.
+
+    After the box cage and box scaling, NOCS targets, model points, scale and size follow so that
+    ``p = s R c + t`` still holds and the NOCS size keeps its norm (box diagonal 1; a mug's s0).
     """
 
-    rotation: bool = True
-    rotation_deg: float = 15.0
-    translation: bool = True
-    translation_m: float = 0.02
+    prob: float = 0.3
+    box_cage: bool = True
+    cage_range: tuple[float, float] = (0.8, 1.2)
+    cage_categories: tuple[str, ...] = ("bowl", "mug")
     box_scaling: bool = True
     scale_range: tuple[float, float] = (0.8, 1.2)
+    translation: bool = True
+    translation_m: float = 0.02
+    rotation: bool = True
+    rotation_deg: float = 15.0
     jitter: bool = True
     jitter_std_m: float = 0.001
     jitter_clip_m: float = 0.005
@@ -71,15 +83,21 @@ class AugmentConfig:
     mask_morph_max_px: int = 3
 
     def __post_init__(self):
-        lo, hi = self.scale_range
-        if not (0 < lo <= hi):
-            raise ValueError(f"AugmentConfig.scale_range must satisfy 0 < lo <= hi, got {self.scale_range}")
+        for name in ("scale_range", "cage_range"):
+            lo, hi = getattr(self, name)
+            if not (0 < lo <= hi):
+                raise ValueError(f"AugmentConfig.{name} must satisfy 0 < lo <= hi, got {getattr(self, name)}")
         for name in ("rotation_deg", "translation_m", "jitter_std_m", "jitter_clip_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"AugmentConfig.{name} must be >= 0, got {getattr(self, name)}")
-        if not 0 <= self.mask_morph_prob <= 1 or self.mask_morph_max_px < 1:
-            raise ValueError("AugmentConfig.mask_morph_prob must be in [0, 1] and "
-                             "mask_morph_max_px >= 1")
+        for name in ("prob", "mask_morph_prob"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"AugmentConfig.{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.mask_morph_max_px < 1:
+            raise ValueError("AugmentConfig.mask_morph_max_px must be >= 1")
+        unknown = set(self.cage_categories) - set(categories.NAMES)
+        if unknown:
+            raise ValueError(f"AugmentConfig.cage_categories: unknown categories {sorted(unknown)}")
 
 
 def load_intrinsics(root: Path, source: str, intrinsics) -> np.ndarray:
@@ -311,14 +329,16 @@ class PoseDataset(Dataset):
                              f"{nocs_size.tolist()}: check its label 'size' or model points")
         handle = bool(gt["handle"])
 
+        cat = class_id - 1
+        sym = categories.SYMMETRY_TYPES.index(categories.symmetry_type(class_id, handle))
         if aug is not None:
             points, nocs, model, R, t, scale, nocs_size = self._augment_geometry(
-                rng, aug, points, nocs, model, R, t, scale, nocs_size)
+                rng, aug, points, nocs, model, R, t, scale, nocs_size,
+                tie_xz=categories.SYMMETRY_TYPES[sym] == "rotational",
+                cage=categories.NAMES[cat] in aug.cage_categories)
 
         residual = np.linalg.norm(points - (scale * nocs @ R.T + t), axis=1)
         inlier = nocs_valid & (residual <= self.lambda_pt)
-        cat = class_id - 1
-        sym = categories.SYMMETRY_TYPES.index(categories.symmetry_type(class_id, handle))
         return {
             "points": points.astype(np.float32),
             "nocs": nocs.astype(np.float32),
@@ -341,31 +361,52 @@ class PoseDataset(Dataset):
         }
 
     @staticmethod
-    def _augment_geometry(rng, aug: AugmentConfig, points, nocs, model, R, t, scale, nocs_size):
-        """Apply rotation, box scaling, translation and jitter; keep p = s R c + t for inliers."""
+    def _augment_geometry(rng, aug: AugmentConfig, points, nocs, model, R, t, scale, nocs_size,
+                          tie_xz: bool = False, cage: bool = False):
+        """Box cage, box scaling, translation, rotation about the camera, jitter (each with
+        probability ``aug.prob``); keeps p = s R c + t for inliers. ``tie_xz``: the sample is
+        rotationally symmetric; ``cage``: its category takes the box-cage deformation."""
         # Fixed number of draws whatever is switched on, so ablations keep the other draws.
-        dR = _rotation_matrix(rng, aug.rotation_deg)
+        apply = rng.random(5) < aug.prob
+        f_cage = rng.uniform(*aug.cage_range, size=2)  # factor at the bottom, at the top
         k = rng.uniform(*aug.scale_range, size=3)
         dt = rng.uniform(-aug.translation_m, aug.translation_m, size=3)
+        dR = _rotation_matrix(rng, aug.rotation_deg)
         noise = np.clip(rng.normal(0.0, aug.jitter_std_m, size=points.shape),
                         -aug.jitter_clip_m, aug.jitter_clip_m)
-        if aug.rotation:
-            points = (points - t) @ dR.T + t
-            R = dR @ R
-        if aug.box_scaling:
-            # Stretch the object by k in its own frame about t. Metric size k * s * e; the new
-            # diagonal scale s' keeps the NOCS size's norm, and c' = (s / s') k c.
-            points = ((points - t) @ R) * k @ R.T + t
-            new_scale = scale * np.linalg.norm(k * nocs_size) / np.linalg.norm(nocs_size)
-            ratio = scale / new_scale
-            nocs = nocs * k * ratio
-            model = model * k * ratio
-            nocs_size = nocs_size * k * ratio
-            scale = new_scale
-        if aug.translation:
+        if tie_xz:
+            k[0] = k[2] = 0.5 * (k[0] + k[2])
+
+        def deform(fn, points, nocs, model, scale, nocs_size):
+            # fn maps object-frame NOCS coordinates (M, 3) to deformed ones; points follow through
+            # their own object coordinates, then everything is renormalised to the NOCS size's norm.
+            extent = np.ptp(model, axis=0)
+            obj = ((points - t) @ R) / scale
+            model_d = fn(model)
+            new_size = nocs_size * np.ptp(model_d, axis=0) / np.where(extent > 0, extent, 1.0)
+            d = np.linalg.norm(new_size) / np.linalg.norm(nocs_size)
+            return (t + scale * fn(obj) @ R.T, fn(nocs) / d, model_d / d, scale * d, new_size / d)
+
+        if aug.box_cage and cage and apply[0]:
+            y_lo, y_hi = model[:, 1].min(), model[:, 1].max()
+
+            def cage_fn(c):
+                u = np.clip((c[:, 1] - y_lo) / max(y_hi - y_lo, 1e-9), 0.0, 1.0)
+                f = f_cage[0] + u * (f_cage[1] - f_cage[0])
+                return c * np.stack([f, np.ones_like(f), f], axis=1)
+
+            points, nocs, model, scale, nocs_size = deform(cage_fn, points, nocs, model, scale, nocs_size)
+        if aug.box_scaling and apply[1]:
+            points, nocs, model, scale, nocs_size = deform(lambda c: c * k, points, nocs, model, scale,
+                                                           nocs_size)
+        if aug.translation and apply[2]:
             points = points + dt
             t = t + dt
-        if aug.jitter:
+        if aug.rotation and apply[3]:
+            points = points @ dR.T
+            R = dR @ R
+            t = dR @ t
+        if aug.jitter and apply[4]:
             points = points + noise
         return points, nocs, model, R, t, scale, nocs_size
 

@@ -182,9 +182,12 @@ def test_perturbed_masks_bring_outliers_without_nocs(tree):
     assert n_out > 50
 
 
+ALWAYS = dict(prob=1.0, mask_morph=False)
+
+
 def test_augmentation_keeps_points_consistent(tree):
     plain = PoseDataset(tree, n_points=256, prior=PRIOR)
-    aug = PoseDataset(tree, n_points=256, prior=PRIOR, augment=AugmentConfig(mask_morph=False))
+    aug = PoseDataset(tree, n_points=256, prior=PRIOR, augment=AugmentConfig(box_cage=False, **ALWAYS))
     for i in range(len(plain)):
         a, b = plain[i], aug[i]
         valid = b["nocs_valid"]
@@ -201,9 +204,11 @@ def test_augmentation_keeps_points_consistent(tree):
         np.testing.assert_allclose(b["model"] / a["model"], np.broadcast_to(
             b["nocs_size"] / a["nocs_size"], a["model"].shape), rtol=1e-4)
         assert not np.allclose(a["R"], b["R"])
+        if b["sym_type"] == categories.SYMMETRY_TYPES.index("rotational"):
+            assert k[0] == pytest.approx(k[2], rel=1e-5)  # a round object stays round
     # each part can be switched off: with only translation, R and size are untouched
     only_t = PoseDataset(tree, n_points=64, prior=PRIOR, augment=AugmentConfig(
-        rotation=False, box_scaling=False, jitter=False, mask_morph=False))
+        rotation=False, box_scaling=False, box_cage=False, jitter=False, **ALWAYS))
     a, b = plain[0], only_t[0]
     np.testing.assert_array_equal(a["R"], b["R"])
     np.testing.assert_allclose(a["size"], b["size"])
@@ -211,9 +216,60 @@ def test_augmentation_keeps_points_consistent(tree):
     assert _residual(b).max() < 0.002
 
 
+def test_augmented_labels_stay_exact(tree):
+    """Every deformation on (jitter off): p = s R c + t holds on the augmented sample as on the
+    plain one (the ray-cast depth is rounded to 1 mm)."""
+    aug = PoseDataset(tree, n_points=512, prior=PRIOR, augment=AugmentConfig(jitter=False, **ALWAYS))
+    plain = PoseDataset(tree, n_points=512, prior=PRIOR)
+    for i in range(len(aug)):
+        b, a = aug[i], plain[i]
+        assert _residual(b)[b["nocs_valid"]].max() < 1.3 * _residual(a)[a["nocs_valid"]].max() + 1e-4
+        assert b["inlier"][b["nocs_valid"]].all()
+        np.testing.assert_allclose(b["size"], b["scale"] * b["nocs_size"], rtol=1e-5)
+
+
+def test_rotation_augmentation_turns_about_the_camera(tree):
+    plain = PoseDataset(tree, n_points=64, prior=PRIOR)
+    rot = PoseDataset(tree, n_points=64, prior=PRIOR, augment=AugmentConfig(
+        translation=False, box_scaling=False, box_cage=False, jitter=False, **ALWAYS))
+    for i in range(len(rot)):
+        a, b = plain[i], rot[i]
+        dR = b["R"] @ a["R"].T
+        assert not np.allclose(dR, np.eye(3), atol=1e-3)
+        # t turns with the points (about the camera origin), so its distance is unchanged
+        np.testing.assert_allclose(dR @ a["t"], b["t"], atol=1e-5)
+        np.testing.assert_allclose(a["points"] @ dR.T, b["points"], atol=1e-5)
+
+
+def test_box_cage_only_for_bowls_and_mugs(tree):
+    cage_only = AugmentConfig(translation=False, rotation=False, box_scaling=False, jitter=False, **ALWAYS)
+    plain = PoseDataset(tree, n_points=256, prior=PRIOR)
+    cage = PoseDataset(tree, n_points=256, prior=PRIOR, augment=cage_only)
+    changed = {}
+    for i in range(len(cage)):
+        a, b = plain[i], cage[i]
+        changed[int(b["class_id"])] = not np.allclose(a["points"], b["points"], atol=1e-6)
+        # the cage scales x and z as a function of y: y of the model points is only renormalised
+        np.testing.assert_allclose(b["model"][:, 1] / a["model"][:, 1],
+                                   b["nocs_size"][1] / a["nocs_size"][1], rtol=1e-4)
+        assert _residual(b)[b["nocs_valid"]].max() < 1.3 * _residual(a)[a["nocs_valid"]].max() + 1e-4
+    assert changed == {3: False, 6: True}  # the camera is untouched, the mug deformed
+
+
+def test_augmentations_apply_with_their_probability(tree):
+    ds = PoseDataset(tree, n_points=32, prior=PRIOR, augment=AugmentConfig(
+        prob=0.3, translation=False, box_scaling=False, box_cage=False, jitter=False, mask_morph=False))
+    plain = PoseDataset(tree, n_points=32, prior=PRIOR)
+    turned = 0
+    for epoch in range(60):
+        ds.set_epoch(epoch)
+        turned += not np.allclose(ds[0]["R"], plain[0]["R"])
+    assert 8 <= turned <= 30  # 0.3 x 60 = 18
+
+
 def test_mask_morphology_augmentation(tree):
     morph = PoseDataset(tree, n_points=512, prior=PRIOR, augment=AugmentConfig(
-        rotation=False, translation=False, box_scaling=False, jitter=False,
+        rotation=False, translation=False, box_scaling=False, box_cage=False, jitter=False,
         mask_morph_prob=1.0, mask_morph_max_px=3))
     outliers = sum(int((~morph[i]["nocs_valid"]).sum()) for i in range(len(morph)))
     assert outliers > 0  # some draws dilate onto the wall
