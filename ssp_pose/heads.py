@@ -7,10 +7,13 @@
 * :class:`DeformationHead` - SPD's deformation field D per prior point.
 * :class:`MatchingHead` - SPD's assignment logits (B, N, M) from observed to deformed prior points.
 
-All take channel-last tensors (B, N, C) and are point-wise 1x1 convolutions (``nn.Conv1d``) as in
-the references. Per-category outputs (SPD: ``n_cat * 3`` / ``n_cat * nv`` channels and an
-``index_select``) are computed with :class:`CategoryConv1d`, which applies only the sample's own
-category slice of the last layer - the same function at 1/6 of the work.
+All take channel-last tensors (B, N, C). The references' point-wise 1x1 convolutions
+(``nn.Conv1d(k=1)`` on (B, C, N)) are ``nn.Linear`` layers on (B, N, C) here, with batch norm
+over the B x N rows (:class:`PointBatchNorm`): the same function and parameters (a Conv1d weight
+(out, in, 1) loads as the Linear's (out, in), see :func:`conv1d_to_linear_state`), without the
+transposes, and faster on CPU. Per-category outputs (SPD: ``n_cat * 3`` / ``n_cat * nv`` channels
+and an ``index_select``) are computed with :class:`CategoryLinear`, which applies only the
+sample's own category slice of the last layer - the same function at 1/6 of the work.
 """
 from __future__ import annotations
 
@@ -19,21 +22,44 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 
+class PointBatchNorm(nn.BatchNorm1d):
+    """``BatchNorm1d`` over the channels of a channel-last (B, N, C) or (B, C) tensor: the
+    statistics of ``BatchNorm1d`` on the (B, C, N) transpose, without the transposes."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.ndim == 3:
+            b, n, c = x.shape
+            return super().forward(x.reshape(b * n, c)).view(b, n, c)
+        return super().forward(x)
+
+
 def _mlp(in_dim: int, widths, batch_norm: bool) -> nn.Sequential:
     layers: list[nn.Module] = []
     for w in widths:
-        layers.append(nn.Conv1d(in_dim, w, 1))
+        layers.append(nn.Linear(in_dim, w))
         if batch_norm:
-            layers.append(nn.BatchNorm1d(w))
+            layers.append(PointBatchNorm(w))
         layers.append(nn.ReLU(inplace=True))
         in_dim = w
     return nn.Sequential(*layers)
 
 
-class CategoryConv1d(nn.Module):
+def conv1d_to_linear_state(state: dict, model: nn.Module, prefix: str = "") -> None:
+    """In place: reshape the (out, in, 1) weights of a checkpoint written when the heads were
+    ``Conv1d(k=1)`` layers to the (out, in) of their ``nn.Linear`` replacements."""
+    params = dict(model.named_parameters())
+    for key, value in list(state.items()):
+        name = key[len(prefix):] if key.startswith(prefix) else None
+        p = params.get(name) if name is not None else None
+        if p is not None and isinstance(value, torch.Tensor) and value.ndim == 3 and value.shape[-1] == 1 \
+                and p.ndim == 2 and tuple(value.shape[:2]) == tuple(p.shape):
+            state[key] = value[..., 0]
+
+
+class CategoryLinear(nn.Module):
     """Point-wise linear layer with one weight set per category.
 
-    forward(x (B, C_in, N), category (B,)) -> (B, C_out, N), using category ``c``'s weights for
+    forward(x (B, N, C_in), category (B,)) -> (B, N, C_out), using category ``c``'s weights for
     each sample. Equal to SPD's ``Conv1d(C_in, n_cat * C_out)`` followed by selecting the
     sample's ``C_out`` channels.
     """
@@ -48,7 +74,7 @@ class CategoryConv1d(nn.Module):
 
     def forward(self, x: torch.Tensor, category: torch.Tensor) -> torch.Tensor:
         c = category.long()
-        return torch.bmm(self.weight[c], x) + self.bias[c][:, :, None]
+        return torch.baddbmm(self.bias[c][:, None, :], x, self.weight[c].transpose(1, 2))
 
 
 class PoseHead(nn.Module):
@@ -70,8 +96,8 @@ class PoseHead(nn.Module):
         def branch(d_in: int, d_out: int) -> nn.ModuleDict:
             return nn.ModuleDict({
                 "local": _mlp(d_in, (w1, w2), batch_norm=True),
-                "global": nn.Sequential(nn.Conv1d(w2, w3, 1), nn.BatchNorm1d(w3), nn.ReLU(inplace=True),
-                                        nn.Dropout(dropout), nn.Conv1d(w3, d_out, 1)),
+                "global": nn.Sequential(nn.Linear(w2, w3), PointBatchNorm(w3), nn.ReLU(inplace=True),
+                                        nn.Dropout(dropout), nn.Linear(w3, d_out)),
             })
 
         self.rot_y = branch(in_dim, 4)
@@ -83,7 +109,7 @@ class PoseHead(nn.Module):
         # GPV-Pose: normal(0, 0.001) convolutions, unit batch norm; keeps early outputs near the
         # residual means.
         for m in self.modules():
-            if isinstance(m, nn.Conv1d):
+            if isinstance(m, nn.Linear):
                 nn.init.normal_(m.weight, 0.0, 1e-3)
                 nn.init.zeros_(m.bias)
             elif isinstance(m, nn.BatchNorm1d):
@@ -92,14 +118,13 @@ class PoseHead(nn.Module):
 
     @staticmethod
     def _run(branch: nn.ModuleDict, x: torch.Tensor) -> torch.Tensor:
-        h = branch["local"](x).max(dim=2, keepdim=True).values
-        return branch["global"](h).squeeze(2)
+        h = branch["local"](x).max(dim=1).values  # (B, w2): max pool over the points
+        return branch["global"](h)
 
     def forward(self, feat: torch.Tensor, centred: torch.Tensor) -> dict[str, torch.Tensor]:
-        x = feat.transpose(1, 2)
-        ry = self._run(self.rot_y, x)
-        rx = self._run(self.rot_x, x)
-        ts = self._run(self.ts, torch.cat([x, centred.transpose(1, 2)], dim=1))
+        ry = self._run(self.rot_y, feat)
+        rx = self._run(self.rot_x, feat)
+        ts = self._run(self.ts, torch.cat([feat, centred.to(feat.dtype)], dim=2))
         return {
             "r_y": F.normalize(ry[:, 1:], dim=-1, eps=1e-6), "conf_y": torch.sigmoid(ry[:, 0]),
             "r_x": F.normalize(rx[:, 1:], dim=-1, eps=1e-6), "conf_x": torch.sigmoid(rx[:, 0]),
@@ -122,7 +147,7 @@ class ReconstructionHead(nn.Module):
     def __init__(self, in_dim: int, widths=(512, 256, 128)):
         super().__init__()
         self.body = _mlp(in_dim + 3 + 3, widths, batch_norm=True)
-        self.out = nn.Conv1d(widths[-1], 4, 1)
+        self.out = nn.Linear(widths[-1], 4)
         # Start from "mirrored point = the points' mean, inlier probability 0.5" rather than
         # offsets of order 1 m from PyTorch's default init.
         nn.init.normal_(self.out.weight, 0.0, 1e-3)
@@ -131,8 +156,8 @@ class ReconstructionHead(nn.Module):
     def forward(self, feat, centred, sym_onehot):
         b, n, _ = feat.shape
         x = torch.cat([feat, centred, sym_onehot[:, None, :].expand(b, n, 3).to(feat.dtype)], dim=2)
-        y = self.out(self.body(x.transpose(1, 2)))
-        return y[:, :3].transpose(1, 2), y[:, 3]
+        y = self.out(self.body(x))
+        return y[..., :3], y[..., 3]
 
 
 class DeformationHead(nn.Module):
@@ -149,13 +174,13 @@ class DeformationHead(nn.Module):
     def __init__(self, in_dim: int, widths=(512, 256), n_categories: int = 6):
         super().__init__()
         self.body = _mlp(in_dim, widths, batch_norm=False)
-        self.out = CategoryConv1d(widths[-1], 3, n_categories, init_std=1e-4)
+        self.out = CategoryLinear(widths[-1], 3, n_categories, init_std=1e-4)
 
     def forward(self, prior_feat, prior_global, obs_global, category):
         b, m, _ = prior_feat.shape
         x = torch.cat([prior_feat, prior_global[:, None].expand(b, m, -1),
                        obs_global[:, None].expand(b, m, -1)], dim=2)
-        return self.out(self.body(x.transpose(1, 2)), category).transpose(1, 2)
+        return self.out(self.body(x), category)
 
 
 class MatchingHead(nn.Module):
@@ -170,10 +195,10 @@ class MatchingHead(nn.Module):
         super().__init__()
         self.n_prior_points = n_prior_points
         self.body = _mlp(in_dim, widths, batch_norm=False)
-        self.out = CategoryConv1d(widths[-1], n_prior_points, n_categories)
+        self.out = CategoryLinear(widths[-1], n_prior_points, n_categories)
 
     def forward(self, obs_feat, obs_global, prior_global, category):
         b, n, _ = obs_feat.shape
         x = torch.cat([obs_feat, obs_global[:, None].expand(b, n, -1),
                        prior_global[:, None].expand(b, n, -1)], dim=2)
-        return self.out(self.body(x.transpose(1, 2)), category).transpose(1, 2)
+        return self.out(self.body(x), category)

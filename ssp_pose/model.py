@@ -26,7 +26,8 @@ from simdata import categories
 from ssp_pose.config import Config, ModelConfig
 from ssp_pose.gcn3d import GCN3DEncoder
 from ssp_pose.geometry import CATEGORY_IS_ROTATIONAL, SYM_ROTATIONAL, rotation_from_axes
-from ssp_pose.heads import DeformationHead, MatchingHead, PoseHead, ReconstructionHead
+from ssp_pose.heads import (DeformationHead, MatchingHead, PoseHead, ReconstructionHead,
+                            conv1d_to_linear_state)
 
 N_CATEGORIES = categories.NUM_CATEGORIES
 N_SYM_TYPES = len(categories.SYMMETRY_TYPES)
@@ -81,7 +82,7 @@ def validate_inputs(points, category, prior=None, sym_type=None, n_points=None, 
 class SSPPose(nn.Module):
     """SSP-Pose for one :class:`~ssp_pose.config.Config` (or its ``model`` part).
 
-    forward(batch) -> dict. ``batch`` is a collated Dataset sample dict (contracts.md); used keys:
+    forward(batch) -> dict. ``batch`` is a collated :class:`simdata.dataset.Sample` dict; used keys:
     ``points`` (B, N, 3), ``category`` (B,), ``prior`` (B, M, 3) when ``prior``, ``sym_type``
     (B,) when ``sym_recon`` (else optional: it only selects which samples take R from r_y alone).
     Output keys by switch:
@@ -115,6 +116,9 @@ class SSPPose(nn.Module):
             self.deform_head = self.match_head = None
         self.register_buffer("mean_sizes", torch.tensor(categories.MEAN_SIZES_M, dtype=torch.float32),
                              persistent=False)
+        # Checkpoints written when the heads were Conv1d(k=1) layers load unchanged.
+        self._register_load_state_dict_pre_hook(
+            lambda state, prefix, *args: conv1d_to_linear_state(state, self, prefix))
 
     # ----------------------------------------------------------------------------------------
     def _encode_obs(self, points, category):
@@ -131,8 +135,26 @@ class SSPPose(nn.Module):
         out["R"] = rotation_from_axes(out["r_x"], out["r_y"], out["conf_x"], out["conf_y"], sym_rot)
         return out
 
+    def _encode_prior(self, prior, category):
+        """The encoder on the priors, run once per category present in the batch.
+
+        Samples of one category share its prior (the dataset hands out ``prior[category]``), so
+        the encoder runs on at most 6 clouds instead of B and the features are gathered back:
+        the same function (batch norm's statistics over unique priors equal those over the
+        batch whenever the categories are equally represented) at a fraction of the work.
+        Batches whose same-category priors differ are encoded sample by sample, as before."""
+        cats, inverse = torch.unique(category, return_inverse=True)
+        first = torch.full((cats.shape[0],), category.shape[0], dtype=torch.long, device=category.device)
+        first = first.scatter_reduce(0, inverse, torch.arange(category.shape[0], device=category.device),
+                                     reduce="amin")
+        unique_prior = prior[first]
+        if cats.shape[0] == category.shape[0] or not torch.equal(unique_prior[inverse], prior):
+            return self.encoder(prior, category)
+        feat_u, glob_u = self.encoder(unique_prior, cats)
+        return feat_u[inverse], glob_u[inverse]
+
     def _nocs(self, feat_obs, glob_obs, prior, category):
-        feat_p, glob_p = self.encoder(prior, category)
+        feat_p, glob_p = self._encode_prior(prior, category)
         deltas = self.deform_head(feat_p, glob_p, glob_obs, category)
         logits = self.match_head(feat_obs, glob_obs, glob_p, category)
         deformed = prior + deltas
@@ -158,7 +180,10 @@ class SSPPose(nn.Module):
             sym_rot = (sym_type == SYM_ROTATIONAL) if sym_type is not None else \
                 CATEGORY_IS_ROTATIONAL.to(category.device)[category]
             out.update(self._pose(fused, centred, mean, category, sym_rot))
-            out["R_full"] = rotation_from_axes(out["r_x"], out["r_y"], out["conf_x"], out["conf_y"])
+            # Detached confidences (GPV-Pose): the geometric losses that use R_full (L_con, and
+            # L_recon with the predicted pose) move the axes, not the confidences.
+            out["R_full"] = rotation_from_axes(out["r_x"], out["r_y"], out["conf_x"].detach(),
+                                               out["conf_y"].detach())
         if self.recon_head is not None:
             sym_onehot = F.one_hot(sym_type, N_SYM_TYPES).to(points.dtype)
             mirrored, logit = self.recon_head(fused, centred, sym_onehot)

@@ -179,6 +179,87 @@ def test_gradients_reach_every_head_in_config_D():
             assert p.grad.abs().sum() > 0, f"{name}.{pname} has an all-zero gradient"
 
 
+def test_geometric_losses_do_not_train_the_confidences():
+    """R_full's confidence weights are detached: L_con (and L_recon on the predicted pose) move
+    the axes, the confidences learn from their own target alone."""
+    cfg = tiny(Config.from_yaml(CONFIGS / "D.yaml"))
+    torch.manual_seed(0)
+    net = SSPPose(cfg)
+    batch = make_batch()
+    out = net(batch)
+    cfg_pred = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, recon_use_pred_pose=True))
+    terms = ssp_pose_loss(out, batch, cfg_pred)
+    for key in ("L_con", "L_recon"):
+        g_conf = torch.autograd.grad(terms[key], [out["conf_x"], out["conf_y"]], retain_graph=True,
+                                     allow_unused=True)
+        assert all(g is None or g.abs().max() == 0 for g in g_conf), key
+        g_axes = torch.autograd.grad(terms[key], [out["r_x"], out["r_y"]], retain_graph=True)
+        assert all(g.abs().max() > 0 for g in g_axes), key
+
+
+def _grads(net):
+    return {k: p.grad.clone() for k, p in net.named_parameters() if p.grad is not None}
+
+
+def test_prior_encoded_once_per_category_is_the_same_function():
+    """The prior branch encodes each category's prior once; with every category equally often in
+    the batch (so batch norm's statistics agree) outputs and gradients equal a per-sample run."""
+    cfg = tiny(Config.from_yaml(CONFIGS / "D.yaml"))
+    batch = make_batch(b=12)
+    batch["prior"] = batch["prior"][batch["category"] % 6]  # one prior per category, as the dataset
+    for mode in ("train", "eval"):
+        torch.manual_seed(0)
+        net = SSPPose(cfg)
+        net.train(mode == "train")
+        results = []
+        for dedup in (True, False):
+            net.zero_grad()
+            torch.manual_seed(1)
+            if not dedup:
+                net._encode_prior = lambda prior, category: net.encoder(prior, category)
+            out = net(batch)
+            ssp_pose_loss(out, batch, cfg)["total"].backward()
+            results.append(({k: v.detach() for k, v in out.items()}, _grads(net)))
+        (o1, g1), (o2, g2) = results
+        for k in o1:
+            torch.testing.assert_close(o1[k], o2[k], atol=2e-5, rtol=1e-4, msg=f"{mode} output {k}")
+        for k in g1:
+            torch.testing.assert_close(g1[k], g2[k], atol=2e-5, rtol=1e-3, msg=f"{mode} gradient {k}")
+
+
+def test_linear_heads_equal_the_conv1d_heads_and_load_their_weights():
+    """The heads' nn.Linear + PointBatchNorm are Conv1d(k=1) + BatchNorm1d on the transpose, and
+    a checkpoint with Conv1d-shaped (out, in, 1) weights loads into them unchanged."""
+    from ssp_pose.heads import PointBatchNorm
+
+    torch.manual_seed(0)
+    lin, bn = torch.nn.Linear(7, 5), PointBatchNorm(5)
+    conv, bn_ref = torch.nn.Conv1d(7, 5, 1), torch.nn.BatchNorm1d(5)
+    conv.weight.data = lin.weight.data[..., None].clone()
+    conv.bias.data = lin.bias.data.clone()
+    x = torch.randn(3, 11, 7, requires_grad=True)
+    y = bn(lin(x))
+    y_ref = bn_ref(conv(x.transpose(1, 2))).transpose(1, 2)
+    torch.testing.assert_close(y, y_ref, atol=1e-6, rtol=1e-5)
+    g = torch.autograd.grad(y.square().sum(), x)[0]
+    g_ref = torch.autograd.grad(y_ref.square().sum(), x)[0]
+    torch.testing.assert_close(g, g_ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(bn.running_var, bn_ref.running_var)
+
+    cfg = tiny(Config.from_yaml(CONFIGS / "D.yaml"))
+    torch.manual_seed(0)
+    net = SSPPose(cfg).eval()
+    old_style = {k: (v[..., None] if v.ndim == 2 and "head" in k and k.endswith("weight") else v)
+                 for k, v in net.state_dict().items()}
+    assert any(v.ndim == 3 and v.shape[-1] == 1 for v in old_style.values())
+    fresh = SSPPose(cfg).eval()
+    fresh.load_state_dict(old_style)
+    batch = make_batch()
+    with torch.no_grad():
+        torch.testing.assert_close(fresh.forward_pose(batch["points"], batch["category"])["R"],
+                                   net.forward_pose(batch["points"], batch["category"])["R"])
+
+
 def test_forward_pose_runs_only_encoder_and_pose_head():
     cfg = tiny(Config.from_yaml(CONFIGS / "D.yaml"))
     torch.manual_seed(0)
