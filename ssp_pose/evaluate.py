@@ -67,7 +67,6 @@ visible, as all three evaluators do (with a warning here).
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import warnings
@@ -79,6 +78,8 @@ import numpy as np
 
 from simdata import categories
 from simdata.utils import pickles
+from simdata.utils.atomic import atomic_write_bytes, atomic_write_json
+from simdata.utils.checks import check_array, check_choice
 
 #: Evaluated categories, row order of the AP arrays (row k = class id k + 1; row 6 = mean).
 CLASS_NAMES: tuple[str, ...] = categories.NAMES
@@ -121,23 +122,12 @@ def _class_name(class_name) -> str:
     return categories.get(class_name.item() if isinstance(class_name, np.generic) else class_name).name
 
 
-def _check_mode(mode: str) -> None:
-    if mode not in IOU_MODES:
-        raise ValueError(f"iou_mode: expected one of {IOU_MODES}, got {mode!r}")
-
-
 def _as_rt(rt, name: str) -> np.ndarray:
-    rt = np.asarray(rt, dtype=np.float64)
-    if rt.shape != (4, 4):
-        raise ValueError(f"{name}: expected a (4, 4) matrix, got shape {rt.shape}")
-    return rt
+    return check_array(rt, name, (4, 4), finite=False)
 
 
 def _as_size(size, name: str) -> np.ndarray:
-    size = np.asarray(size, dtype=np.float64)
-    if size.shape != (3,):
-        raise ValueError(f"{name}: expected a (3,) size, got shape {size.shape}")
-    return size
+    return check_array(size, name, (3,), finite=False)
 
 
 def get_3d_bbox(size, shift=0.0) -> np.ndarray:
@@ -160,9 +150,7 @@ def get_3d_bbox(size, shift=0.0) -> np.ndarray:
 
 def transform_coordinates_3d(coordinates: np.ndarray, RT: np.ndarray) -> np.ndarray:
     """Apply a 4x4 transform to (3, N) points, with the homogeneous divide; returns (3, N)."""
-    coordinates = np.asarray(coordinates, dtype=np.float64)
-    if coordinates.ndim != 2 or coordinates.shape[0] != 3:
-        raise ValueError(f"coordinates: expected (3, N), got shape {coordinates.shape}")
+    coordinates = check_array(coordinates, "coordinates", (3, None), finite=False)
     hom = np.vstack([coordinates, np.ones((1, coordinates.shape[1]))])
     out = _as_rt(RT, "RT") @ hom
     return out[:3] / out[3]
@@ -198,7 +186,7 @@ def compute_3d_iou(RT1, RT2, scales1, scales2, handle_visible, class_name, mode:
     extrema along the wrong axis) or ``"per_axis"`` (axis-aligned boxes in the camera frame).
     A degenerate union gives NaN (as published; NaN never wins the max and never matches).
     """
-    _check_mode(mode)
+    check_choice(mode, "iou_mode", IOU_MODES)
     RT1, RT2 = _as_rt(RT1, "RT1"), _as_rt(RT2, "RT2")
     scales1, scales2 = _as_size(scales1, "scales1"), _as_size(scales2, "scales2")
     symmetric = categories.is_y_symmetric(_class_name(class_name), bool(handle_visible))
@@ -271,7 +259,7 @@ def compute_3d_matches(gt_class_ids, gt_RTs, gt_scales, gt_handle_visibility,
     ``pred_matches (T, P)`` (GT index per score-sorted prediction or -1), ``overlaps (P, G)``
     float32 IoUs (score-sorted rows) and ``order (P,)``: prediction indices by descending score.
     """
-    _check_mode(mode)
+    check_choice(mode, "iou_mode", IOU_MODES)
     gt_class_ids = np.asarray(gt_class_ids).reshape(-1)
     pred_class_ids = np.asarray(pred_class_ids).reshape(-1)
     gt_hv = np.asarray(gt_handle_visibility).reshape(-1)
@@ -338,8 +326,7 @@ def compute_rt_matches(overlaps, pred_class_ids, gt_class_ids,
     (a NaN error is never "above" a threshold, so it passes); ``"fail"`` treats NaN as infinite.
     Returns ``gt_matches (D, S, G)`` and ``pred_matches (D, S, P)`` (indices or -1).
     """
-    if nan_error not in NAN_ERROR_POLICIES:
-        raise ValueError(f"nan_error: expected one of {NAN_ERROR_POLICIES}, got {nan_error!r}")
+    check_choice(nan_error, "nan_error", NAN_ERROR_POLICIES)
     overlaps = np.asarray(overlaps, dtype=np.float64)
     pred_class_ids = np.asarray(pred_class_ids).reshape(-1)
     gt_class_ids = np.asarray(gt_class_ids).reshape(-1)
@@ -460,8 +447,7 @@ class Metrics:
 
     def value(self, metric: str, class_name: str | None = None) -> float | None:
         """One summary metric in percent for a class (or the mean when None); None if absent."""
-        if metric not in SUMMARY_METRICS:
-            raise ValueError(f"metric: expected one of {list(SUMMARY_METRICS)}, got {metric!r}")
+        check_choice(metric, "metric", SUMMARY_METRICS)
         row = MEAN_ROW if class_name is None else CLASS_NAMES.index(_class_name(class_name))
         spec = SUMMARY_METRICS[metric]
         if spec[0] == "iou":
@@ -498,9 +484,8 @@ def evaluate(results: Sequence[dict], iou_mode: str = "nocs", nan_error: str = "
     ``iou_mode``: ``"nocs"`` (published, default) or ``"per_axis"``. ``nan_error``: ``"pass"``
     (published, default) or ``"fail"``. ``clip_arccos``: False as NOCS, True as SPD.
     """
-    _check_mode(iou_mode)
-    if nan_error not in NAN_ERROR_POLICIES:
-        raise ValueError(f"nan_error: expected one of {NAN_ERROR_POLICIES}, got {nan_error!r}")
+    check_choice(iou_mode, "iou_mode", IOU_MODES)
+    check_choice(nan_error, "nan_error", NAN_ERROR_POLICIES)
     if isinstance(results, dict):
         raise ValueError("results: expected a list of per-image dicts, got one dict")
     results = [normalise_result(r, f"results[{k}]") for k, r in enumerate(results)]
@@ -638,12 +623,6 @@ def normalise_result(r, source: str) -> dict:
     return out
 
 
-def _atomic_write(path, data: bytes) -> Path:
-    from simdata.nocs_io import atomic_write_bytes
-
-    return atomic_write_bytes(path, data)
-
-
 def save_result(path, result: dict) -> Path:
     """Validate one per-image result dict and pickle it atomically to ``path``.
 
@@ -652,7 +631,7 @@ def save_result(path, result: dict) -> Path:
     clean = normalise_result(result, str(path))
     from simdata.nocs_io import dumps_pickle  # protocol 3, numpy.core names: NumPy 1.x loaders read it
 
-    return _atomic_write(path, dumps_pickle(clean))
+    return atomic_write_bytes(path, dumps_pickle(clean))
 
 
 def _result_files(folder_or_files) -> list[Path]:
@@ -728,5 +707,4 @@ def write_metrics_json(path, metrics: Metrics) -> Path:
     """Write :func:`metrics_to_dict` as JSON atomically (strict JSON: no NaN tokens)."""
     if not isinstance(metrics, Metrics):
         raise ValueError(f"metrics: expected a Metrics, got {type(metrics).__name__}")
-    text = json.dumps(metrics_to_dict(metrics), indent=1, allow_nan=False)
-    return _atomic_write(path, (text + "\n").encode())
+    return atomic_write_json(path, metrics_to_dict(metrics), indent=1, allow_nan=False)

@@ -14,7 +14,6 @@ Poses are camera-from-object 4x4 with the scale folded in and sizes in NOCS unit
 """
 from __future__ import annotations
 
-import io
 import warnings
 from pathlib import Path
 
@@ -23,8 +22,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from ssp_pose.evaluate import (CLASS_NAMES, MEAN_ROW, Metrics, _atomic_write, get_3d_bbox,
-                               transform_coordinates_3d)
+from simdata.utils.atomic import atomic_save
+from ssp_pose.evaluate import CLASS_NAMES, MEAN_ROW, Metrics, get_3d_bbox, transform_coordinates_3d
 
 #: Box edges as corner-index pairs of :func:`ssp_pose.evaluate.get_3d_bbox`.
 BOTTOM_EDGES = ((4, 5), (5, 7), (7, 6), (6, 4))
@@ -73,9 +72,7 @@ def plot_precision_curves(metrics: Metrics, path, title: str | None = None, dpi:
     suffix = f" [{metrics.iou_mode} IoU]"
     fig.suptitle((title or "NOCS-protocol AP") + suffix, fontsize=11)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    return _atomic_write(path, buf.getvalue())
+    return atomic_save(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
 
 
 def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
