@@ -25,6 +25,8 @@ import numpy as np
 import trimesh
 
 from simdata import categories
+from simdata.utils.atomic import atomic_save
+from simdata.utils.checks import check_array, check_shape
 
 PRIOR_PATH = Path(__file__).parent / "data" / "shape_prior.npy"
 N_PRIOR_POINTS = 1024
@@ -130,22 +132,15 @@ def compute_prior(
 def save_prior(prior: np.ndarray, path: str | os.PathLike | None = None) -> Path:
     """Write ``prior`` atomically (temp file, then rename)."""
     path = Path(path) if path is not None else PRIOR_PATH
-    if prior.shape != (categories.NUM_CATEGORIES, N_PRIOR_POINTS, 3):
-        raise ValueError(f"prior must be (6, 1024, 3), got {prior.shape}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.npy")
-    np.save(tmp, prior.astype(np.float32))
-    os.replace(tmp, path)
-    return path
+    prior = check_array(prior, "prior", (categories.NUM_CATEGORIES, N_PRIOR_POINTS, 3)).astype(np.float32)
+    return atomic_save(path, lambda f: np.save(f, prior))
 
 
 def subsample_prior(prior: np.ndarray, n_points: int, seed: int = 0) -> np.ndarray:
     """(6, P, 3) category priors -> (6, n_points, 3): unchanged when P == n_points, else each
     category's farthest-point sample (deterministic), for configs with a smaller prior
     (``model.n_prior_points``) than the shipped 1024 points."""
-    prior = np.asarray(prior, dtype=np.float32)
-    if prior.ndim != 3 or prior.shape[2] != 3:
-        raise ValueError(f"prior: expected (6, P, 3), got {prior.shape}")
+    prior = check_shape(np.asarray(prior, dtype=np.float32), "prior", (None, "P", 3))
     if prior.shape[1] == n_points:
         return prior
     if prior.shape[1] < n_points:

@@ -127,7 +127,9 @@ def check_pair(value: Any, name: str, lo: float | None = None, hi: float | None 
 
 
 def _shape_text(shape: Sequence[int | str | None]) -> str:
-    dims = ["N" if d is None else str(d) for d in shape]
+    """``(None, 3)`` -> ``"(N, 3)"``; each ``None`` gets its own letter, unlike the given ones."""
+    free = iter(c for c in "NMKLPQRSTUVW" if c not in shape)
+    dims = [next(free) if d is None else str(d) for d in shape]
     return "(" + ", ".join(dims) + ("," if len(dims) == 1 else "") + ")"
 
 
