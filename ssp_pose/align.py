@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from simdata.utils.checks import check_array, check_integer, check_number, check_shape
+
 __all__ = ["AlignmentError", "umeyama", "ransac_umeyama", "umeyama_torch"]
 
 
@@ -33,19 +35,12 @@ class AlignmentError(ValueError):
     """RANSAC found no hypothesis supported by enough inliers."""
 
 
-def _check_pair(source, target, name_s: str = "source", name_t: str = "target"):
-    source = np.asarray(source, dtype=np.float64)
-    target = np.asarray(target, dtype=np.float64)
-    if source.ndim != 2 or source.shape[1] != 3:
-        raise ValueError(f"{name_s} must be (N, 3), got shape {source.shape}")
-    if target.shape != source.shape:
-        raise ValueError(f"{name_t} must have the shape of {name_s} {source.shape}, got {target.shape}")
+def _check_pair(source, target) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) finite float64 source and target of the same shape, N >= 3."""
+    source = check_array(source, "source", (None, 3))
+    target = check_array(target, "target", source.shape)
     if source.shape[0] < 3:
         raise ValueError(f"need at least 3 corresponding points, got {source.shape[0]}")
-    if not np.all(np.isfinite(source)):
-        raise ValueError(f"{name_s} contains NaN or inf")
-    if not np.all(np.isfinite(target)):
-        raise ValueError(f"{name_t} contains NaN or inf")
     return source, target
 
 
@@ -138,24 +133,19 @@ def ransac_umeyama(
     n = source.shape[0]
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
-    if int(iterations) < 1:
-        raise ValueError(f"iterations must be >= 1, got {iterations}")
-    if not 3 <= int(sample_size):
-        raise ValueError(f"sample_size must be >= 3, got {sample_size}")
-    if not 0.0 < confidence <= 1.0:
-        raise ValueError(f"confidence must be in (0, 1], got {confidence}")
-    if not 0.0 <= min_inlier_ratio <= 1.0:
-        raise ValueError(f"min_inlier_ratio must be in [0, 1], got {min_inlier_ratio}")
+    iterations = check_integer(iterations, "iterations", lo=1)
+    sample_size = check_integer(sample_size, "sample_size", lo=3)
+    check_number(confidence, "confidence", 0.0, 1.0, lo_open=True)
+    check_number(min_inlier_ratio, "min_inlier_ratio", 0.0, 1.0)
     if inlier_threshold is None:
         diameter = 2.0 * float(np.max(np.linalg.norm(source - source.mean(axis=0), axis=1)))
         inlier_threshold = diameter / 10.0
-    if not (np.isfinite(inlier_threshold) and inlier_threshold > 0):
-        raise ValueError(f"inlier_threshold must be a positive number, got {inlier_threshold}")
-    k = min(int(sample_size), n)
+    inlier_threshold = check_number(inlier_threshold, "inlier_threshold", 0.0, lo_open=True)
+    k = min(sample_size, n)
 
     best_ratio = 0.0
     best_mask = np.zeros(n, dtype=bool)
-    for i in range(int(iterations)):
+    for i in range(iterations):
         idx = rng.choice(n, size=k, replace=False)
         hyp = _umeyama_core(source[idx], target[idx], with_scale)
         if hyp is not None:
@@ -197,18 +187,14 @@ def umeyama_torch(source, target, weights=None, with_scale: bool = True, eps: fl
     """
     import torch
 
-    if source.ndim != 3 or source.shape[-1] != 3:
-        raise ValueError(f"source must be (B, N, 3), got {tuple(source.shape)}")
-    if target.shape != source.shape:
-        raise ValueError(f"target must have the shape of source {tuple(source.shape)}, got {tuple(target.shape)}")
-    b, n, _ = source.shape
+    check_shape(source, "source", ("B", "N", 3))
+    b, n, _ = check_shape(target, "target", tuple(source.shape)).shape
     if n < 3:
         raise ValueError(f"need at least 3 corresponding points, got {n}")
     if weights is None:
         w = source.new_full((b, n), 1.0 / n)
     else:
-        if weights.shape != (b, n):
-            raise ValueError(f"weights must be (B, N) = {(b, n)}, got {tuple(weights.shape)}")
+        check_shape(weights, "weights", (b, n))
         w = weights / weights.sum(dim=1, keepdim=True).clamp_min(eps)
     wv = w.unsqueeze(-1)
     mu_s = (wv * source).sum(dim=1)

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from simdata import categories
+from simdata.utils.checks import check_shape
 
 #: (3, 3) per-axis mirror signs, row k = SYMMETRY_TYPES[k] (none, rotational, reflection).
 MIRROR_SIGN_TABLE = torch.tensor([categories.MIRROR_SIGNS[s] for s in categories.SYMMETRY_TYPES],
@@ -33,10 +34,10 @@ CATEGORY_SHAPE_SYM = torch.tensor([categories.SYMMETRY_TYPES.index(
     "reflection" if c.symmetry == "mug" else c.symmetry) for c in categories.CATEGORIES])
 
 
-def _check_vec3(x: torch.Tensor, name: str) -> None:
-    if not isinstance(x, torch.Tensor) or x.ndim != 2 or x.shape[-1] != 3:
-        raise ValueError(f"{name}: expected a (B, 3) tensor, got "
-                         f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}")
+def _check_vec3(x: torch.Tensor, name: str, shape=("B", 3)) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be a (B, 3) tensor, got {type(x).__name__}")
+    return check_shape(x, name, shape)
 
 
 def rot_mat_y_first(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -89,9 +90,7 @@ def rotation_from_axes(r_x: torch.Tensor, r_y: torch.Tensor, conf_x: torch.Tenso
         (B, 3, 3) rotations, orthonormal, det +1.
     """
     _check_vec3(r_x, "r_x")
-    _check_vec3(r_y, "r_y")
-    if r_x.shape != r_y.shape:
-        raise ValueError(f"r_x and r_y: shapes differ, {tuple(r_x.shape)} vs {tuple(r_y.shape)}")
+    _check_vec3(r_y, "r_y", tuple(r_x.shape))
     b = r_x.shape[0]
     ones = torch.ones(b, dtype=r_x.dtype, device=r_x.device)
     conf_x = ones if conf_x is None else conf_x.reshape(b).to(r_x.dtype)
