@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from simdata.utils.checks import check_array, check_number, check_shape
+
 WIDTH, HEIGHT = 640, 480
 
 #: CAMERA25 (synthetic) intrinsics, 640 x 480.
@@ -29,11 +31,9 @@ _FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
 
 def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
     """Return ``K`` as a (3, 3) float64 array; ``ValueError`` if it is not a pinhole matrix."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"{name} must be a (3, 3) intrinsics matrix, got shape {K.shape}")
-    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"{name} must have finite, positive focal lengths, got {K.tolist()}")
+    K = check_array(K, name, (3, 3))
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"{name} must have positive focal lengths, got {K.tolist()}")
     if K[0, 1] != 0 or np.any(K[2] != (0.0, 0.0, 1.0)) or K[1, 0] != 0:
         raise ValueError(f"{name} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
     return K
@@ -47,8 +47,8 @@ def scale_intrinsics(K: np.ndarray, sx: float, sy: float | None = None) -> np.nd
     """
     K = check_intrinsics(K)
     sy = sx if sy is None else sy
-    if not (sx > 0 and sy > 0):
-        raise ValueError(f"scale factors must be positive, got sx={sx!r}, sy={sy!r}")
+    sx = check_number(sx, "sx", 0.0, lo_open=True)
+    sy = check_number(sy, "sy", 0.0, lo_open=True)
     out = K.copy()
     out[0, 0] *= sx
     out[1, 1] *= sy
@@ -88,15 +88,10 @@ def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray | None = No
     Returns:
         (N, 3) float64 camera-frame points of the valid pixels, in row-major pixel order.
     """
-    depth_m = np.asarray(depth_m, dtype=np.float64)
-    if depth_m.ndim != 2:
-        raise ValueError(f"depth_m must be (H, W), got shape {depth_m.shape}")
+    depth_m = check_array(depth_m, "depth_m", ("H", "W"), finite=False)
     valid = np.isfinite(depth_m) & (depth_m > 0)
     if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
-        if mask.shape != depth_m.shape:
-            raise ValueError(f"mask shape {mask.shape} != depth_m shape {depth_m.shape}")
-        valid &= mask
+        valid &= check_shape(np.asarray(mask, dtype=bool), "mask", depth_m.shape)
     vs, us = np.nonzero(valid)
     return backproject_pixels(us, vs, depth_m[vs, us], K)
 
@@ -115,10 +110,7 @@ def opencv_to_opengl(T_cam_to_world: np.ndarray) -> np.ndarray:
     The conversion is its own inverse (it flips the camera's y and z axes), so the same call maps
     an OpenGL pose back to OpenCV.
     """
-    T = np.asarray(T_cam_to_world, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"T_cam_to_world must be (4, 4), got shape {T.shape}")
-    return T @ _FLIP_YZ
+    return check_array(T_cam_to_world, "T_cam_to_world", (4, 4), finite=False) @ _FLIP_YZ
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0), roll_rad: float = 0.0) -> np.ndarray:
