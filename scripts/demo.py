@@ -9,17 +9,22 @@
    (scripts/eval.py: metrics table, precision plots, overlays).
 4. Grasping: a few episodes of the gt, ssp, ssp + depth refinement (``--refine icp``) and
    heuristic policies (scripts/rollout.py).
-5. A report folder: OUT/report.md with the metric table, the success table and the plots.
+5. A report: OUT/report.md and OUT/report.html (one self-contained page, images embedded) with the
+   contact sheet, the scene preview, the metric table, the precision plot, overlays, the grasp
+   table and success plots, and what each shows.
 
     python scripts/demo.py --out out/demo [--per-category 6] [--scenes 4] [--frames 5] [--episodes 1] [--seed 0]
 """
 from __future__ import annotations
 
 import argparse
+import base64
+import html
 import json
 import subprocess
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -117,35 +122,165 @@ def _fmt(v) -> str:
     return f"{v:.1f}" if isinstance(v, (int, float)) else str(v)
 
 
-def write_report(out: Path, metrics: dict | None, rollouts: dict[str, dict], checkpoint: Path) -> Path:
-    """OUT/report.md: what was run, the NOCS metric table, the grasp success table, the plots."""
-    lines = ["# Demo report", "", f"Output folder: `{out.resolve()}`", "",
-             "## Shapes and scenes", "", "![contact sheet](contact_sheet.png)", "",
-             "![scenes](scenes_preview.png)", ""]
+# --------------------------------------------------------------------------------------------
+# The report: one list of sections, rendered as Markdown (report.md) and HTML (report.html)
+# --------------------------------------------------------------------------------------------
+
+@dataclass
+class Figure:
+    """An image of the report: ``path`` relative to the output folder."""
+
+    path: str
+    caption: str
+
+
+@dataclass
+class Section:
+    """One part of the report: a title, what it shows (``text``), an optional ``note`` (what was
+    run), an optional table (header, rows of cells) and figures."""
+
+    title: str
+    text: str
+    note: str = ""
+    table: tuple[list[str], list[list[str]]] | None = None
+    figures: list[Figure] = field(default_factory=list)
+
+
+def _figures(out: Path, items) -> list[Figure]:
+    """The (path, caption) items whose file exists, as Figures (a missing plot is left out)."""
+    return [Figure(str(p), c) for p, c in items if (out / p).is_file()]
+
+
+def metrics_table(metrics: dict) -> tuple[list[str], list[list[str]]]:
+    """Header and rows (mean first, then each class; "absent" for a class without ground truth)
+    of an eval.py metrics.json."""
+    rows = [["**mean**"] + [_fmt(metrics["mean"][m]) for m in METRICS]]
+    for name, row in metrics["per_class"].items():
+        rows.append([name] + [_fmt(row[m]) if isinstance(row, dict) else "absent" for m in METRICS])
+    return ["class", *METRICS], rows
+
+
+def grasp_table(rollouts: dict[str, dict]) -> tuple[list[str], list[list[str]]]:
+    """Header and one row per policy of rollout.py summaries: overall success with its 95 %
+    interval and episode count, per category, and the failure reasons."""
+    cats = sorted({c for s in rollouts.values() for c in s["per_category"]})
+    rows = []
+    for policy, s in rollouts.items():
+        cells = [f"{s['per_category'][c]['success_rate']:.2f}" if c in s["per_category"] else "-" for c in cats]
+        fails = ", ".join(f"{k} {v}" for k, v in s["failure_reasons"].items() if v) or "none"
+        rows.append([policy, f"{s['success_rate']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}] "
+                     f"(n={s['episodes']})", *cells, fails])
+    return ["policy", "overall", *cats, "failures"], rows
+
+
+def report_sections(out: Path, metrics: dict | None, rollouts: dict[str, dict], checkpoint: Path,
+                    n_overlays: int = 4) -> list[Section]:
+    """What the demo report shows, from the files and summaries the demo wrote into ``out``."""
+    sections = [
+        Section("Shapes", "Procedurally generated test-split instances (shapes never seen in training), "
+                "one row per category, each standing on a board; the label is its size (bounding-box "
+                "diagonal). Meshes and parameters: meshes/ and shapes_manifest.json.",
+                figures=_figures(out, [("contact_sheet.png", "contact sheet")])),
+        Section("Scenes", "The held-out scene set in the NOCS CAMERA25 layout (scenes/), first frames: "
+                "colour | sensor depth (near blue, far red, black = no depth) | instance mask | NOCS "
+                "map (each surface point's coordinate in its object's canonical frame, as colour).",
+                figures=_figures(out, [("scenes_preview.png", "scene preview")])),
+    ]
     if metrics is not None:
-        lines += ["## Pose (NOCS protocol, GT masks, held-out test split)", "",
-                  f"Checkpoint: `{checkpoint}`; {metrics.get('label', '')}; "
-                  f"mean over {', '.join(metrics.get('classes', []))}"
-                  + (f"; absent: {', '.join(metrics['absent'])}" if metrics.get("absent") else ""), "",
-                  "| class | " + " | ".join(METRICS) + " |", "|---" * (len(METRICS) + 1) + "|"]
-        lines.append("| **mean** | " + " | ".join(_fmt(metrics["mean"][m]) for m in METRICS) + " |")
-        for name, row in metrics["per_class"].items():
-            cells = [_fmt(row[m]) if isinstance(row, dict) else "absent" for m in METRICS]
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
-        lines += ["", "![precision](eval/precision.png)", ""]
+        absent = f"; absent: {', '.join(metrics['absent'])}" if metrics.get("absent") else ""
+        overlays = sorted((out / "eval" / "overlays").glob("*.png"))[:n_overlays]
+        sections += [
+            Section("Pose (NOCS protocol, GT masks, held-out test split)",
+                    "Mean average precision in percent. IoU25/50/75: a prediction counts when its 3D "
+                    "box overlaps the true box by more than 25/50/75 %. n deg m cm: when its rotation "
+                    "error is at most n degrees and its translation error at most m cm (symmetric "
+                    "objects: the angle of the symmetry axis). The mean is over the classes present.",
+                    note=f"Checkpoint: {checkpoint}; {metrics.get('label', '')}; mean over "
+                         f"{', '.join(metrics.get('classes', []))}{absent}",
+                    table=metrics_table(metrics)),
+            Section("Precision curves", "Average precision against the threshold: 3D IoU (left), "
+                    "rotation error (middle, translation ignored) and translation error (right, rotation "
+                    "ignored); one line per class, dashed: the mean.",
+                    figures=_figures(out, [("eval/precision.png", "precision")])),
+            Section("Pose overlays", "Ground-truth boxes in green, predicted boxes in red, with the "
+                    "predicted object axes (x red, y green, z blue), on the first test frames.",
+                    figures=_figures(out, [(p.relative_to(out), p.stem) for p in overlays])),
+        ]
     if rollouts:
-        cats = sorted({c for s in rollouts.values() for c in s["per_category"]})
-        lines += ["## Grasping (grasp_env/CategoryGrasp-v0)", "",
-                  "| policy | overall | " + " | ".join(cats) + " | failures |", "|---" * (len(cats) + 3) + "|"]
-        for policy, s in rollouts.items():
-            cells = [f"{s['per_category'][c]['success_rate']:.2f}" if c in s["per_category"] else "-" for c in cats]
-            fails = ", ".join(f"{k} {v}" for k, v in s["failure_reasons"].items() if v) or "none"
-            lines.append(f"| {policy} | {s['success_rate']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}] "
-                         f"(n={s['episodes']}) | " + " | ".join(cells) + f" | {fails} |")
-        lines += [""] + [f"![{p}](rollout_{p.replace('+', '_')}/success.png)" for p in rollouts] + [""]
-    path = out / "report.md"
-    nocs_io.atomic_write_bytes(path, "\n".join(lines).encode())
-    return path
+        sections.append(Section(
+            "Grasping (grasp_env/CategoryGrasp-v0)",
+            "Grasp success of a Franka Panda in pybullet: the object lifted at least 10 cm and held for "
+            "1 s. Policies: gt plans from the true pose, ssp from the SSP-Pose estimate, ssp+icp from "
+            "that estimate refined on the depth image, heuristic a top-down grasp at the centroid of "
+            "the target's depth points (no pose). Brackets: 95 % Wilson interval over n episodes; the "
+            "plots show success per category with the same intervals.",
+            table=grasp_table(rollouts),
+            figures=_figures(out, [(f"rollout_{p.replace('+', '_')}/success.png", f"success, policy {p}")
+                                   for p in rollouts])))
+    return sections
+
+
+def render_markdown(sections: list[Section], out: Path) -> str:
+    lines = ["# Demo report", "", f"Output folder: `{out.resolve()}`", ""]
+    for sec in sections:
+        lines += [f"## {sec.title}", "", sec.text, ""]
+        if sec.note:
+            lines += [sec.note, ""]
+        if sec.table:
+            header, rows = sec.table
+            lines += ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+            lines += ["| " + " | ".join(r) + " |" for r in rows] + [""]
+        lines += [f"![{f.caption}]({f.path})" for f in sec.figures] + ([""] if sec.figures else [])
+    return "\n".join(lines)
+
+
+_HTML_STYLE = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
+table{border-collapse:collapse;margin:.5em 0}th,td{border:1px solid #bbb;padding:.25em .6em;text-align:right}
+th:first-child,td:first-child{text-align:left}figure{display:inline-block;margin:.5em 1em .5em 0;vertical-align:top}
+img{max-width:100%;height:auto;border:1px solid #ddd}figcaption{font-size:.85em;color:#555}
+.note{color:#555;font-size:.9em}"""
+
+
+def _data_uri(path: Path) -> str:
+    mime = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg"}.get(path.suffix.lower(), "image/png")
+    return f"data:{mime};base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+
+
+def _html_cell(tag: str, text: str) -> str:
+    """A table cell; Markdown's **bold** (the mean row) becomes <b>."""
+    if len(text) > 4 and text.startswith("**") and text.endswith("**"):
+        return f"<{tag}><b>{html.escape(text[2:-2])}</b></{tag}>"
+    return f"<{tag}>{html.escape(text)}</{tag}>"
+
+
+def render_html(sections: list[Section], out: Path) -> str:
+    """One self-contained page: the images embedded as base64 data URIs."""
+    esc = html.escape
+    body = ["<h1>Demo report</h1>", f"<p class=\"note\">Output folder: <code>{esc(str(out.resolve()))}</code></p>"]
+    for sec in sections:
+        body += [f"<h2>{esc(sec.title)}</h2>", f"<p>{esc(sec.text)}</p>"]
+        if sec.note:
+            body.append(f"<p class=\"note\">{esc(sec.note)}</p>")
+        if sec.table:
+            header, rows = sec.table
+            body.append("<table><tr>" + "".join(_html_cell("th", h) for h in header) + "</tr>"
+                        + "".join("<tr>" + "".join(_html_cell("td", c) for c in r) + "</tr>" for r in rows)
+                        + "</table>")
+        for f in sec.figures:
+            body.append(f"<figure><img src=\"{_data_uri(out / f.path)}\" alt=\"{esc(f.caption)}\">"
+                        f"<figcaption>{esc(f.caption)}</figcaption></figure>")
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>Demo report</title>"
+            f"<style>{_HTML_STYLE}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
+
+
+def write_report(out: Path, metrics: dict | None, rollouts: dict[str, dict], checkpoint: Path) -> tuple[Path, Path]:
+    """OUT/report.md and OUT/report.html (self-contained) from the same sections: what was run,
+    the NOCS metric table, the grasp success table, the figures and what each means."""
+    sections = report_sections(out, metrics, rollouts, checkpoint)
+    md, page = out / "report.md", out / "report.html"
+    nocs_io.atomic_write_bytes(md, render_markdown(sections, out).encode())
+    nocs_io.atomic_write_bytes(page, render_html(sections, out).encode())
+    return md, page
 
 
 def main(argv=None) -> None:
@@ -190,8 +325,8 @@ def main(argv=None) -> None:
         _script("rollout.py", "--policy", name, "--episodes", args.episodes, "--seed", args.seed,
                 "--out", folder, *extra)
         rollouts[policy] = json.loads((folder / "summary.json").read_text())
-    report = write_report(out, metrics, rollouts, checkpoint)
-    print(f"[report] {report}")
+    md, page = write_report(out, metrics, rollouts, checkpoint)
+    print(f"[report] {md}, {page}")
     print(f"demo output: {out.resolve()}")
 
 
