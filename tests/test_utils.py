@@ -119,7 +119,9 @@ def test_check_number_bounds_and_types():
         ((1.0, "hole_fraction", 0.0, 1.0), {"hi_open": True}, "hole_fraction must be a number in [0.0, 1.0), got 1.0"),
         ((0.0, "baseline_m", 0.0), {"lo_open": True}, "baseline_m must be a number > 0.0, got 0.0"),
         ((True, "lr", 0.0), {}, "lr must be a number >= 0.0, got True"),
-        (("1e-3", "lr", 0.0), {}, "lr must be a number >= 0.0, got '1e-3'"),
+        (("1e-3", "lr", 0.0), {}, "lr must be a number >= 0.0, got '1e-3' (a string: YAML reads 1e-3 "
+                                  "without a dot as a string, write 1.0e-3)"),
+        (("fast", "lr", 0.0), {}, "lr must be a number >= 0.0, got 'fast'"),
         ((math.nan, "z"), {}, "z must be a finite number, got nan"),
         ((math.inf, "z", 0.0), {}, "z must be a number >= 0.0, got inf"),
         ((2.0, "subpixel", 1), {"integer": True}, "subpixel must be an integer >= 1, got 2.0"),
@@ -215,8 +217,8 @@ def test_bounded_fields_validate_and_convert():
         ({"subpixel": 0}, "sensor.subpixel must be an integer >= 1, got 0"),
         ({"range_m": (3.0, 1.0)}, "sensor.range_m must have min <= max, got (3.0, 1.0)"),
         ({"clip": -1.0}, "sensor.clip must be a number >= 0.0 or null, got -1.0"),
-        ({"baseline_m": "7.5e-2"}, "sensor.baseline_m must be a number > 0.0, got '7.5e-2' "
-                                   "(YAML reads 1e-3 without a dot as a string: write 1.0e-3)"),
+        ({"baseline_m": "7.5e-2"}, "sensor.baseline_m must be a number > 0.0, got '7.5e-2' (a string: "
+                                   "YAML reads 1e-3 without a dot as a string, write 1.0e-3)"),
     ]:
         with pytest.raises(ValueError) as e:
             _Sensor(**kwargs)
@@ -262,6 +264,9 @@ def test_project_configs_use_the_shared_loading(tmp_path):
     with pytest.raises(ValueError) as e:
         Config.from_yaml(path)
     _one_line_error(e, str(path), "train.lr", "write 1.0e-3")
+    with pytest.raises(ValueError) as e:
+        SceneConfig.from_dict({"lookat_jitter_m": "5e-2"})
+    _one_line_error(e, "lookat_jitter_m", "write 1.0e-3")
     assert set(field_bounds(TrainConfig)) >= {"lr", "batch_size", "anneal_start", "seed", "num_workers"}
     cfg = Config.from_dict({"loss": {"lambda_pose": 4}, "train": {"grad_clip": None}})
     assert cfg.loss.lambda_pose == 4.0 and isinstance(cfg.loss.lambda_pose, float)

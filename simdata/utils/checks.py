@@ -79,8 +79,21 @@ def check_number(value: Any, name: str, lo: float | None = None, hi: float | Non
             or not _inside(value, lo, hi, lo_open, hi_open):
         if not integer and what == kind:
             what = "a finite number"
-        raise ValueError(f"{name} must be {what}, got {_show(value)}")
+        hint = _YAML_HINT if isinstance(value, str) and _is_number_text(value) else ""
+        raise ValueError(f"{name} must be {what}, got {_show(value)}{hint}")
     return int(value) if integer else float(value)
+
+
+#: PyYAML (YAML 1.1) reads 1e-3 without a dot as a string; say so where a number was expected.
+_YAML_HINT = " (a string: YAML reads 1e-3 without a dot as a string, write 1.0e-3)"
+
+
+def _is_number_text(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def check_integer(value: Any, name: str, lo: int | None = None, hi: int | None = None) -> int:

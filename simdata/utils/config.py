@@ -64,18 +64,9 @@ class Bounds:
             return check_number(value, name, self.lo, self.hi, lo_open=self.lo_open,
                                 hi_open=self.hi_open, integer=self.integer)
         except ValueError as e:
-            message = str(e).replace(", got ", " or null, got ", 1) if self.optional else str(e)
-            if isinstance(value, str) and _is_float_text(value):
-                message += " (YAML reads 1e-3 without a dot as a string: write 1.0e-3)"
-            raise ValueError(message) from None
-
-
-def _is_float_text(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
+            if not self.optional:
+                raise
+            raise ValueError(str(e).replace(", got ", " or null, got ", 1)) from None
 
 
 def bounded(default: Any = dataclasses.MISSING, *, lo: float | None = None, hi: float | None = None,
