@@ -1,6 +1,6 @@
 """Pinhole camera model of the NOCS data: intrinsics, back-projection, camera poses.
 
-Conventions (../shared/CONVENTIONS.md):
+Conventions (docs/CONVENTIONS.md, "Camera"):
 
 * camera frame x right, y down, z forward (OpenCV); metres;
 * pixel (u, v) = (column, row), pixel centres at integer coordinates, so a 640 x 480 image has its

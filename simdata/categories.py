@@ -1,7 +1,7 @@
 """The NOCS category table: the single source of truth for ids, names, symmetry and sizes.
 
 Every module (shapes, renderer, dataset, network, evaluation, grasp environment) imports this
-table instead of repeating it. Values follow ../shared/CONVENTIONS.md:
+table instead of repeating it. Values follow docs/CONVENTIONS.md ("Categories"):
 
 * ids 1..6 in NOCS order (0 is background / distractor, never evaluated);
 * ShapeNet synsets as used by CAMERA25's ``obj_models/{subset}/{synset}/{model_id}``;

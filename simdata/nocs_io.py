@@ -1,6 +1,6 @@
 """Read and write the public NOCS file layout (CAMERA25 / REAL275) with SPD's label files.
 
-One frame is ``{scene_dir}/{frame:04d}_*`` (../shared/CONVENTIONS.md, "Files of one frame"):
+One frame is ``{scene_dir}/{frame:04d}_*`` (docs/FORMATS.md, "The files of one frame"):
 
 * ``_color.png``  8-bit RGB, stored BGR as OpenCV writes it;
 * ``_depth.png``  uint16 millimetres, 0 = no measurement (our noisy sensor depth);
@@ -24,8 +24,8 @@ Facts taken from the public readers, where they decide details the contract leav
   values (so at most 18 instances), and visits ``{scene:05d}/{frame:04d}`` for frame < 10 only,
   scene folders numbered 0..N-1 without gaps (SPD's list builder does the same).
 * The CAMERA 3-channel depth is ``img[:, :, 1] * 256 + img[:, :, 2]`` of the OpenCV (BGR) array,
-  i.e. green * 256 + *red*; CONVENTIONS.md's "G·256 + B" names OpenCV's array index 2, which holds
-  the red channel. SPD's ``load_depth`` maps 32001 to 0 for that encoding only; NOCS's does not.
+  i.e. green * 256 + *red*; the public description's "G·256 + B" names OpenCV's array index 2,
+  which holds the red channel. SPD's ``load_depth`` maps 32001 to 0 for that encoding only; NOCS's does not.
 * SPD's ``process_data`` leaves out of the label any instance with fewer than 64 mask pixels with
   depth > 0, and the whole frame if an instance's box is wider than 600 or taller than 440 px.
 * ``bbox.txt`` is read as ``bbox[0] - bbox[1]`` = the extents: line 1 the max corner, line 2 the
@@ -79,7 +79,8 @@ FRAME_SUFFIXES = (
 LABEL_KEYS = ("class_ids", "bboxes", "scales", "rotations", "translations", "instance_ids",
               "model_list")
 _FRAME_FILE = re.compile(r"^(\d{4})_(.+)$")
-_FRAME_TMP = re.compile(r"^\.(\d{4})_.+" + re.escape(TMP_SUFFIX) + "$")  # simdata.utils.atomic's temporaries
+#: simdata.utils.atomic's temporary files of a frame (``.0003_color.png.abc123.tmp``).
+_FRAME_TMP = re.compile(r"^\.(\d{4})_.+" + re.escape(TMP_SUFFIX) + "$")
 
 
 def _encode_png(img: np.ndarray, path: Path) -> bytes:

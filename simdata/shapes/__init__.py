@@ -46,7 +46,7 @@ class ShapeInstance:
         part_names: names of the parts.
         material: rendering material: ``metallic``, ``roughness`` (floats).
         body_shift: mugs only, SPD's mug_meta T0 (3,): NOCS shift that centres the body on its axis.
-        body_scale: mugs only, SPD's mug_meta s0: rescale after the shift (see CONVENTIONS.md).
+        body_scale: mugs only, SPD's mug_meta s0: rescale after the shift (docs/CONVENTIONS.md).
     """
 
     category: str

@@ -1,6 +1,6 @@
 """Camera: a rounded body with a lens barrel toward +x, a grip, top hump/dials and details.
 
-Canonical frame (CONVENTIONS.md, read off SPD's mean camera): the lens points toward +x, the width
+Canonical frame (docs/CONVENTIONS.md, read off SPD's mean camera): the lens points toward +x, the width
 runs along z, y is up. The grip is on the +z side: that is the user's right hand for someone
 behind the camera looking along +x (right = forward x up = x x y = +z), as on real cameras.
 No symmetry.

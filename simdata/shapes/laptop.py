@@ -1,8 +1,9 @@
 """Laptop: a base slab and a screen slab joined at a hinge barrel, opened 70°–135°.
 
-Canonical frame (CONVENTIONS.md, read off SPD's mean laptop): left-right along z, the mirror plane is
-xy (the laptop is invariant under z -> -z), the hinge lies on the -x side, the base extends from it
-toward +x at the bottom (along -y), and the screen rises from the hinge with its display facing +x.
+Canonical frame (docs/CONVENTIONS.md, read off SPD's mean laptop): left-right along z, the mirror
+plane is xy (the laptop is invariant under z -> -z), the hinge lies on the -x side, the base extends
+from it toward +x at the bottom (along -y), and the screen rises from the hinge with its display
+facing +x.
 
 Build frame (metres): the base's back edge at x = 0, its bottom at y = 0, centred on z = 0. The
 hinge axis runs along z through C = (r_hinge, t_base); the screen's mid-plane passes through C in
