@@ -6,7 +6,7 @@ DualPoseNet report: hughw19/NOCS_CVPR2019 ``utils.py`` (``compute_3d_iou_new``,
 ``compute_ap_from_matches_scores``, ``compute_degree_cm_mAP``) and SPD's copy
 (mentian/object-deformnet ``lib/utils.py``: ``compute_mAP``, called from ``evaluate.py``).
 
-Inputs follow the results interchange of ../shared/CONVENTIONS.md: one dict per image with
+Inputs follow the results interchange of docs/FORMATS.md: one dict per image with
 ``gt_class_ids (G,)``, ``gt_RTs (G, 4, 4)``, ``gt_scales (G, 3)``, ``gt_handle_visibility (G,)``,
 ``pred_class_ids (P,)``, ``pred_bboxes (P, 4)``, ``pred_RTs (P, 4, 4)``, ``pred_scales (P, 3)``,
 ``pred_scores (P,)``. An RT is camera-from-object with the scale folded in, ``[[s R, t], [0, 1]]``

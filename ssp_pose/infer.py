@@ -29,7 +29,7 @@ file keeps one row per detection (SPD keeps such detections with an identity pos
 Frames and units: OpenCV camera frame (x right, y down, z forward), metres. ``R`` maps object to
 camera (``p = R (size-scaled box point) + t``); ``size`` is the metric box extents (x, y, z) of
 the object in its canonical NOCS frame (y up). Mugs follow SPD's convention (the one our labels
-and training use, ../shared/CONVENTIONS.md): the network predicts the *body-centred* pose - ``t``
+and training use, docs/CONVENTIONS.md): the network predicts the *body-centred* pose - ``t``
 is the centre of the mug's body (the axis of the cylinder, not the centre of the box that
 includes the handle) and ``size`` is the extents of the body-centred box, i.e. twice the largest
 distance from the body centre per axis, which is larger than the tight box along x. This is the
@@ -379,7 +379,7 @@ class Predictor:
 def predictions_to_nocs(predictions: list[dict]) -> dict[str, np.ndarray]:
     """The ``pred_*`` arrays of a NOCS / SPD result file from :meth:`Predictor.predict` output.
 
-    SPD's conventions (../shared/CONVENTIONS.md, "Evaluation"): ``pred_RTs`` (P, 4, 4) with the
+    SPD's conventions (docs/FORMATS.md, "Results interchange"): ``pred_RTs`` (P, 4, 4) with the
     scale folded in, ``[[s R, t], [0, 1]]`` with s = ||size|| (the box diagonal, SPD's scale);
     ``pred_scales`` (P, 3) = size / s, NOCS units (unit diagonal), so the metric box is
     ``pred_scales`` transformed by ``pred_RTs``; ``pred_bboxes`` (P, 4) int32 [y1, x1, y2, x2]
