@@ -1,7 +1,7 @@
 """Headless rendering of a :class:`simdata.scene.Scene`: colour, metric depth, instance mask and a
 pixel-exact NOCS map, with per-instance poses (pyrender on OSMesa).
 
-How exactness is obtained (../shared/CONVENTIONS.md warns that MSAA blends colours at edges):
+How exactness is obtained (docs/CONVENTIONS.md, "Pitfalls": MSAA blends colours at edges):
 
 * the labels come from one segmentation pass (``RenderFlags.SEG``: flat colours, pyrender turns
   ``GL_MULTISAMPLE`` off, so every sample of a pixel holds the same fragment). Each object part is
