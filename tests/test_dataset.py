@@ -2,7 +2,6 @@
 known poses) and over the shared public-layout fixture; augmentation, mixing, bad input."""
 import json
 import shutil
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -13,11 +12,12 @@ from torch.utils.data import DataLoader
 from simdata import categories, nocs_io
 from simdata.dataset import AugmentConfig, MixedSampler, PoseDataset, collate, mixed_dataset
 from simdata.noise import MaskPerturbConfig
+from shared_data import NOCS_FIXTURE, needs_nocs_fixture
 
 H, W = 120, 160
 K = np.array([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
 WALL_Z = 1.0
-FIXTURE = Path("/work/shared/fixtures/nocs_camera_frame")
+FIXTURE = NOCS_FIXTURE
 
 
 def _rot(axis, deg):
@@ -310,6 +310,7 @@ def test_mixed_dataset_over_pose_datasets(tree):
     assert batch["points"].shape == (8, 32, 3)
 
 
+@needs_nocs_fixture
 def test_public_fixture_layout(tmp_path):
     """The shared fixture as a CAMERA val frame: 3-channel depth, SPD label, no meta.json."""
     scene = tmp_path / "CAMERA" / "val" / "00000"

@@ -3,7 +3,6 @@ readers' own parsing rules (NOCS dataset.py, SPD lib/utils.py load_depth / load_
 import json
 import os
 import pickle
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -12,8 +11,9 @@ import trimesh
 
 from simdata import nocs_io
 from simdata.camera import backproject_pixels
+from shared_data import NOCS_FIXTURE, needs_nocs_fixture
 
-FIXTURE = Path("/work/shared/fixtures/nocs_camera_frame")
+FIXTURE = NOCS_FIXTURE
 FIX = str(FIXTURE / "0000")
 
 
@@ -45,6 +45,7 @@ def _fixture_points(truth, obj):
     return backproject_pixels(u, v, depth[v, u] / 1000.0, K), coord[v, u] - 0.5, (mask == obj["instance_id"])
 
 
+@needs_nocs_fixture
 def test_fixture_depth_encodings_agree():
     plain = nocs_io.read_depth(FIX + "_depth.png")
     encoded = nocs_io.read_depth(FIX + "_depth_encoded.png")
@@ -53,6 +54,7 @@ def test_fixture_depth_encodings_agree():
     assert plain.max() > 500
 
 
+@needs_nocs_fixture
 def test_fixture_points_match_pose_to_a_millimetre(truth):
     for obj in truth["objects"]:
         p, c, inst = _fixture_points(truth, obj)
@@ -64,6 +66,7 @@ def test_fixture_points_match_pose_to_a_millimetre(truth):
         np.testing.assert_allclose(2 * np.abs(c).max(0), obj["nocs_extent"], atol=2.5 / 255)
 
 
+@needs_nocs_fixture
 def test_fixture_poses_recovered(truth):
     for obj in truth["objects"]:
         p, c, _ = _fixture_points(truth, obj)
@@ -75,6 +78,7 @@ def test_fixture_poses_recovered(truth):
         assert abs(s / obj["scale_m"] - 1) < 0.01
 
 
+@needs_nocs_fixture
 def test_fixture_meta_and_label():
     meta = nocs_io.read_meta(FIX + "_meta.txt")
     assert [(m.instance_id, m.class_id, m.model_id) for m in meta] == \

@@ -18,10 +18,10 @@ import trimesh
 
 from simdata import nocs_io
 from simdata.camera import CAMERA25_K
+from shared_data import NOCS_FIXTURE, needs_nocs_fixture
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "nocs_camera_frame"
-if not FIXTURE.is_dir():
-    FIXTURE = Path("/work/shared/fixtures/nocs_camera_frame")
+FIXTURE = NOCS_FIXTURE
+pytestmark = needs_nocs_fixture  # every test prepares the fixture frame
 SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "prepare_nocs.py"
 
 spec = importlib.util.spec_from_file_location("prepare_nocs", SCRIPT)
