@@ -177,57 +177,61 @@ def _check_depth_k(depth_m, K):
     return depth.astype(np.float64), K
 
 
-def _rays(shape, K):
-    """(H, W, 3) un-normalised viewing rays ((u - cx)/fx, (v - cy)/fy, 1) of the pixel centres."""
-    h, w = shape
-    u = (np.arange(w) - K[0, 2]) / K[0, 0]
-    v = (np.arange(h) - K[1, 2]) / K[1, 1]
-    uu, vv = np.meshgrid(u, v)
-    return np.stack([uu, vv, np.ones_like(uu)], axis=-1)
-
-
-def _one_sided_diff(points: np.ndarray, valid: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per pixel, the forward or backward difference along ``axis`` with the smaller |dz|.
+def _one_sided_diff(z: np.ndarray, valid: np.ndarray, axis: int):
+    """Per pixel, the forward or backward depth difference along ``axis``, whichever has the
+    smaller |dz|, and the depth of the neighbour it was taken to.
 
     Taking the smoother side keeps normals correct up to a depth discontinuity instead of
-    mixing foreground and background (a central difference would). Returns (diff, ok).
+    mixing foreground and background (a central difference would). Returns (dz, z_other, ok).
     """
-    n = points.shape[axis]
-    fwd = np.zeros_like(points)
-    bwd = np.zeros_like(points)
-    fwd_ok = np.zeros(valid.shape, dtype=bool)
-    bwd_ok = np.zeros(valid.shape, dtype=bool)
-    sl = lambda a, b: tuple(slice(a, b) if i == axis else slice(None) for i in range(2))  # noqa: E731
-    d = points[sl(1, n)] - points[sl(0, n - 1)]
-    ok = valid[sl(1, n)] & valid[sl(0, n - 1)]
-    fwd[sl(0, n - 1)] = d
-    fwd_ok[sl(0, n - 1)] = ok
-    bwd[sl(1, n)] = d
-    bwd_ok[sl(1, n)] = ok
-    fz = np.where(fwd_ok, np.abs(fwd[..., 2]), np.inf)
-    bz = np.where(bwd_ok, np.abs(bwd[..., 2]), np.inf)
-    use_fwd = fz <= bz
-    return np.where(use_fwd[..., None], fwd, bwd), fwd_ok | bwd_ok
+    pad = [(0, 0), (0, 0)]
+    pad[axis] = (1, 1)
+    zp = np.pad(z, pad)  # zero = no depth beyond the border
+    n = z.shape[axis]
+    nxt = zp[(slice(None),) * axis + (slice(2, n + 2),)]
+    prv = zp[(slice(None),) * axis + (slice(0, n),)]
+    fwd, bwd = nxt - z, z - prv
+    ok_f, ok_b = valid & (nxt > 0), valid & (prv > 0)
+    use_fwd = np.where(ok_f, np.abs(fwd), np.inf) <= np.where(ok_b, np.abs(bwd), np.inf)
+    return np.where(use_fwd, fwd, bwd), np.where(use_fwd, nxt, prv), ok_f | ok_b
 
 
-def _normals(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(normals (H, W, 3), has_normal (H, W), points (H, W, 3)) of validated inputs."""
-    valid = depth > 0
+def _normal_terms(depth: np.ndarray, K: np.ndarray):
+    """Un-normalised normal n (three (H, W) components), n . ray, |ray| and has_normal.
+
+    The back-projected point is P = z r with r = ((u - cx)/fx, (v - cy)/fy, 1). A one-sided
+    difference of P along u is exactly dz_u r + (z_u' / fx) e_x (z_u' the neighbour's depth),
+    along v dz_v r + (z_v' / fy) e_y, with r of the pixel itself. Their cross product, written
+    out, is n = (-dz_u B, -A dz_v, dz_u B r_x + A dz_v r_y + A B) with A = z_u'/fx, B = z_v'/fy,
+    and n . r = A B: the same normal as crossing the difference vectors of the (H, W, 3) point
+    cloud, computed on (H, W) arrays only (several times faster).
+    """
+    h, w = depth.shape
     # float32 is ample for an incidence angle and halves the memory traffic of this hot path
-    points = (_rays(depth.shape, K) * depth[..., None]).astype(np.float32)
-    du, ok_u = _one_sided_diff(points, valid, axis=1)
-    dv, ok_v = _one_sided_diff(points, valid, axis=0)
-    # du x dv written out: np.cross is several times slower on (H, W, 3) arrays.
-    n = np.stack([du[..., 1] * dv[..., 2] - du[..., 2] * dv[..., 1],
-                  du[..., 2] * dv[..., 0] - du[..., 0] * dv[..., 2],
-                  du[..., 0] * dv[..., 1] - du[..., 1] * dv[..., 0]], axis=-1)
-    norm = np.sqrt(np.einsum("hwc,hwc->hw", n, n))
+    z = depth.astype(np.float32)
+    valid = z > 0
+    dz_u, z_u, ok_u = _one_sided_diff(z, valid, axis=1)
+    dz_v, z_v, ok_v = _one_sided_diff(z, valid, axis=0)
+    rx = ((np.arange(w) - K[0, 2]) / K[0, 0]).astype(np.float32)[None, :]
+    ry = ((np.arange(h) - K[1, 2]) / K[1, 1]).astype(np.float32)[:, None]
+    A = z_u / np.float32(K[0, 0])
+    B = z_v / np.float32(K[1, 1])
+    nx = -dz_u * B
+    ny = -A * dz_v
+    n_dot_r = A * B
+    nz = -(nx * rx + ny * ry) + n_dot_r
+    norm = np.sqrt(nx * nx + ny * ny + nz * nz)
     ok = valid & ok_u & ok_v & (norm > 0)
-    n /= np.where(ok, norm, 1.0)[..., None]
-    n[~ok] = 0.0
-    # Face the camera: n . p < 0.
-    n *= np.where(np.einsum("hwc,hwc->hw", n, points) > 0, -1.0, 1.0)[..., None]
-    return n, ok, points
+    ray_len = np.sqrt(rx * rx + ry * ry + 1.0)
+    return (nx, ny, nz), n_dot_r, norm, ray_len, ok
+
+
+def _normals(depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(normals (H, W, 3), has_normal (H, W)) of validated inputs."""
+    (nx, ny, nz), n_dot_r, norm, _, ok = _normal_terms(depth, K)
+    # unit length, zero where undefined, facing the camera (n . p < 0; p = z r with z > 0)
+    scale = np.where(ok, np.where(n_dot_r > 0, -1.0, 1.0) / np.where(ok, norm, 1.0), 0.0)
+    return np.stack([nx * scale, ny * scale, nz * scale], axis=-1), ok
 
 
 def estimate_normals(depth_m, K) -> np.ndarray:
@@ -242,7 +246,7 @@ def estimate_normals(depth_m, K) -> np.ndarray:
         zero where the depth or both neighbours along an image axis are missing.
     """
     depth, K = _check_depth_k(depth_m, K)
-    return _normals(depth, K)[0]
+    return _normals(depth, K)[0].astype(np.float64)
 
 
 def incidence_angle(depth_m, K) -> np.ndarray:
@@ -251,10 +255,9 @@ def incidence_angle(depth_m, K) -> np.ndarray:
     Pixels without a normal get pi/2 (treated as fully grazing).
     """
     depth, K = _check_depth_k(depth_m, K)
-    normals, has, points = _normals(depth, K)
-    dist = np.sqrt(np.einsum("hwc,hwc->hw", points, points))
-    cos = np.abs(np.einsum("hwc,hwc->hw", normals, points)) / np.where(dist > 0, dist, 1.0)
-    return np.where(has, np.arccos(np.clip(cos, 0.0, 1.0)), np.pi / 2)
+    _, n_dot_r, norm, ray_len, ok = _normal_terms(depth, K)
+    cos = np.abs(n_dot_r) / np.where(ok, norm * ray_len, 1.0)
+    return np.where(ok, np.arccos(np.clip(cos, 0.0, 1.0)), np.pi / 2)
 
 
 def _angle_ratio(theta, config: DepthNoiseConfig):
@@ -281,10 +284,10 @@ def lateral_sigma_px(theta_rad, config: DepthNoiseConfig | None = None) -> np.nd
 def _lateral(z, theta, rng, config):
     h, w = z.shape
     sigma = lateral_sigma_px(theta, config)
-    vv, uu = np.mgrid[0:h, 0:w]
-    su = np.clip(np.rint(uu + rng.standard_normal((h, w)) * sigma), 0, w - 1).astype(np.intp)
-    sv = np.clip(np.rint(vv + rng.standard_normal((h, w)) * sigma), 0, h - 1).astype(np.intp)
-    return z[sv, su], theta[sv, su]
+    su = np.clip(np.rint(rng.standard_normal((h, w)) * sigma + np.arange(w)), 0, w - 1).astype(np.intp)
+    sv = np.clip(np.rint(rng.standard_normal((h, w)) * sigma + np.arange(h)[:, None]), 0, h - 1).astype(np.intp)
+    flat = sv * w + su  # one flat gather is cheaper than 2-D fancy indexing
+    return z.ravel().take(flat), theta.ravel().take(flat)
 
 
 def _jump_mask(z: np.ndarray, min_jump: float) -> np.ndarray:
@@ -306,13 +309,21 @@ def _flying(z, rng, config):
     jump = _jump_mask(z, config.flying_min_jump_m)
     w = int(config.flying_width_px)
     near = ndimage.binary_dilation(jump, iterations=w - 1) if w > 1 else jump
-    size = 2 * w + 1
-    z_fg = ndimage.minimum_filter(np.where(valid, z, np.inf), size=size, mode="nearest")
-    z_bg = ndimage.maximum_filter(np.where(valid, z, -np.inf), size=size, mode="nearest")
     pick = near & valid & (rng.random(z.shape) < config.flying_prob)
     alpha = rng.random(z.shape)
+    # nearest (foreground) and farthest (background) valid depth in the (2w+1)^2 window, borders
+    # repeated, computed at the picked pixels only (a few percent of the image)
+    vs, us = np.nonzero(pick)
+    fg = np.pad(np.where(valid, z, np.inf), w, mode="edge")
+    bg = np.pad(np.where(valid, z, -np.inf), w, mode="edge")
+    offsets = np.arange(2 * w + 1)
+    rows = (vs[:, None] + offsets)[:, :, None]
+    cols = (us[:, None] + offsets)[:, None, :]
+    window = (2 * w + 1) ** 2
+    z_fg = fg[rows, cols].reshape(len(vs), window).min(axis=1)
+    z_bg = bg[rows, cols].reshape(len(vs), window).max(axis=1)
     out = z.copy()
-    out[pick] = alpha[pick] * z_fg[pick] + (1.0 - alpha[pick]) * z_bg[pick]
+    out[vs, us] = alpha[vs, us] * z_fg + (1.0 - alpha[vs, us]) * z_bg
     return out
 
 

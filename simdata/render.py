@@ -16,15 +16,31 @@ How exactness is obtained (docs/CONVENTIONS.md, "Pitfalls": MSAA blends colours 
   centres at integers (cx = 319.5 is the centre of a 640-wide image), so the principal point handed
   to pyrender is (cx + 0.5, cy + 0.5).
 
-The colour pass (lit, anti-aliased, shadows) is composited over the scene's background (a
-procedural backdrop or a user image) with its alpha channel.
+The colour pass (lit, shadows) is composited over the scene's background (a procedural backdrop
+or a user image) where the label pass drew nothing. Anti-aliasing (``Renderer(antialias=...)``):
+
+* ``"edge"`` (default): the colour pass is single-sampled like the label pass, then every pixel on
+  a label edge (a pixel whose instance, part or support/background code differs from a
+  4-neighbour's) is replaced by the mean of itself and the 3 x 3 Gaussian average
+  ([1, 2, 1]^2 / 16) around it: silhouettes and part borders lose their stair steps, everything
+  else is untouched. The render call is about 1.3x faster than with MSAA on this machine (OSMesa
+  resolves multisampled buffers in software);
+* ``"msaa"``: 4x MSAA colour into pyrender's multisampled framebuffer (the colour at silhouettes
+  blends samples as real anti-aliasing does);
+* ``"none"``: hard single-sampled silhouettes.
+
+Bit-stable colour: pyrender keeps scene nodes in Python sets and binds the lights in the order it
+iterates them. With the default ``id()`` hash that order follows memory addresses, which differ
+between processes; two lights of one type summed in the other order change a few colour values by
+one grey level. Every node here has a hash fixed by its role (:class:`_Node`), so the order, and
+the colour, is a function of the scene alone.
 
 Set ``PYOPENGL_PLATFORM`` before anything imports OpenGL; this module defaults it to ``osmesa``.
 
 Speed (OSMesa llvmpipe, 640 x 480, 6 objects, 2 lights, 2 CPU cores shared with other jobs):
-~2.5-3.5 frames/s with 4x MSAA and shadows, ~6-9 without shadows (each shadow-casting light adds a
-2048^2 shadow-map pass per frame; ``SceneConfig.shadows`` turns them off); the label pass alone
-takes 10-30 ms.
+each shadow-casting light adds a 2048^2 shadow-map pass per frame (``SceneConfig.shadows`` turns
+them off, the default); 4x MSAA costs about 1.3x the render time of ``"edge"``; the label pass is
+the cheaper of the two passes (flat shading). ``bench/generate.py`` measures the whole pipeline.
 """
 from __future__ import annotations
 
@@ -59,6 +75,25 @@ HANDLE_MIN_PIXELS = 40
 HANDLE_MIN_FRACTION = 0.03
 _SUPPORT_CODE = (0, 0, 2)
 _SMOOTH_COS = np.cos(np.deg2rad(35.0))  # corners sharper than this keep the face normal
+ANTIALIAS_MODES = ("edge", "msaa", "none")
+# _Node hash keys: camera, support, lights (+ index), object parts (+ 256 * instance id + part)
+_KEY_CAMERA, _KEY_SUPPORT, _KEY_LIGHT, _KEY_PART = 1, 2, 16, 4096
+
+
+class _Node(pyrender.Node):
+    """A pyrender node whose hash is a fixed key instead of its memory address (see the module
+    docstring: pyrender iterates node sets to bind lights and to order draws). Equality stays
+    identity."""
+
+    def __init__(self, key: int, **kwargs):
+        super().__init__(**kwargs)
+        self._key = int(key)
+
+    def __hash__(self) -> int:
+        return self._key
+
+    def __eq__(self, other) -> bool:
+        return self is other
 
 
 @dataclass
@@ -294,7 +329,7 @@ def _support_mesh(support: SupportSurface) -> pyrender.Mesh:
     return pyrender.Mesh([prim])
 
 
-def _light_node(light: Light) -> pyrender.Node:
+def _light_node(light: Light, index: int = 0) -> pyrender.Node:
     color = np.asarray(light.color, dtype=np.float64)
     if light.kind == "directional":
         pl = pyrender.DirectionalLight(color=color, intensity=light.intensity)
@@ -315,7 +350,7 @@ def _light_node(light: Light) -> pyrender.Node:
     pose = np.eye(4)
     pose[:3, 0], pose[:3, 1], pose[:3, 2] = x, np.cross(z, x), z
     pose[:3, 3] = light.position
-    return pyrender.Node(light=pl, matrix=pose)
+    return _Node(_KEY_LIGHT + index, light=pl, matrix=pose)
 
 
 class Renderer:
@@ -330,8 +365,9 @@ class Renderer:
         K: (3, 3) intrinsics (pixel centres at integer coordinates).
         znear, zfar: clipping range in metres (depth precision ~ z^2 / znear * 2^-24).
         handle_min_pixels, handle_min_fraction: handle visibility threshold (module constants).
-        antialias: 4x MSAA colour (the label pass never blends; see ``_draw``). False renders
-            the colour single-sampled with hard silhouettes (faster).
+        antialias: ``"edge"`` (single-sampled colour, label edges smoothed), ``"msaa"`` (4x
+            MSAA colour) or ``"none"`` (see the module docstring); True means ``"msaa"``, False
+            ``"none"``. The label pass never blends, whatever the mode.
     """
 
     def __init__(
@@ -343,7 +379,7 @@ class Renderer:
         zfar: float = 20.0,
         handle_min_pixels: int = HANDLE_MIN_PIXELS,
         handle_min_fraction: float = HANDLE_MIN_FRACTION,
-        antialias: bool = True,
+        antialias: str | bool = "edge",
     ):
         for name, v in (("width", width), ("height", height)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 8 <= v <= 8192:
@@ -356,7 +392,11 @@ class Renderer:
         area = self.width * self.height / (640 * 480)
         self.handle_min_pixels = max(1, int(round(handle_min_pixels * area)))
         self.handle_min_fraction = float(handle_min_fraction)
-        self.antialias = bool(antialias)
+        if isinstance(antialias, bool):
+            antialias = "msaa" if antialias else "none"
+        if antialias not in ANTIALIAS_MODES:
+            raise ValueError(f"antialias must be one of {ANTIALIAS_MODES} (or a bool), got {antialias!r}")
+        self.antialias = antialias
         try:
             self._renderer = pyrender.OffscreenRenderer(self.width, self.height)
         except Exception as e:  # most often: OpenGL was imported before PYOPENGL_PLATFORM was set
@@ -408,18 +448,21 @@ class Renderer:
         g = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=np.asarray(scene.ambient))
         seg = {}
         codes = {0: (0, -1)}  # packed RGB -> (instance id, part index); 0 = nothing drawn
-        support = g.add(_support_mesh(scene.support))
+        support = _Node(_KEY_SUPPORT, mesh=_support_mesh(scene.support))
+        g.add_node(support)
         seg[support] = _SUPPORT_CODE
         codes[_pack(_SUPPORT_CODE)] = (0, -1)
         for obj in scene.objects:
             s = obj.shape.scale_m
             pose = obj.pose_world @ np.diag([s, s, s, 1.0])
             for part, mesh in self._meshes_of(obj.shape):
-                node = g.add(mesh, pose=pose)
+                node = _Node(_KEY_PART + 256 * obj.instance_id + part, mesh=mesh, matrix=pose)
+                g.add_node(node)
                 code = (obj.instance_id, part + 1, 1)
                 seg[node] = code
                 codes[_pack(code)] = (obj.instance_id, part)
-        self._cam_node = g.add(self._camera, pose=np.eye(4))
+        self._cam_node = _Node(_KEY_CAMERA, camera=self._camera, matrix=np.eye(4))
+        g.add_node(self._cam_node)
         self._graph, self._seg = g, seg
         self._code_keys = np.array(sorted(codes), dtype=np.int64)
         self._code_values = np.array([codes[k] for k in self._code_keys], dtype=np.int64)
@@ -433,7 +476,7 @@ class Renderer:
             return
         for node in self._light_nodes:
             self._graph.remove_node(node)
-        self._light_nodes = [_light_node(light) for light in lights]
+        self._light_nodes = [_light_node(light, k) for k, light in enumerate(lights)]
         for node in self._light_nodes:
             self._graph.add_node(node)
         self._lights = list(lights)
@@ -469,19 +512,8 @@ class Renderer:
         self._set_lights(scene.lights if lights is None else lights)
         self._graph.set_pose(self._cam_node, opencv_to_opengl(T))
 
-        labels, depth = self._render_labels()
-        instance, part = labels
-        flags = pyrender.RenderFlags.RGBA
-        if scene.shadows:
-            flags |= pyrender.RenderFlags.SHADOWS_DIRECTIONAL | pyrender.RenderFlags.SHADOWS_SPOT
-        rgba, _ = self._draw(flags, multisample=self.antialias)
-        rgba = rgba.astype(np.float32) / 255.0
-        if rgba.shape[2] == 3:  # default framebuffer: no alpha, no MSAA; the label pass knows
-            rgba = np.concatenate([rgba, (depth > 0)[..., None].astype(np.float32)], axis=2)
-            rgba[..., :3] *= rgba[..., 3:]
-        # MSAA output is premultiplied over the transparent black clear colour.
-        color = rgba[..., :3] + (1.0 - rgba[..., 3:]) * (self._background.astype(np.float32) / 255.0)
-        color = (np.clip(color, 0, 1) * 255 + 0.5).astype(np.uint8)
+        (instance, part), depth, codes = self._render_labels()
+        color = self._render_color(scene, depth, codes)
 
         nocs = np.zeros((self.height, self.width, 3), dtype=np.float32)
         world_to_cam = invert_rigid(T)
@@ -518,6 +550,25 @@ class Renderer:
             support_mask=(depth > 0) & (instance == 0),
         )
 
+    def _render_color(self, scene: Scene, depth: np.ndarray, codes: np.ndarray) -> np.ndarray:
+        """(H, W, 3) uint8 lit colour over the background, anti-aliased by ``self.antialias``."""
+        flags = pyrender.RenderFlags.RGBA
+        if scene.shadows:
+            flags |= pyrender.RenderFlags.SHADOWS_DIRECTIONAL | pyrender.RenderFlags.SHADOWS_SPOT
+        if self.antialias == "msaa":
+            rgba, _ = self._draw(flags, multisample=True)
+            rgba = rgba.astype(np.float32) / 255.0
+            # MSAA output is premultiplied over the transparent black clear colour.
+            color = rgba[..., :3] + (1.0 - rgba[..., 3:]) * (self._background.astype(np.float32) / 255.0)
+            return (np.clip(color, 0, 1) * 255 + 0.5).astype(np.uint8)
+        # The default framebuffer is single-sampled and has no alpha: the label pass says which
+        # pixels were drawn, exactly.
+        rgb, _ = self._draw(flags)
+        color = np.where((depth > 0)[..., None], rgb[..., :3], self._background)
+        if self.antialias == "edge":
+            color = edge_antialias(color, codes)
+        return color
+
     def _draw(self, flags, seg_node_map=None, multisample=False):
         """One pyrender pass. ``multisample`` renders into pyrender's 4x multisampled framebuffer
         objects (OSMesa's context supports them, but pyrender's OSMesa platform only offers its
@@ -553,7 +604,38 @@ class Renderer:
         drawn = packed != 0
         if np.any(drawn != (depth > 0)):
             raise RuntimeError("segmentation and depth disagree on which pixels were drawn")
-        return (instance, part), depth
+        return (instance, part), depth, packed
+
+
+def label_edges(codes: np.ndarray) -> np.ndarray:
+    """(H, W) bool: pixels whose label code differs from one of their 4-neighbours' (both sides
+    of every border are marked)."""
+    edge = np.zeros(codes.shape, dtype=bool)
+    dx = codes[:, 1:] != codes[:, :-1]
+    dy = codes[1:, :] != codes[:-1, :]
+    edge[:, 1:] |= dx
+    edge[:, :-1] |= dx
+    edge[1:, :] |= dy
+    edge[:-1, :] |= dy
+    return edge
+
+
+def edge_antialias(color: np.ndarray, codes: np.ndarray) -> np.ndarray:
+    """Anti-alias a single-sampled (H, W, 3) uint8 image at the borders of the (H, W) label
+    ``codes``: each edge pixel (:func:`label_edges`) becomes the mean of itself and the 3 x 3
+    Gaussian average ([1, 2, 1]^2 / 16, borders reflected) around it; other pixels are unchanged."""
+    import cv2
+
+    edge = label_edges(codes)
+    blurred = cv2.filter2D(color, -1, _AA_KERNEL, borderType=cv2.BORDER_REFLECT_101)
+    out = color.copy()
+    out[edge] = blurred[edge]
+    return out
+
+
+# half the pixel itself, half the 3 x 3 Gaussian [1, 2, 1]^2 / 16 around it
+_AA_KERNEL = (np.outer([1.0, 2.0, 1.0], [1.0, 2.0, 1.0]) / 32.0).astype(np.float32)
+_AA_KERNEL[1, 1] += 0.5
 
 
 def _pack(code) -> int:

@@ -285,3 +285,50 @@ def test_camera_helpers():
     np.testing.assert_allclose(camera.scale_intrinsics(camera.CAMERA25_K, 0.25)[:2, 2], [79.5, 59.5])
     with pytest.raises(ValueError, match="K"):
         camera.backproject(depth, np.eye(2))
+
+
+def test_edge_antialiasing_touches_only_label_edges_and_keeps_labels_exact(renderer):
+    """antialias="edge": equal to the hard single-sampled colour away from label borders, the
+    mean of itself and a 3 x 3 Gaussian on them; the label outputs are those of any mode."""
+    import cv2
+
+    from simdata.render import label_edges
+
+    scene = _cluttered_scene()
+    cam = camera.look_at((0.05, -0.42, 0.32), (0.0, 0.04, 0.04))
+    hard_r = Renderer(W, H, K, antialias="none")
+    try:
+        soft, hard = renderer.render(scene, cam), hard_r.render(scene, cam)
+    finally:
+        hard_r.close()
+    for name in ("depth_m", "instance", "nocs", "part"):
+        assert np.array_equal(getattr(soft, name), getattr(hard, name)), name
+    # the label codes, rebuilt from the outputs: instance, part, support vs background
+    codes = (soft.instance.astype(np.int64) * 256 + soft.part + 1) * 3 + soft.support_mask + 2 * (soft.depth_m > 0)
+    edge = label_edges(codes)
+    assert 0 < edge.sum() < 0.2 * edge.size
+    assert np.array_equal(soft.color[~edge], hard.color[~edge])
+    g = np.array([1.0, 2.0, 1.0]) / 4
+    ref = 0.5 * hard.color.astype(np.float64) + 0.5 * cv2.sepFilter2D(
+        hard.color.astype(np.float64), -1, g, g, borderType=cv2.BORDER_REFLECT_101)
+    assert np.abs(soft.color[edge] - ref[edge]).max() <= 1.0  # uint8 rounding
+    assert not np.array_equal(soft.color[edge], hard.color[edge])
+
+
+def test_colour_does_not_depend_on_where_pyrender_nodes_live_in_memory():
+    """Six spot lights at 640 x 480: pyrender binds lights in the iteration order of a set of nodes; with
+    id()-hashed nodes that order (and one grey level in a few pixels) followed memory addresses.
+    Fresh renderers built after allocations of different sizes must agree to the byte."""
+    scene = _cluttered_scene()
+    scene.lights = [Light(kind="spot", color=(1.0, 0.9 + 0.05 * k, 0.8), intensity=6.0 + k,
+                          direction=tuple(-np.array([np.cos(a), np.sin(a), 1.4])),
+                          position=(0.5 * np.cos(a), 0.5 * np.sin(a), 0.7), outer_cone_rad=0.7)
+                    for k, a in enumerate(np.linspace(0.3, 6.0, 6))]
+    cam = camera.look_at((0.05, -0.42, 0.32), (0.0, 0.04, 0.04))
+    colours, keep = [], []
+    for k in range(5):
+        keep.append([object() for _ in range(53 * k + 1)])  # shift the addresses of new objects
+        with Renderer(4 * W, 4 * H, camera.scale_intrinsics(K, 4.0)) as r:
+            colours.append(r.render(scene, cam).color)
+    for c in colours[1:]:
+        assert np.array_equal(c, colours[0])
