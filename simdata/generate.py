@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from simdata import categories, nocs_io, shapes
+from simdata.utils.atomic import atomic_write_json
 from simdata.noise import DepthNoiseConfig, add_depth_noise
 from simdata.scene import SceneConfig, sample_camera_poses, sample_scene
 
@@ -252,7 +253,7 @@ def write_dataset_meta(root: Path, split: str, run: dict[str, Any]) -> None:
     fx, fy, cx, cy = cfg["intrinsics"]
     meta["intrinsics"] = {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
     meta["image_size"] = [cfg["image_width"], cfg["image_height"]]
-    nocs_io.atomic_write_bytes(path, (json.dumps(meta, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_json(path, meta, indent=1, sort_keys=True)
 
 
 def finalize(root: Path, split: str, num_scenes: int, frames: int) -> dict[str, int]:
@@ -269,8 +270,9 @@ def finalize(root: Path, split: str, num_scenes: int, frames: int) -> dict[str, 
             model_ids.update(m.model_id for m in nocs_io.read_meta(d / f"{f:04d}_meta.txt") if m.class_id)
     nocs_io.write_list(root / "CAMERA" / f"{split}_list.txt", entries)
     points, mug_meta = {}, {}
+    known = {s.instance_id: s for s in _SHAPE_CACHE.values()}  # this process's shapes (one worker)
     for model_id in sorted(model_ids):
-        shape = shapes.from_instance_id(model_id)
+        shape = known.get(model_id) or shapes.from_instance_id(model_id)
         points[model_id] = instance_points(shape, 1024, seed=shape.seed).astype(np.float32)
         if shape.body_shift is not None:
             mug_meta[model_id] = [shape.body_shift, shape.body_scale]

@@ -211,10 +211,11 @@ def encode_coord(nocs: np.ndarray, valid: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(vals)) or np.any(np.abs(vals) > 0.5 + 1e-6):
         raise ValueError("nocs values where valid must be finite and within [-0.5, 0.5], got range "
                          f"[{vals.min() if vals.size else 0:.6f}, {vals.max() if vals.size else 0:.6f}]")
-    q = np.clip(np.rint((nocs + 0.5) * 255.0), 0, 255).astype(np.uint8)
-    q[:, :, 2] = 255 - q[:, :, 2]
-    q[~valid] = 0
-    return np.ascontiguousarray(q[:, :, ::-1])
+    q = np.clip(np.rint((vals + 0.5) * 255.0), 0, 255).astype(np.uint8)  # only where valid: faster
+    q[:, 2] = 255 - q[:, 2]
+    out = np.zeros(nocs.shape, dtype=np.uint8)
+    out[valid] = q[:, ::-1]
+    return out
 
 
 def write_coord(path: PathLike, nocs: np.ndarray, valid: np.ndarray) -> None:

@@ -21,6 +21,7 @@ Public API::
         .close()                      (also a context manager)
     mass_properties(shape, density=None) -> (mass kg, com (3,), inertia (3, 3))
     write_piece_files(shape, folder, prefix) -> [OBJ path per convex piece]
+    shape_piece_files(shape) -> the same, written once per shape and process (cached)
     convex_body_args(client, piece_files, scale) -> createMultiBody kwargs
     sample_hemisphere_pose(rng, centre, distance_m, elevation_deg, ...) -> (4, 4) camera pose
     MAX_COMPOUND_CHILDREN, DENSITY_KG_M3, MASS_RANGE_KG
@@ -37,9 +38,12 @@ centre of mass and inertia of the convex pieces (closed by construction).
 """
 from __future__ import annotations
 
+import atexit
+import itertools
 import os
 import shutil
 import tempfile
+import weakref
 from typing import Any, Iterable, Sequence
 
 import numpy as np
@@ -63,6 +67,38 @@ DENSITY_KG_M3 = {
     "distractor": 600.0,
 }
 MASS_RANGE_KG = (0.02, 3.0)
+
+# Piece files are written once per shape and process, shared by every world: a generator builds a
+# world per scene and reuses shapes from its cache across scenes. Deleted with the shape, or at exit.
+_PIECE_FILES: "weakref.WeakKeyDictionary[ShapeInstance, list[str]]" = weakref.WeakKeyDictionary()
+_PIECE_DIR: list[str] = []
+_PIECE_COUNTER = itertools.count()
+
+
+def _piece_dir() -> str:
+    if not _PIECE_DIR:
+        _PIECE_DIR.append(tempfile.mkdtemp(prefix="simdata_physics_"))
+        atexit.register(shutil.rmtree, _PIECE_DIR[0], True)
+    return _PIECE_DIR[0]
+
+
+def _remove_files(names: list[str]) -> None:
+    for name in names:
+        try:
+            os.remove(name)
+        except OSError:
+            pass
+
+
+def shape_piece_files(shape: ShapeInstance) -> list[str]:
+    """The OBJ files of ``shape``'s convex pieces (:func:`write_piece_files`), written once per
+    shape and process into a private temporary folder."""
+    names = _PIECE_FILES.get(shape)
+    if names is None:
+        names = write_piece_files(shape, _piece_dir(), f"piece{next(_PIECE_COUNTER)}")
+        _PIECE_FILES[shape] = names
+        weakref.finalize(shape, _remove_files, list(names))
+    return names
 
 
 def mass_properties(shape: ShapeInstance, density: float | None = None):
@@ -184,8 +220,6 @@ class PhysicsWorld:
         self.gravity = tuple(float(g) for g in gravity)
         self.solver_iterations = int(solver_iterations)
         self.deterministic_overlapping_pairs = bool(deterministic_overlapping_pairs)
-        self._tmpdir: str | None = None
-        self._piece_files: dict[int, tuple[ShapeInstance, list[str]]] = {}  # id(shape) -> files
         self._apply_settings()
         self._clear()
 
@@ -207,24 +241,20 @@ class PhysicsWorld:
     def reset(self) -> None:
         """Remove every body (``p.resetSimulation``) and re-apply gravity and engine settings.
 
-        Piece files written for shapes stay cached, so re-adding a shape costs no file writes.
+        Piece files stay cached (:func:`shape_piece_files`), so re-adding a shape writes nothing.
         """
         self.p.resetSimulation(physicsClientId=self.client)
         self._apply_settings()
         self._clear()
 
     def close(self) -> None:
-        """Disconnect a private client (not one passed in) and delete the piece files."""
+        """Disconnect a private client (not one passed in)."""
         if self.client is not None and self._owns_client:
             try:
                 self.p.disconnect(physicsClientId=self.client)
             except self.p.error:  # already disconnected
                 pass
         self.client = None
-        if self._tmpdir is not None:
-            shutil.rmtree(self._tmpdir, ignore_errors=True)
-            self._tmpdir = None
-        self._piece_files.clear()
 
     def __enter__(self) -> "PhysicsWorld":
         return self
@@ -269,17 +299,6 @@ class PhysicsWorld:
         self.tables.append(body)
         return body
 
-    def piece_files(self, shape: ShapeInstance) -> list[str]:
-        """The OBJ files of ``shape``'s convex pieces, written once per shape and world."""
-        entry = self._piece_files.get(id(shape))
-        if entry is None or entry[0] is not shape:
-            if self._tmpdir is None:
-                self._tmpdir = tempfile.mkdtemp(prefix="simdata_physics_")
-            names = write_piece_files(shape, self._tmpdir, f"piece{len(self._piece_files)}")
-            entry = (shape, names)  # holding the shape keeps its id from being reused
-            self._piece_files[id(shape)] = entry
-        return entry[1]
-
     def add_shape(
         self,
         shape: ShapeInstance,
@@ -314,7 +333,7 @@ class PhysicsWorld:
             The pybullet body id.
         """
         p, c = self.p, self.client
-        names = self.piece_files(shape)
+        names = shape_piece_files(shape)
         s = shape.scale_m
         body_mass, com, inertia = mass_properties(shape)
         if mass is not None:
