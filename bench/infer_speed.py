@@ -25,7 +25,6 @@ points at inference).
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import sys
 import time
@@ -35,6 +34,7 @@ import numpy as np
 import torch
 
 from simdata import categories, nocs_io
+from simdata.utils.atomic import atomic_write_json
 from ssp_pose.config import Config
 from ssp_pose.infer import Predictor
 from ssp_pose.model import SSPPose
@@ -273,7 +273,7 @@ def main(argv=None) -> int:
     if args.options:
         report["options"] = speed_options(pairs["D"][0], args.repeats)
     if args.json:
-        nocs_io.atomic_write_bytes(args.json, (json.dumps(report, indent=1) + "\n").encode())
+        atomic_write_json(args.json, report, indent=1)
     # A benchmark reports; it does not fail the build on a slow or busy machine.
     return 0
 

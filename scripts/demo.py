@@ -33,6 +33,7 @@ import numpy as np
 from simdata import camera, categories, nocs_io, shapes
 from simdata.generate import run
 from simdata.scene import Background, Light, Scene, SceneObject, SupportSurface
+from simdata.utils.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
 
 # NOCS y up -> world z up, keeping NOCS +x as world +x (the mug's handle, the camera's lens).
 Y_UP_TO_Z_UP = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
@@ -71,7 +72,7 @@ def contact_sheet(out: Path, per_category: int, seed: int, tile: int = 160) -> d
             tiles.append(img)
             path = mesh_dir / cat.name / f"{inst.instance_id}.obj"
             path.parent.mkdir(parents=True, exist_ok=True)
-            nocs_io.atomic_write_bytes(path, inst.metric_mesh().export(file_type="obj").encode())
+            atomic_write_text(path, inst.metric_mesh().export(file_type="obj"))
             manifest["instances"].append({
                 "category": cat.name, "class_id": cat.class_id, "instance_id": inst.instance_id,
                 "scale_m": inst.scale_m, "size_m": inst.size_m.tolist(), "params": inst.params,
@@ -82,8 +83,8 @@ def contact_sheet(out: Path, per_category: int, seed: int, tile: int = 160) -> d
         rows.append(np.hstack([label] + tiles))
     renderer.close()
     sheet = np.vstack(rows)
-    nocs_io.atomic_write_bytes(out / "contact_sheet.png", cv2.imencode(".png", sheet[..., ::-1])[1].tobytes())
-    nocs_io.atomic_write_bytes(out / "shapes_manifest.json", (json.dumps(manifest, indent=1) + "\n").encode())
+    atomic_write_bytes(out / "contact_sheet.png", cv2.imencode(".png", sheet[..., ::-1])[1].tobytes())
+    atomic_write_json(out / "shapes_manifest.json", manifest, indent=1)
     return manifest
 
 
@@ -105,7 +106,7 @@ def preview(root: Path, split: str, path: Path, n_frames: int = 3) -> None:
         rows.append(np.hstack([color, depth_vis, mask_vis, coord]))
     img = np.vstack(rows)
     img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2), interpolation=cv2.INTER_AREA)
-    nocs_io.atomic_write_bytes(path, cv2.imencode(".png", img)[1].tobytes())
+    atomic_write_bytes(path, cv2.imencode(".png", img)[1].tobytes())
 
 
 SCRIPTS = Path(__file__).resolve().parent
@@ -278,8 +279,8 @@ def write_report(out: Path, metrics: dict | None, rollouts: dict[str, dict], che
     the NOCS metric table, the grasp success table, the figures and what each means."""
     sections = report_sections(out, metrics, rollouts, checkpoint)
     md, page = out / "report.md", out / "report.html"
-    nocs_io.atomic_write_bytes(md, render_markdown(sections, out).encode())
-    nocs_io.atomic_write_bytes(page, render_html(sections, out).encode())
+    atomic_write_text(md, render_markdown(sections, out))
+    atomic_write_text(page, render_html(sections, out))
     return md, page
 
 

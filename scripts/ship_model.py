@@ -11,7 +11,6 @@ NOCS metrics measured by ``scripts/eval.py`` on the held-out test split (unseen 
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import os
 import platform
@@ -20,6 +19,7 @@ from pathlib import Path
 import torch
 
 from simdata import nocs_io
+from simdata.utils.atomic import atomic_save, atomic_write_text
 
 METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
 
@@ -82,10 +82,7 @@ def main(argv=None) -> None:
             raise SystemExit(f"error: {path} is missing")
     ckpt = torch.load(run / "final.pt", map_location="cpu", weights_only=True)
     ckpt["model"] = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
-    buf = io.BytesIO()
-    torch.save(ckpt, buf)
-    out.mkdir(parents=True, exist_ok=True)
-    nocs_io.atomic_write_bytes(out / f"{args.name}.pt", buf.getvalue(), fsync=True)
+    atomic_save(out / f"{args.name}.pt", lambda f: torch.save(ckpt, f), fsync=True)
 
     metrics = json.loads((ev / "metrics.json").read_text())
     stats = training_data_stats(data)
@@ -132,7 +129,7 @@ def main(argv=None) -> None:
     lines += ["", "Trained on a 2-core CPU for as long as was practical: far fewer steps than the"
               " paper's 150 epochs x 1000 batches, at a quarter of its width and 256 points; it is a working"
               " baseline, not a reproduction of the paper's numbers. Continue it with `scripts/train.py --init`.", ""]
-    nocs_io.atomic_write_bytes(out / "MODEL_CARD.md", "\n".join(lines).encode())
+    atomic_write_text(out / "MODEL_CARD.md", "\n".join(lines))
     print(f"wrote {out / (args.name + '.pt')} and {out / 'MODEL_CARD.md'}")
 
 
