@@ -23,6 +23,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from simdata.utils.atomic import atomic_save
+from simdata.utils.checks import check_array, check_shape
 from ssp_pose.evaluate import CLASS_NAMES, MEAN_ROW, Metrics, get_3d_bbox, transform_coordinates_3d
 
 #: Box edges as corner-index pairs of :func:`ssp_pose.evaluate.get_3d_bbox`.
@@ -77,10 +78,8 @@ def plot_precision_curves(metrics: Metrics, path, title: str | None = None, dpi:
 
 def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pinhole projection of (3, N) camera-frame points with intrinsics K (3, 3): (N, 2) pixels."""
-    points_cam = np.asarray(points_cam, dtype=np.float64)
-    if points_cam.ndim != 2 or points_cam.shape[0] != 3:
-        raise ValueError(f"points_cam: expected (3, N), got shape {points_cam.shape}")
-    uvw = np.asarray(K, dtype=np.float64) @ points_cam
+    points_cam = check_array(points_cam, "points_cam", (3, None), finite=False)
+    uvw = check_array(K, "K", (3, 3), finite=False) @ points_cam
     return (uvw[:2] / uvw[2]).T
 
 
@@ -124,12 +123,10 @@ def draw_pose_overlay(rgb, K, gt_RTs, gt_scales, pred_RTs, pred_scales,
     drawn over the ground truth. ``axis_length`` is in NOCS units (0.3, as published). An instance
     with a point at or behind the camera plane is skipped with a warning. Returns the new image.
     """
-    img = np.asarray(rgb)
-    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-        raise ValueError(f"rgb: expected an (H, W, 3) uint8 image, got {img.shape} {img.dtype}")
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3):
-        raise ValueError(f"K: expected (3, 3), got {K.shape}")
+    img = check_shape(np.asarray(rgb), "rgb", ("H", "W", 3))
+    if img.dtype != np.uint8:
+        raise ValueError(f"rgb must be an (H, W, 3) uint8 image, got {img.dtype}")
+    K = check_array(K, "K", (3, 3))
     out = np.ascontiguousarray(img.copy())
     for name, RTs, scales, color in (("gt", gt_RTs, gt_scales, gt_color),
                                      ("pred", pred_RTs, pred_scales, pred_color)):
