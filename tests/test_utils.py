@@ -343,3 +343,18 @@ def test_no_module_uses_a_private_name_of_another_package():
     assert len(files) > 40
     found = [hit for p in files for hit in cross_package_private_uses(p)]
     assert not found, "private names used across a package line:\n" + "\n".join(found)
+
+
+def test_utils_import_no_heavy_dependency_and_no_other_project_module():
+    import subprocess
+    import sys
+
+    code = ("import importlib, pkgutil, sys, simdata.utils as u\n"
+            "for m in pkgutil.iter_modules(u.__path__): importlib.import_module('simdata.utils.' + m.name)\n"
+            "print(' '.join(sorted(sys.modules)))")
+    loaded = set(subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True,
+                                cwd=ROOT).stdout.split())
+    assert {"simdata.utils.atomic", "simdata.utils.checks", "simdata.utils.config"} <= loaded
+    assert not loaded & {"cv2", "torch", "pybullet", "trimesh", "scipy", "yaml", "pyrender"}
+    assert {m for m in loaded if m.split(".")[0] in PACKAGES} - {"simdata", "simdata.utils"} \
+        == {m for m in loaded if m.startswith("simdata.utils.")}
