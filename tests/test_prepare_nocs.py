@@ -1,8 +1,9 @@
 """Tests for scripts/prepare_nocs.py on frames in the raw public NOCS layout.
 
-The frame is the shared fixture (/work/shared/fixtures/nocs_camera_frame, made independently of
-the project: a can and a camera at the poses of truth.json); the models are written here as a
-cylinder and a box with the fixture's NOCS extents.
+The frame is the shared fixture (``shared/fixtures/nocs_camera_frame`` beside the repository, made
+independently of the project: a can and a camera at the poses of truth.json; the tests skip without
+it, see shared_data.py); the models are written here as a cylinder and a box with the fixture's
+NOCS extents.
 """
 import dataclasses
 import importlib.util
