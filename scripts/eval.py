@@ -25,7 +25,10 @@ instance; detector-like shapes, scores 1); or a detection FILE / DIR in the form
 ``masks`` (H, W, K) bool, ``class_ids`` (K,), ``scores`` (K,), ``rois`` (K, 4) [y1, x1, y2, x2]);
 the scores and rois become pred_scores and pred_bboxes. A DIR is searched (and its sub-folders,
 one level) for ``results_*_{scene}_{frame}.pkl``; a FILE serves a one-frame run.
-Corrupt or missing files stop the run with an error naming the file (exit status 2).
+Bad input - a missing, truncated or corrupt file, a label with a NaN pose or an unknown class id,
+images of different sizes, a pickle that would run code (refused: :mod:`simdata.utils.pickles`),
+an unwritable OUT - stops the run with a one-line error naming the file or argument (exit status
+2) before anything is written: the outputs are written together once every frame has been scored.
 """
 from __future__ import annotations
 
@@ -39,6 +42,7 @@ import cv2
 import numpy as np
 
 from simdata import categories, nocs_io
+from simdata.utils.outputs import prepare_output_dir, write_files
 
 METRIC_KEYS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
 MASK_MODES = ("gt", "perturbed")
@@ -63,30 +67,6 @@ def result_name(entry: str) -> str:
     if len(parts) < 3:
         raise ValueError(f"list entry {entry!r}: expected split/scene/frame")
     return "results_{}.pkl".format("_".join(parts[-3:]))
-
-
-def ground_truth(label: dict, where: str) -> dict:
-    """The ``gt_*`` arrays of a result file from an SPD label (test labels: poses, size,
-    handle_visibility; poses rebuilt from scales / rotations / translations if absent)."""
-    n = len(label["instance_ids"])
-    if "size" not in label:
-        raise ValueError(f"{where}: label has no 'size' (NOCS-unit extents); SPD's test labels "
-                         "and every label our generator writes have it")
-    if "poses" in label:
-        poses = np.asarray(label["poses"], dtype=np.float64).reshape(n, 4, 4)
-    else:
-        poses = np.tile(np.eye(4), (n, 1, 1))
-        poses[:, :3, :3] = (np.asarray(label["scales"], np.float64).reshape(n, 1, 1)
-                            * np.asarray(label["rotations"], np.float64).reshape(n, 3, 3))
-        poses[:, :3, 3] = np.asarray(label["translations"], np.float64).reshape(n, 3)
-    hv = label.get("handle_visibility", np.ones(n))
-    return {
-        "gt_class_ids": np.asarray(label["class_ids"], dtype=np.int64).reshape(n),
-        "gt_bboxes": np.asarray(label["bboxes"], dtype=np.int32).reshape(n, 4),
-        "gt_RTs": poses,
-        "gt_scales": np.asarray(label["size"], dtype=np.float64).reshape(n, 3),
-        "gt_handle_visibility": np.asarray(hv, dtype=np.int64).reshape(n),
-    }
 
 
 def find_detection_file(masks_arg: Path, entry: str, n_frames: int) -> Path:
@@ -206,23 +186,25 @@ def format_table(metrics, label: str) -> str:
     return "\n".join(lines)
 
 
-def write_png(path: Path, rgb: np.ndarray) -> None:
+def encode_png(rgb: np.ndarray, name: str) -> bytes:
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
     if not ok:
-        raise ValueError(f"{path}: could not encode the image")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    nocs_io.atomic_write_bytes(path, buf.tobytes())
+        raise ValueError(f"{name}: could not encode the image")
+    return buf.tobytes()
 
 
-def finish(results: list[dict], out: Path, iou_mode: str, label: str, extra: dict) -> dict:
-    """Score ``results``, write metrics.json and precision.png, print the table."""
+def finish(results: list[dict], out: Path, iou_mode: str, label: str, extra: dict,
+           files: dict[str, bytes] | None = None) -> dict:
+    """Score ``results``, then write ``files`` (path under OUT -> bytes: the result pickles and
+    overlays), metrics.json and precision.png, and print the table. Nothing is written before
+    every frame has been read and scored, so a run stopped by bad input leaves no partial output."""
     from ssp_pose.evaluate import evaluate
     from ssp_pose.plots import plot_precision_curves
     metrics = evaluate(results, iou_mode=iou_mode)
     doc = metrics_document(metrics, label, extra)
-    out.mkdir(parents=True, exist_ok=True)
-    nocs_io.atomic_write_bytes(out / "metrics.json",
-                               (json.dumps(doc, indent=1, allow_nan=False) + "\n").encode())
+    files = dict(files or {})
+    files["metrics.json"] = (json.dumps(doc, indent=1, allow_nan=False) + "\n").encode()
+    write_files(out, files, "--out")
     plot_precision_curves(metrics, out / "precision.png", title=label)
     print(format_table(metrics, label))
     return doc
@@ -234,6 +216,7 @@ def finish(results: list[dict], out: Path, iou_mode: str, label: str, extra: dic
 
 def run_checkpoint(args) -> dict:
     from simdata.dataset import load_intrinsics
+    from ssp_pose.evaluate import ground_truth_from_label
     from ssp_pose.infer import Predictor, predictions_to_nocs
     from ssp_pose.plots import draw_pose_overlay
 
@@ -246,10 +229,11 @@ def run_checkpoint(args) -> dict:
           f"n_points={predictor.n_points}; masks: {args.masks}", flush=True)
     K = load_intrinsics(data, args.source, None)
     entries = frame_entries(data, args.source, args.split, args.limit)
-    results, n_inst, n_invalid, t_predict = [], 0, 0, 0.0
+    results, files, n_inst, n_invalid, t_predict = [], {}, 0, 0, 0.0
     for f, entry in enumerate(entries):
         prefix = data / args.source / entry
         label = nocs_io.read_label(f"{prefix}_label.pkl")
+        result = ground_truth_from_label(label, f"{prefix}_label.pkl")  # a bad label is the label's fault
         depth = nocs_io.read_depth(f"{prefix}_depth.png")
         mask_img = nocs_io.read_mask(f"{prefix}_mask.png")
         rgb = read_color(Path(f"{prefix}_color.png"))
@@ -261,22 +245,21 @@ def run_checkpoint(args) -> dict:
         start = time.perf_counter()
         preds = predictor.predict(rgb, depth, masks, ids, K, scores=scores)
         t_predict += time.perf_counter() - start
-        result = ground_truth(label, f"{prefix}_label.pkl")
         result.update(predictions_to_nocs(preds))
         if rois is not None:  # SPD: the detector's boxes
             keep = ~np.all(rois == 0, axis=1)
             result["pred_bboxes"][keep] = rois[keep]
-        path = out / "results" / result_name(entry)
-        check_result(result, str(path))
-        path.parent.mkdir(parents=True, exist_ok=True)
-        nocs_io.write_pickle(path, result)
+        name = f"results/{result_name(entry)}"
+        check_result(result, str(out / name))
+        files[name] = nocs_io.dumps_pickle(result)
         results.append(result)
         n_inst += len(preds)
         n_invalid += sum(not p["valid"] for p in preds)
         if f < args.overlays:
             img = draw_pose_overlay(rgb, K, result["gt_RTs"], result["gt_scales"],
                                     result["pred_RTs"], result["pred_scales"])
-            write_png(out / "overlays" / (result_name(entry)[len("results_"):-4] + ".png"), img)
+            overlay = "overlays/" + result_name(entry)[len("results_"):-4] + ".png"
+            files[overlay] = encode_png(img, str(out / overlay))
     label_text = {"gt": "GT masks", "perturbed": "perturbed GT masks (simdata.noise)"}.get(
         mode, f"detections from {args.masks}")
     extra = {"masks": args.masks, "checkpoint": str(args.checkpoint), "config": predictor.config.name,
@@ -285,7 +268,7 @@ def run_checkpoint(args) -> dict:
              "predict_s_per_image": t_predict / len(entries)}
     print(f"{len(entries)} images, {n_inst} instances ({n_invalid} with < {predictor.min_points} "
           f"depth points), {1000 * t_predict / len(entries):.1f} ms/image in Predictor.predict")
-    return finish(results, out, args.iou_mode, label_text, extra)
+    return finish(results, out, args.iou_mode, label_text, extra, files)
 
 
 def run_results(args) -> dict:
@@ -323,6 +306,9 @@ def main(argv=None) -> int:
             raise ValueError(f"--limit must be at least 1, got {args.limit}")
         if args.overlays < 0:
             raise ValueError(f"--overlays must be >= 0, got {args.overlays}")
+        if args.threads is not None and args.threads < 1:
+            raise ValueError(f"--threads must be at least 1, got {args.threads}")
+        prepare_output_dir(args.out, "--out")
         if args.checkpoint:
             if not args.data:
                 raise ValueError("--data is required with --checkpoint")

@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import sys
 import warnings
@@ -59,6 +58,7 @@ import numpy as np
 
 from simdata import categories, nocs_io
 from simdata.camera import check_intrinsics
+from simdata.utils.outputs import prepare_output_dir, write_files
 
 #: The camera frame every pose of poses.json is in.
 CAMERA_FRAME = ("camera_opencv: x right, y down, z forward (OpenCV), metres; R and T_cam_obj map "
@@ -155,14 +155,11 @@ def parse_intrinsics(arg: str) -> np.ndarray:
         if missing:
             raise ValueError(f"{where}: lacks {missing} (expected fx, fy, cx, cy or a 3x3 matrix)")
         value = [[value["fx"], 0.0, value["cx"]], [0.0, value["fy"], value["cy"]], [0.0, 0.0, 1.0]]
-    try:
-        K = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{where}: expected numbers fx, fy, cx, cy or a 3x3 matrix") from None
-    K = check_intrinsics(K, where)
-    if not np.isfinite(K).all():
-        raise ValueError(f"{where}: non-finite values {K.tolist()}")
-    return K
+    return check_intrinsics(value, where)
+
+
+def _size(shape) -> str:
+    return f"{shape[1]}x{shape[0]}"
 
 
 def _natural_key(name: str):
@@ -190,7 +187,7 @@ def read_masks(arg: str, shape: tuple[int, int]) -> tuple[np.ndarray, list[int],
         for f in files:
             m = _read_mask_png(f)
             if m.shape != shape:
-                raise ValueError(f"--masks {f}: size {m.shape[::-1]} differs from the depth's {shape[::-1]}")
+                raise ValueError(f"--masks {f}: {_size(m.shape)} differs from the depth's {_size(shape)}")
             masks.append(m != 0)
         return np.stack(masks), list(range(1, len(files) + 1)), [str(f) for f in files]
     if not path.is_file():
@@ -198,7 +195,7 @@ def read_masks(arg: str, shape: tuple[int, int]) -> tuple[np.ndarray, list[int],
                          f"'{SEGMENT}' (with --points)")
     img = _read_mask_png(path)
     if img.shape != shape:
-        raise ValueError(f"--masks {path}: size {img.shape[::-1]} differs from the depth's {shape[::-1]}")
+        raise ValueError(f"--masks {path}: {_size(img.shape)} differs from the depth's {_size(shape)}")
     ids = [int(v) for v in np.unique(img) if int(v) not in MASK_BACKGROUND]
     if not ids:
         raise ValueError(f"--masks {path}: no instance: every pixel is background (0 or 255)")
@@ -252,16 +249,6 @@ def parse_classes(tokens: list[str], n: int, ids: list[int]) -> list[int]:
                              f"{list(categories.NAMES)} or ids 1..{categories.NUM_CATEGORIES}") from None
         out.append(cat.class_id)
     return out
-
-
-def check_out_dir(out: Path) -> None:
-    """Create OUT and prove it writable before any work is done."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ValueError(f"--out {out}: cannot create the folder ({e.strerror or e})") from None
-    if not out.is_dir() or not os.access(out, os.W_OK | os.X_OK):
-        raise ValueError(f"--out {out}: not a writable folder")
 
 
 # --------------------------------------------------------------------------------------------
@@ -321,19 +308,6 @@ def build_outputs(rgb, K, preds: list[dict], ids: list[int], sources: list[str],
             "poses.pkl": nocs_io.dumps_pickle(result)}
 
 
-def write_outputs(out: Path, files: dict[str, bytes]) -> None:
-    """Write every file atomically; if one fails, the ones this call wrote are removed."""
-    written = []
-    try:
-        for name, data in files.items():
-            nocs_io.atomic_write_bytes(out / name, data)
-            written.append(out / name)
-    except OSError as e:
-        for p in written:
-            p.unlink(missing_ok=True)
-        raise ValueError(f"--out {out}: cannot write {name} ({e.strerror or e})") from None
-
-
 # --------------------------------------------------------------------------------------------
 # Main
 # --------------------------------------------------------------------------------------------
@@ -345,8 +319,8 @@ def predict(args) -> Path:
     rgb = read_rgb(Path(args.rgb))
     depth = read_depth_mm(Path(args.depth))
     if rgb.shape[:2] != depth.shape:
-        raise ValueError(f"--rgb {args.rgb} is {rgb.shape[1]}x{rgb.shape[0]} but --depth {args.depth} "
-                         f"is {depth.shape[1]}x{depth.shape[0]}: they must be registered, same size")
+        raise ValueError(f"--rgb {args.rgb} is {_size(rgb.shape)} but --depth {args.depth} is "
+                         f"{_size(depth.shape)}: they must be registered, same size")
     if not (depth > 0).any():
         raise ValueError(f"--depth {args.depth}: no pixel has depth")
     K = parse_intrinsics(args.intrinsics)
@@ -357,7 +331,7 @@ def predict(args) -> Path:
             raise ValueError(f"--points: only used with --masks {SEGMENT}")
         masks, ids, sources = read_masks(args.masks, depth.shape)
     class_ids = parse_classes(args.classes, len(ids), ids)
-    check_out_dir(out)
+    prepare_output_dir(out, "--out")
     checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     predictor = Predictor.from_checkpoint(checkpoint, device=args.device, seed=args.seed,
                                           num_threads=args.threads)
@@ -370,7 +344,7 @@ def predict(args) -> Path:
             "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]},
             "checkpoint": str(checkpoint), "config": predictor.config.name,
             "inputs": {"rgb": str(args.rgb), "depth": str(args.depth), "masks": str(args.masks)}}
-    write_outputs(out, build_outputs(rgb, K, preds, ids, sources, meta))
+    write_files(out, build_outputs(rgb, K, preds, ids, sources, meta), "--out")
     for rec in json.loads((out / "poses.json").read_text())["instances"]:
         pose = ("no pose (too few depth points)" if not rec["valid"] else
                 "t = [" + ", ".join(f"{v:+.3f}" for v in rec["t_m"]) + "] m, size = ["

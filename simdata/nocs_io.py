@@ -626,6 +626,15 @@ def read_model_points(path: PathLike) -> dict[str, np.ndarray]:
     if not isinstance(models, dict):
         raise ValueError(f"{path}: expected a dict of model id -> (N, 3) points, "
                          f"got {type(models).__name__}")
+    for key, pts in models.items():
+        try:
+            arr = np.asarray(pts)
+        except (TypeError, ValueError):  # ragged lists
+            arr = None
+        if arr is None or arr.dtype.kind not in "fiu" or arr.ndim != 2 or arr.shape[1] != 3 \
+                or not np.isfinite(arr).all():
+            got = f"{arr.dtype} array of shape {arr.shape}" if arr is not None else type(pts).__name__
+            raise ValueError(f"{path}: points of model {key!r} must be finite (N, 3) numbers, got {got}")
     return models
 
 

@@ -476,6 +476,59 @@ class Metrics:
         return out
 
 
+def ground_truth_from_label(label: dict, where: str) -> dict:
+    """The ``gt_*`` arrays of a result file from an SPD label (test labels: poses, size,
+    handle_visibility; poses rebuilt from scales / rotations / translations if absent).
+    ``where`` names the label file in errors.
+
+    The label is checked before anything is predicted for its frame, so a bad label is reported
+    as the label's fault: non-finite poses, scales or sizes, class ids outside 1..6 and fields of
+    the wrong shape raise ValueError naming ``where``, the field and the instances concerned."""
+    n = len(label["instance_ids"])
+    if "size" not in label:
+        raise ValueError(f"{where}: label has no 'size' (NOCS-unit extents); SPD's test labels "
+                         "and every label our generator writes have it")
+
+    def take(key, tail, dtype=np.float64, value=None):
+        value = label[key] if value is None else value
+        try:
+            return np.asarray(value, dtype=dtype).reshape((n,) + tail)
+        except (TypeError, ValueError):
+            got = f"shape {value.shape}" if isinstance(value, np.ndarray) else type(value).__name__
+            raise ValueError(f"{where}: label[{key!r}] must hold {n} numeric entries of shape {tail}, "
+                             f"got {got}") from None
+
+    if "poses" in label:
+        poses = take("poses", (4, 4))
+        pose_keys = "poses"
+    else:
+        poses = np.tile(np.eye(4), (n, 1, 1))
+        poses[:, :3, :3] = take("scales", (1, 1)) * take("rotations", (3, 3))
+        poses[:, :3, 3] = take("translations", (3,))
+        pose_keys = "scales / rotations / translations"
+    bad = np.flatnonzero(~np.isfinite(poses).all(axis=(1, 2)))
+    if len(bad):
+        raise ValueError(f"{where}: the {pose_keys} of instance(s) "
+                         f"{[label['instance_ids'][i] for i in bad]} hold NaN or inf")
+    class_ids = take("class_ids", (), np.int64)
+    unknown = sorted(set(class_ids.tolist()) - set(range(1, NUM_CLASSES + 1)))
+    if unknown:
+        raise ValueError(f"{where}: label class ids {unknown} are not object classes 1..{NUM_CLASSES}")
+    sizes = take("size", (3,))
+    bad = np.flatnonzero(~(np.isfinite(sizes) & (sizes > 0)).all(axis=1))
+    if len(bad):
+        raise ValueError(f"{where}: the size of instance(s) {[label['instance_ids'][i] for i in bad]} "
+                         "is not finite and positive")
+    return {
+        "gt_class_ids": class_ids,
+        "gt_bboxes": take("bboxes", (4,), np.int32),
+        "gt_RTs": poses,
+        "gt_scales": sizes,
+        "gt_handle_visibility": take("handle_visibility", (), np.int64,
+                                      label.get("handle_visibility", np.ones(n))),
+    }
+
+
 def evaluate(results: Sequence[dict], iou_mode: str = "nocs", nan_error: str = "pass",
              clip_arccos: bool = False) -> Metrics:
     """NOCS-protocol 3D-IoU and degree/cm APs of a list of per-image result dicts.

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import re
 import warnings
 from pathlib import Path
 
@@ -147,17 +148,27 @@ def _load_checkpoint(path: Path, trusted: bool) -> dict:
         ckpt = torch.load(path, map_location="cpu", weights_only=not trusted)
     except pickle.UnpicklingError as e:
         if trusted:
-            raise ValueError(f"{path}: corrupt checkpoint ({e})") from None
+            raise ValueError(f"{path}: corrupt checkpoint ({_one_line(e)})") from None
         raise ValueError(f"{path}: cannot be read with torch.load(weights_only=True): it is corrupt, "
-                         f"or holds objects other than tensors and plain containers ({e}); if it "
-                         "is a checkpoint you trust, load it with trusted=True "
+                         f"or holds objects other than tensors and plain containers ({_one_line(e)}); "
+                         "if it is a checkpoint you trust, load it with trusted=True "
                          "(scripts/eval.py --trusted-checkpoint)") from None
     except Exception as e:  # truncated zip, not a torch file at all, ...
-        raise ValueError(f"{path}: cannot read checkpoint ({type(e).__name__}: {e})") from None
+        raise ValueError(f"{path}: cannot read checkpoint ({type(e).__name__}: {_one_line(e)})") from None
     if not isinstance(ckpt, dict) or "config" not in ckpt or "model" not in ckpt:
         keys = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"{path}: expected a dict with 'config' and 'model' (state dict), got {keys}")
     return ckpt
+
+
+def _one_line(e: Exception) -> str:
+    """torch.load's reason on one line: for weights-only refusals, the unpickler's own words
+    (which global or opcode it refused), not the paragraphs of advice around them."""
+    paras = [p for p in re.split(r"\n\s*\n", str(e)) if p.strip()]
+    reason = [p for p in paras if not p.lstrip().startswith(("Weights only load failed", "Check the documentation"))]
+    text = " ".join(reason or paras)
+    text = " ".join(text.split("WeightsUnpickler error:", 1)[-1].split())
+    return text if len(text) <= 300 else text[:297] + "..."
 
 
 def _float32_state(state: dict, where: str) -> dict:
