@@ -514,3 +514,48 @@ def test_eval_cli_prints_one_line_and_no_traceback(tmp_path):
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: {tmp_path / 'results_a.pkl'}: corrupt pickle"), lines
     assert _files(tmp_path / "out") == []
+
+
+# --------------------------------------------------------------------------------------------
+# simdata.utils.pickles: what the formats hold loads, nothing else does
+# --------------------------------------------------------------------------------------------
+
+ALLOWED_CONTENT = [np.arange(5.0), np.float32(3), np.int64(-2), np.bool_(True), np.array(["a", "bc"]),
+                   np.zeros((2, 3), dtype=[("a", "<i4"), ("b", "f8")]), np.array([1, "x"], dtype=object),
+                   np.dtype("f4"), {1, 2}, frozenset([3]), complex(1, 2), bytearray(b"ab"), b"xy", range(3),
+                   slice(1, 2), {"k": [1, 2.0, None, (True, "s")]}]
+
+
+@pytest.mark.parametrize("protocol", range(pickle.HIGHEST_PROTOCOL + 1))
+def test_safe_pickles_read_what_the_formats_hold(protocol):
+    from simdata.utils import pickles
+
+    for obj in ALLOWED_CONTENT:
+        back = pickles.loads(pickle.dumps(obj, protocol=protocol))
+        assert type(back) is type(obj)
+        if isinstance(obj, np.ndarray):
+            np.testing.assert_array_equal(back, obj)
+        else:
+            assert back == obj
+
+
+def test_safe_pickles_read_numpy1_names_without_a_warning(recwarn):
+    from simdata.utils import pickles
+
+    data = nocs_io.dumps_pickle({"poses": np.eye(4, dtype=np.float32)[None], "scales": np.float32(0.2)})
+    assert b"numpy.core.multiarray" in data and b"numpy._core" not in data  # NumPy 1.x names
+    back = pickles.loads(data)
+    np.testing.assert_array_equal(back["poses"], np.eye(4)[None])
+    assert not [w for w in recwarn if issubclass(w.category, DeprecationWarning)]
+
+
+@pytest.mark.parametrize("module, name", [("os", "system"), ("posix", "system"), ("builtins", "eval"),
+                                          ("builtins", "getattr"), ("subprocess", "Popen"), ("numpy", "load"),
+                                          ("numpy", "frombuffer"), ("torch", "load"), ("numpy.dtypes", "os")])
+def test_safe_pickles_refuse_any_other_global(module, name, tmp_path):
+    from simdata.utils import pickles
+
+    path = tmp_path / "x.pkl"
+    path.write_bytes(f"c{module}\n{name}\n(S'true'\ntR.".encode())  # protocol 0: module.name('true')
+    with pytest.raises(pickles.UnsafePickleError, match=rf"^{path}: refused: .*{module}\.{name}"):
+        pickles.load(path)
