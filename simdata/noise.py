@@ -42,8 +42,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from simdata.utils.checks import check_bool, check_integer, check_number, check_pair
-from simdata.utils.config import from_dict
+from simdata.utils.checks import check_bool
+from simdata.utils.config import bounded, check_bounds, from_dict
 from scipy import ndimage
 
 __all__ = [
@@ -88,57 +88,42 @@ class DepthNoiseConfig:
     flying_pixels: bool = True
     range_limits: bool = True
     # --- axial noise, Nguyen et al. 2012: base + quad (z - z0)^2 + angle / sqrt(z) th^2/(pi/2-th)^2
-    axial_base_m: float = 0.0012
-    axial_quad_m: float = 0.0019
-    axial_z0_m: float = 0.4
-    axial_angle_m: float = 0.0001
-    axial_scale: float = 1.0  # multiplies sigma_z (a sensor noisier or cleaner than a Kinect)
-    theta_max_deg: float = 80.0  # clamp of theta in both angle terms (they diverge at 90 deg)
+    axial_base_m: float = bounded(0.0012, lo=0.0)
+    axial_quad_m: float = bounded(0.0019, lo=0.0)
+    axial_z0_m: float = bounded(0.4)
+    axial_angle_m: float = bounded(0.0001, lo=0.0)
+    axial_scale: float = bounded(1.0, lo=0.0)  # multiplies sigma_z (a sensor noisier or cleaner than a Kinect)
+    # clamp of theta in both angle terms (they diverge at 90 deg)
+    theta_max_deg: float = bounded(80.0, lo=0.0, hi=90.0, hi_open=True)
     # --- lateral noise, Nguyen et al. 2012: sigma_L = base + angle * th / (pi/2 - th)  [px]
-    lateral_base_px: float = 0.8
-    lateral_angle_px: float = 0.035
+    lateral_base_px: float = bounded(0.8, lo=0.0)
+    lateral_angle_px: float = bounded(0.035, lo=0.0)
     # --- disparity quantisation: d = f b / z in steps of 1 / subpixel px (simkinect)
-    baseline_m: float = 0.075
-    subpixel: int = 8
+    baseline_m: float = bounded(0.075, lo=0.0, lo_open=True)
+    subpixel: int = bounded(8, lo=1, integer=True)
     # --- missing depth at grazing angles: probability ramps start -> full
-    grazing_start_deg: float = 70.0
-    grazing_full_deg: float = 85.0
-    grazing_max_prob: float = 1.0
+    grazing_start_deg: float = bounded(70.0, lo=0.0, hi=90.0)
+    grazing_full_deg: float = bounded(85.0, lo=0.0, hi=90.0)
+    grazing_max_prob: float = bounded(1.0, lo=0.0, hi=1.0)
     # --- random holes: fraction of the image, blob size (Gaussian smoothing sigma of the field)
-    hole_fraction: float = 0.01
-    hole_blob_sigma_px: float = 3.0
+    hole_fraction: float = bounded(0.01, lo=0.0, hi=1.0, hi_open=True)
+    hole_blob_sigma_px: float = bounded(3.0, lo=0.0, lo_open=True)
     # --- flying pixels at depth jumps
-    flying_min_jump_m: float = 0.04
-    flying_width_px: int = 1
-    flying_prob: float = 0.5
+    flying_min_jump_m: float = bounded(0.04, lo=0.0, lo_open=True)
+    flying_width_px: int = bounded(1, lo=1, integer=True)
+    flying_prob: float = bounded(0.5, lo=0.0, hi=1.0)
     # --- range
-    min_depth_m: float = 0.2
-    max_depth_m: float = 5.0
+    min_depth_m: float = bounded(0.2, lo=0.0)
+    max_depth_m: float = bounded(5.0, lo=0.0, lo_open=True)
 
     def __post_init__(self):
         for name in _DEPTH_COMPONENTS:
             check_bool(getattr(self, name), name)
-        for name in ("axial_base_m", "axial_quad_m", "axial_angle_m", "axial_scale",
-                     "lateral_base_px", "lateral_angle_px"):
-            check_number(getattr(self, name), name, 0.0)
-        check_number(self.hole_blob_sigma_px, "hole_blob_sigma_px", 0.0, lo_open=True)
-        check_number(self.axial_z0_m, "axial_z0_m")
-        check_number(self.theta_max_deg, "theta_max_deg", 0.0, 90.0, hi_open=True)
-        check_number(self.baseline_m, "baseline_m", 0.0, lo_open=True)
-        check_integer(self.subpixel, "subpixel", lo=1)
-        check_number(self.grazing_start_deg, "grazing_start_deg", 0.0, 90.0)
-        check_number(self.grazing_full_deg, "grazing_full_deg", 0.0, 90.0)
+        check_bounds(self)
         if not self.grazing_start_deg < self.grazing_full_deg:
             raise ValueError(
                 f"grazing_start_deg ({self.grazing_start_deg}) must be < grazing_full_deg ({self.grazing_full_deg})"
             )
-        check_number(self.grazing_max_prob, "grazing_max_prob", 0.0, 1.0)
-        check_number(self.hole_fraction, "hole_fraction", 0.0, 1.0, hi_open=True)
-        check_number(self.flying_min_jump_m, "flying_min_jump_m", 0.0, lo_open=True)
-        check_integer(self.flying_width_px, "flying_width_px", lo=1)
-        check_number(self.flying_prob, "flying_prob", 0.0, 1.0)
-        check_number(self.min_depth_m, "min_depth_m", 0.0)
-        check_number(self.max_depth_m, "max_depth_m", 0.0, lo_open=True)
         if not self.min_depth_m < self.max_depth_m:
             raise ValueError(f"min_depth_m ({self.min_depth_m}) must be < max_depth_m ({self.max_depth_m})")
 
@@ -409,29 +394,22 @@ class MaskPerturbConfig:
     * ``shift``: translated by integer pixels, each axis uniform in [-max_shift_px, max_shift_px].
     """
 
-    lowres_prob: float = 0.5
-    lowres_size: int = 28
-    lowres_threshold: tuple[float, float] = (0.4, 0.6)
-    dilate_prob: float = 0.5
-    dilate_radius_px: tuple[float, float] = (2.0, 8.0)
-    erode_prob: float = 0.2
-    erode_radius_px: tuple[float, float] = (1.0, 3.0)
-    boundary_irregularity: float = 0.7
-    boundary_noise_sigma_px: float = 6.0
-    shift_prob: float = 0.3
-    max_shift_px: int = 3
+    lowres_prob: float = bounded(0.5, lo=0.0, hi=1.0)
+    lowres_size: int = bounded(28, lo=2, integer=True)
+    lowres_threshold: tuple[float, float] = bounded((0.4, 0.6), lo=0.0, hi=1.0, pair=True)
+    dilate_prob: float = bounded(0.5, lo=0.0, hi=1.0)
+    dilate_radius_px: tuple[float, float] = bounded((2.0, 8.0), lo=0.0, pair=True)
+    erode_prob: float = bounded(0.2, lo=0.0, hi=1.0)
+    erode_radius_px: tuple[float, float] = bounded((1.0, 3.0), lo=0.0, pair=True)
+    boundary_irregularity: float = bounded(0.7, lo=0.0, hi=1.0)
+    boundary_noise_sigma_px: float = bounded(6.0, lo=0.0, lo_open=True)
+    shift_prob: float = bounded(0.3, lo=0.0, hi=1.0)
+    max_shift_px: int = bounded(3, lo=0, integer=True)
 
     def __post_init__(self):
-        for name in ("lowres_prob", "dilate_prob", "erode_prob", "shift_prob", "boundary_irregularity"):
-            check_number(getattr(self, name), name, 0.0, 1.0)
-        check_integer(self.lowres_size, "lowres_size", lo=2)
-        object.__setattr__(self, "lowres_threshold", check_pair(self.lowres_threshold, "lowres_threshold", 0.0, 1.0))
+        check_bounds(self)
         if not (0.0 < self.lowres_threshold[0] and self.lowres_threshold[1] < 1.0):
             raise ValueError(f"lowres_threshold must lie strictly inside (0, 1), got {self.lowres_threshold!r}")
-        object.__setattr__(self, "dilate_radius_px", check_pair(self.dilate_radius_px, "dilate_radius_px", 0.0))
-        object.__setattr__(self, "erode_radius_px", check_pair(self.erode_radius_px, "erode_radius_px", 0.0))
-        check_number(self.boundary_noise_sigma_px, "boundary_noise_sigma_px", 0.0, lo_open=True)
-        check_integer(self.max_shift_px, "max_shift_px", lo=0)
 
     @classmethod
     def from_dict(cls, values: dict) -> "MaskPerturbConfig":
