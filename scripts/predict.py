@@ -75,11 +75,16 @@ SEGMENT = "segment"
 # --------------------------------------------------------------------------------------------
 
 def _read_image(path: Path, flags: int, what: str) -> np.ndarray:
-    if not path.is_file():
-        raise ValueError(f"{what} {path}: file not found")
-    img = cv2.imread(str(path), flags)
+    """Decode an image file (cv2.imdecode of its bytes); ``what`` (the argument) starts errors."""
+    try:
+        data = np.frombuffer(path.read_bytes(), np.uint8)
+    except FileNotFoundError:
+        raise ValueError(f"{what} {path}: file not found") from None
+    except OSError as e:  # a folder, no permission
+        raise ValueError(f"{what} {path}: cannot read ({e.strerror or e})") from None
+    img = cv2.imdecode(data, flags) if data.size else None
     if img is None:
-        raise ValueError(f"{what} {path}: not a readable image (corrupt, truncated or not an image)")
+        raise ValueError(f"{what} {path}: not a readable image (empty, corrupt, truncated or not an image)")
     return img
 
 

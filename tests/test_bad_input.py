@@ -72,6 +72,15 @@ def expect_cli_error(capfd, main, argv: list, *needles: str, out: Path | None = 
     return err[0]
 
 
+def expect_reader_error(read, path: Path, needle: str, tmp_path: Path) -> None:
+    """``read(path)`` raises one line starting with the path and holding ``needle``; no code ran."""
+    with pytest.raises(ValueError) as e:
+        read(path)
+    msg = str(e.value)
+    assert msg.startswith(str(path)) and needle in msg and "\n" not in msg, msg
+    assert not (tmp_path / "ran").exists()
+
+
 def _truncate(src: Path, dst: Path, keep: float = 0.3) -> Path:
     data = src.read_bytes()
     dst.write_bytes(data[: int(len(data) * keep)])
@@ -309,10 +318,7 @@ CHECKPOINT_CASES = [
 
 @pytest.mark.parametrize("case, make, needle", CHECKPOINT_CASES, ids=[c[0] for c in CHECKPOINT_CASES])
 def test_checkpoint_reader_rejects(case, make, needle, tmp_path):
-    path = make(tmp_path)
-    with pytest.raises(ValueError, match=needle) as e:
-        Predictor.from_checkpoint(path)
-    assert str(e.value).startswith(str(path)) and "\n" not in str(e.value)
+    expect_reader_error(Predictor.from_checkpoint, make(tmp_path), needle, tmp_path)
 
 
 def test_checkpoint_that_would_run_code_is_refused(tmp_path):
@@ -354,11 +360,7 @@ LABEL_CASES = [
 
 @pytest.mark.parametrize("case, make, needle", LABEL_CASES, ids=[c[0] for c in LABEL_CASES])
 def test_label_reader_rejects(case, make, needle, tmp_path):
-    path = make(tmp_path)
-    with pytest.raises(ValueError, match=needle) as e:
-        nocs_io.read_label(path)
-    assert str(e.value).startswith(str(path)) and "\n" not in str(e.value)
-    assert not (tmp_path / "ran").exists()
+    expect_reader_error(nocs_io.read_label, make(tmp_path), needle, tmp_path)
 
 
 @pytest.mark.parametrize("value, needle", [
@@ -369,10 +371,7 @@ def test_label_reader_rejects(case, make, needle, tmp_path):
     ({"m1": [[0, 0, 0], [1, 1]]}, "'m1'"),
 ])
 def test_model_points_reader_rejects(value, needle, tmp_path):
-    path = _pickle(tmp_path / "camera_test.pkl", value)
-    with pytest.raises(ValueError, match=needle) as e:
-        nocs_io.read_model_points(path)
-    assert str(e.value).startswith(str(path))
+    expect_reader_error(nocs_io.read_model_points, _pickle(tmp_path / "camera_test.pkl", value), needle, tmp_path)
 
 
 def test_model_and_mug_meta_pickles_that_would_run_code_are_refused(tmp_path):
@@ -409,11 +408,7 @@ RESULT_CASES = [
 
 @pytest.mark.parametrize("case, make, needle", RESULT_CASES, ids=[c[0] for c in RESULT_CASES])
 def test_result_reader_rejects(case, make, needle, tmp_path):
-    path = make(tmp_path)
-    with pytest.raises(ValueError) as e:
-        load_results(path)
-    assert str(e.value).startswith(str(path)) and needle in str(e.value) and "\n" not in str(e.value)
-    assert not (tmp_path / "ran").exists()
+    expect_reader_error(load_results, make(tmp_path), needle, tmp_path)
 
 
 # --------------------------------------------------------------------------------------------
