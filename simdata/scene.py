@@ -39,8 +39,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from simdata import categories
-from simdata.utils.checks import check_integer, check_number, check_pair
-from simdata.utils.config import from_dict
+from simdata.utils.config import bounded, check_bounds, from_dict
 from simdata import shapes as shapes_mod
 from simdata.camera import check_intrinsics
 # The physics names are re-exported: scene.py held them before simdata.physics existed.
@@ -108,37 +107,37 @@ class SceneConfig:
     """
 
     categories: tuple[str, ...] = categories.NAMES
-    num_objects: tuple[int, int] = (1, 6)
-    num_distractors: tuple[int, int] = (0, 2)
-    instances_per_category: int = 1000
-    distractor_pool: int = 500
-    p_upright: float = 0.8
-    upright_tilt_deg: float = 8.0
-    drop_height_m: tuple[float, float] = (0.003, 0.04)
-    placement_radius_m: float = 0.3
+    num_objects: tuple[int, int] = bounded((1, 6), lo=1, hi=6, integer=True, pair=True)
+    num_distractors: tuple[int, int] = bounded((0, 2), lo=0, hi=MAX_INSTANCES, integer=True, pair=True)
+    instances_per_category: int = bounded(1000, lo=1, integer=True)
+    distractor_pool: int = bounded(500, lo=1, integer=True)
+    p_upright: float = bounded(0.8, lo=0.0, hi=1.0)
+    upright_tilt_deg: float = bounded(8.0, lo=0.0, hi=45.0)
+    drop_height_m: tuple[float, float] = bounded((0.003, 0.04), lo=0.0, hi=0.5, pair=True)
+    placement_radius_m: float = bounded(0.3, lo=0.0, hi=5.0, lo_open=True)
     allow_stacking: bool = False
-    timestep_s: float = 1.0 / 240.0
-    settle_time_s: float = 0.5
-    max_settle_time_s: float = 1.5
-    penetration_tol_m: float = 0.002
-    friction: tuple[float, float] = (0.4, 0.8)
-    camera_distance_m: tuple[float, float] = (0.4, 1.5)
-    elevation_deg: tuple[float, float] = (15.0, 75.0)
-    lookat_jitter_m: float = 0.05
-    roll_deg: float = 10.0
-    num_lights: tuple[int, int] = (1, 3)
+    timestep_s: float = bounded(1.0 / 240.0, lo=0.0, hi=0.02, lo_open=True)
+    settle_time_s: float = bounded(0.5, lo=0.0, hi=10.0, lo_open=True)
+    max_settle_time_s: float = bounded(1.5, lo=0.0, hi=30.0, lo_open=True)
+    penetration_tol_m: float = bounded(0.002, lo=0.0, hi=0.05)
+    friction: tuple[float, float] = bounded((0.4, 0.8), lo=0.0, hi=2.0, pair=True)
+    camera_distance_m: tuple[float, float] = bounded((0.4, 1.5), lo=0.1, hi=10.0, pair=True)
+    elevation_deg: tuple[float, float] = bounded((15.0, 75.0), lo=1.0, hi=89.0, pair=True)
+    lookat_jitter_m: float = bounded(0.05, lo=0.0, hi=1.0)
+    roll_deg: float = bounded(10.0, lo=0.0, hi=180.0)
+    num_lights: tuple[int, int] = bounded((1, 3), lo=1, hi=8, integer=True, pair=True)
     light_types: tuple[str, ...] = LIGHT_TYPES
-    light_intensity_scale: tuple[float, float] = (0.6, 1.5)
-    ambient: tuple[float, float] = (0.1, 0.35)
-    light_color_jitter: float = 0.15
+    light_intensity_scale: tuple[float, float] = bounded((0.6, 1.5), lo=0.0, hi=100.0, pair=True)
+    ambient: tuple[float, float] = bounded((0.1, 0.35), lo=0.0, hi=1.0, pair=True)
+    light_color_jitter: float = bounded(0.15, lo=0.0, hi=1.0)
     shadows: bool = False
     support_type: str = "table"
-    table_size_m: tuple[float, float] = (0.9, 1.6)
+    table_size_m: tuple[float, float] = bounded((0.9, 1.6), lo=0.2, hi=10.0, pair=True)
     table_textures: tuple[str, ...] = TEXTURES
     background: str = "procedural"
     background_dir: str | None = None
-    image_width: int = 640
-    image_height: int = 480
+    image_width: int = bounded(640, lo=8, hi=8192, integer=True)
+    image_height: int = bounded(480, lo=8, hi=8192, integer=True)
     intrinsics: tuple[float, float, float, float] = (577.5, 577.5, 319.5, 239.5)
 
     def __post_init__(self):
@@ -149,45 +148,24 @@ class SceneConfig:
             if name not in categories.NAMES:
                 raise ValueError(f"categories: unknown category {name!r}; known: {list(categories.NAMES)}")
         self.categories = cats
-        self.num_objects = check_pair(self.num_objects, "num_objects", 1, 6, integer=True)
-        self.num_distractors = check_pair(self.num_distractors, "num_distractors", 0, MAX_INSTANCES, integer=True)
+        check_bounds(self)
         if self.num_objects[1] + self.num_distractors[1] > MAX_INSTANCES:
             raise ValueError(
                 f"num_distractors: at most {MAX_INSTANCES} instances per scene, "
                 f"got up to {self.num_objects[1]} objects + {self.num_distractors[1]} distractors"
             )
-        for name in ("instances_per_category", "distractor_pool"):
-            setattr(self, name, check_integer(getattr(self, name), name, lo=1))
-        self.p_upright = check_number(self.p_upright, "p_upright", 0.0, 1.0)
-        self.upright_tilt_deg = check_number(self.upright_tilt_deg, "upright_tilt_deg", 0.0, 45.0)
-        self.drop_height_m = check_pair(self.drop_height_m, "drop_height_m", 0.0, 0.5)
-        self.placement_radius_m = check_number(self.placement_radius_m, "placement_radius_m", 0.0, 5.0, lo_open=True)
         self.allow_stacking = bool(self.allow_stacking)
-        self.timestep_s = check_number(self.timestep_s, "timestep_s", 0.0, 0.02, lo_open=True)
-        self.settle_time_s = check_number(self.settle_time_s, "settle_time_s", 0.0, 10.0, lo_open=True)
-        self.max_settle_time_s = check_number(self.max_settle_time_s, "max_settle_time_s", 0.0, 30.0, lo_open=True)
         if self.max_settle_time_s < self.settle_time_s:
             raise ValueError(
                 f"max_settle_time_s ({self.max_settle_time_s}) < settle_time_s ({self.settle_time_s})"
             )
-        self.penetration_tol_m = check_number(self.penetration_tol_m, "penetration_tol_m", 0.0, 0.05)
-        self.friction = check_pair(self.friction, "friction", 0.0, 2.0)
-        self.camera_distance_m = check_pair(self.camera_distance_m, "camera_distance_m", 0.1, 10.0)
-        self.elevation_deg = check_pair(self.elevation_deg, "elevation_deg", 1.0, 89.0)
-        self.lookat_jitter_m = check_number(self.lookat_jitter_m, "lookat_jitter_m", 0.0, 1.0)
-        self.roll_deg = check_number(self.roll_deg, "roll_deg", 0.0, 180.0)
-        self.num_lights = check_pair(self.num_lights, "num_lights", 1, 8, integer=True)
         types = tuple(self.light_types) if not isinstance(self.light_types, str) else (self.light_types,)
         if not types or any(t not in LIGHT_TYPES for t in types):
             raise ValueError(f"light_types must be a non-empty subset of {LIGHT_TYPES}, got {types!r}")
         self.light_types = types
-        self.light_intensity_scale = check_pair(self.light_intensity_scale, "light_intensity_scale", 0.0, 100.0)
-        self.ambient = check_pair(self.ambient, "ambient", 0.0, 1.0)
-        self.light_color_jitter = check_number(self.light_color_jitter, "light_color_jitter", 0.0, 1.0)
         self.shadows = bool(self.shadows)
         if self.support_type not in SUPPORT_TYPES:
             raise ValueError(f"support_type must be one of {SUPPORT_TYPES}, got {self.support_type!r}")
-        self.table_size_m = check_pair(self.table_size_m, "table_size_m", 0.2, 10.0)
         tex = self.table_textures
         tex = (tex,) if isinstance(tex, str) else tuple(tex)
         if not tex or any(t not in TEXTURES for t in tex):
@@ -203,8 +181,6 @@ class SceneConfig:
                 raise ValueError(
                     f"background_dir {self.background_dir!r} holds no images ({', '.join(IMAGE_SUFFIXES)})"
                 )
-        for name in ("image_width", "image_height"):
-            setattr(self, name, check_integer(getattr(self, name), name, 8, 8192))
         try:
             fx, fy, cx, cy = (float(v) for v in self.intrinsics)
         except (TypeError, ValueError):
