@@ -358,3 +358,37 @@ def test_utils_import_no_heavy_dependency_and_no_other_project_module():
     assert not loaded & {"cv2", "torch", "pybullet", "trimesh", "scipy", "yaml", "pyrender"}
     assert {m for m in loaded if m.split(".")[0] in PACKAGES} - {"simdata", "simdata.utils"} \
         == {m for m in loaded if m.startswith("simdata.utils.")}
+
+
+def _outside(bounds: Bounds) -> list:
+    """Values just outside each finite side of ``bounds`` (the bound itself on an open side)."""
+    out = []
+    step = 1 if bounds.integer else 1e-3
+    if bounds.lo is not None:
+        lo = bounds.lo if bounds.lo_open else bounds.lo - step
+        out.append((lo, bounds.hi if bounds.hi is not None else lo + 1) if bounds.pair else lo)
+    if bounds.hi is not None:
+        hi = bounds.hi if bounds.hi_open else bounds.hi + step
+        out.append((bounds.lo if bounds.lo is not None else hi - 1, hi) if bounds.pair else hi)
+    out.append("0.5" if not bounds.pair else (0.5, "1"))  # never a number given as text
+    return out
+
+
+def test_every_declared_bound_of_the_project_configs_is_enforced():
+    from simdata.noise import DepthNoiseConfig, MaskPerturbConfig
+    from simdata.scene import SceneConfig
+    from ssp_pose.config import LossConfig, ModelConfig, TrainConfig
+
+    checked = 0
+    for cls, prefix in ((SceneConfig, ""), (DepthNoiseConfig, ""), (MaskPerturbConfig, ""),
+                        (ModelConfig, "model."), (LossConfig, "loss."), (TrainConfig, "train.")):
+        declared = field_bounds(cls)
+        assert declared, cls
+        cls()  # the defaults lie within their bounds
+        for name, bounds in declared.items():
+            for value in _outside(bounds):
+                with pytest.raises(ValueError) as e:
+                    cls(**{name: value})
+                _one_line_error(e, f"{prefix}{name}")
+                checked += 1
+    assert checked > 100
