@@ -518,10 +518,15 @@ class Renderer:
         nocs = np.zeros((self.height, self.width, 3), dtype=np.float32)
         world_to_cam = invert_rigid(T)
         infos = []
+        # the pixels of every instance in one pass, grouped by id, row-major within a group
+        flat = instance.ravel()
+        drawn = np.flatnonzero(flat)
+        grouped = drawn[np.argsort(flat[drawn], kind="stable")]
+        ends = np.cumsum(np.bincount(flat[drawn], minlength=len(scene.objects) + 1))
         for obj in scene.objects:
             T_co = world_to_cam @ obj.pose_world
             R, t, s = T_co[:3, :3], T_co[:3, 3], float(obj.shape.scale_m)
-            vs, us = np.nonzero(instance == obj.instance_id)
+            vs, us = np.divmod(grouped[ends[obj.instance_id - 1]:ends[obj.instance_id]], self.width)
             if len(vs):
                 p = backproject_pixels(us, vs, depth[vs, us], self.K)
                 c = (p - t) @ R / s  # row-vector form of R^T (p - t) / s
