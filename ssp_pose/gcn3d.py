@@ -54,6 +54,61 @@ def get_neighbor_direction_norm(vertices: torch.Tensor, neighbor_index: torch.Te
     return F.normalize(neighbors - vertices.unsqueeze(2), dim=-1, eps=1e-12)
 
 
+class _NeighbourMax(torch.autograd.Function):
+    """``max_k relu(dirs @ support_dirs) * support[neighbour_k]`` with a sparse backward.
+
+    Forward as the plain expression (B, N, K, S*C) -> (B, N, S*C). Autograd's backward of that
+    expression fills, multiplies and thresholds full (B, N, K, S*C) tensors, though only the
+    arg-max neighbour of each output receives a gradient; this backward works at the arg-max
+    only (gathered (B, N, S*C) values), the same gradients. ``dirs`` (unit neighbour directions
+    of fixed points) takes no gradient; ``support`` None means all ones (the surface layer).
+    """
+
+    @staticmethod
+    def forward(ctx, dirs, support_dirs, support, neighbor_index):
+        theta = F.relu(dirs @ support_dirs)  # (B, N, K, SC)
+        act = theta if support is None else theta * indexing_neighbor(support, neighbor_index)
+        values, arg = act.max(dim=2)  # (B, N, SC)
+        theta_sel = theta.gather(2, arg.unsqueeze(2)).squeeze(2)
+        ctx.has_support = support is not None
+        if support is not None:
+            # neighbour point of each arg-max entry: (B, N, SC) indices into the N_src points
+            src_index = neighbor_index.unsqueeze(-1).expand(*neighbor_index.shape, arg.shape[-1]) \
+                .gather(2, arg.unsqueeze(2)).squeeze(2)
+            sup_sel = support.gather(1, src_index)
+            ctx.n_src = support.shape[1]
+            ctx.save_for_backward(dirs, arg, theta_sel, sup_sel, src_index)
+        else:
+            ctx.save_for_backward(dirs, arg, theta_sel)
+        return values
+
+    @staticmethod
+    def backward(ctx, grad):
+        if ctx.has_support:
+            dirs, arg, theta_sel, sup_sel, src_index = ctx.saved_tensors
+            g_theta = grad * sup_sel * (theta_sel > 0)
+            g_support = torch.zeros(grad.shape[0], ctx.n_src, grad.shape[2], dtype=grad.dtype,
+                                    device=grad.device).scatter_add_(1, src_index, grad * theta_sel)
+        else:
+            dirs, arg, theta_sel = ctx.saved_tensors
+            g_theta = grad * (theta_sel > 0)
+            g_support = None
+        b, n, k, _ = dirs.shape
+        dirs_sel = dirs.transpose(2, 3).gather(3, arg.unsqueeze(2).expand(b, n, 3, arg.shape[-1]))
+        g_dirs = torch.einsum("bnds,bns->ds", dirs_sel, g_theta)
+        return None, g_dirs, g_support, None
+
+
+def neighbour_max(dirs, support_dirs, support, neighbor_index):
+    """(B, N, K, 3), (3, SC), (B, N_src, SC) or None, (B, N, K) -> (B, N, SC); see
+    :class:`_NeighbourMax`. Falls back to plain autograd when ``dirs`` needs a gradient."""
+    if dirs.requires_grad:
+        theta = F.relu(dirs @ support_dirs)
+        act = theta if support is None else theta * indexing_neighbor(support, neighbor_index)
+        return act.max(dim=2).values
+    return _NeighbourMax.apply(dirs, support_dirs, support, neighbor_index)
+
+
 class ConvSurface(nn.Module):
     """First 3D-GCN layer: geometry only, no input features.
 
@@ -74,8 +129,8 @@ class ConvSurface(nn.Module):
         b, n, k = neighbor_index.shape
         dirs = get_neighbor_direction_norm(vertices, neighbor_index)  # (B, N, K, 3)
         support = F.normalize(self.directions, dim=0)  # (3, S*C)
-        theta = F.relu(dirs @ support).view(b, n, k, self.support_num, self.kernel_num)
-        return theta.max(dim=2).values.sum(dim=2)
+        theta = neighbour_max(dirs, support, None, neighbor_index)  # (B, N, S*C)
+        return theta.view(b, n, self.support_num, self.kernel_num).sum(dim=2)
 
 
 class ConvLayer(nn.Module):
@@ -101,12 +156,10 @@ class ConvLayer(nn.Module):
                 features: torch.Tensor) -> torch.Tensor:
         b, n, k = neighbor_index.shape
         dirs = get_neighbor_direction_norm(vertices, neighbor_index)
-        theta = F.relu(dirs @ F.normalize(self.directions, dim=0))  # (B, N, K, S*C_out)
         out = features @ self.weights + self.bias  # (B, N, (S+1)*C_out)
-        center, support = out[..., :self.out_channel], out[..., self.out_channel:]
-        support = indexing_neighbor(support.contiguous(), neighbor_index)  # (B, N, K, S*C_out)
-        act = (theta * support).view(b, n, k, self.support_num, self.out_channel)
-        return center + act.max(dim=2).values.sum(dim=2)
+        center, support = out[..., :self.out_channel], out[..., self.out_channel:].contiguous()
+        act = neighbour_max(dirs, F.normalize(self.directions, dim=0), support, neighbor_index)
+        return center + act.view(b, n, self.support_num, self.out_channel).sum(dim=2)
 
 
 class PoolLayer(nn.Module):

@@ -124,6 +124,30 @@ def test_neighbor_index_matches_brute_force():
             assert set(idx[b, i].tolist()) == ref
 
 
+def test_neighbour_max_backward_matches_autograd():
+    """The 3D-GCN's neighbour max with its arg-max-only backward: the same values and gradients
+    as autograd through the plain expression (with and without a support feature)."""
+    import torch.nn.functional as F
+    from ssp_pose.gcn3d import get_neighbor_direction_norm, indexing_neighbor, neighbour_max
+
+    g = torch.Generator().manual_seed(3)
+    v = torch.randn(2, 40, 3, generator=g, dtype=torch.float64)
+    idx = get_neighbor_index(v, 6)
+    dirs = get_neighbor_direction_norm(v, idx)
+    D = torch.randn(3, 12, generator=g, dtype=torch.float64, requires_grad=True)
+    sup = torch.randn(2, 40, 12, generator=g, dtype=torch.float64, requires_grad=True)
+    for support in (sup, None):
+        out = neighbour_max(dirs, D, support, idx)
+        theta = F.relu(dirs @ D)
+        ref = (theta if support is None else theta * indexing_neighbor(support, idx)).max(dim=2).values
+        torch.testing.assert_close(out, ref, rtol=0, atol=0)
+        wrt = [D] + ([sup] if support is not None else [])
+        w = torch.randn(out.shape, generator=g, dtype=torch.float64)
+        for a, r in zip(torch.autograd.grad(out, wrt, w), torch.autograd.grad(ref, wrt, w)):
+            torch.testing.assert_close(a, r, rtol=1e-12, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda d, s: neighbour_max(dirs, d, s, idx), (D, sup))
+
+
 def test_encoder_is_shift_and_scale_insensitive():
     torch.manual_seed(0)
     enc = GCN3DEncoder((8, 8, 16, 16, 32)).double().eval()
@@ -350,6 +374,9 @@ def test_config_yaml_round_trip_and_validation(tmp_path):
     tr = Config().train
     assert (tr.batch_size, tr.lr, tr.optimizer, tr.epochs, tr.steps_per_epoch) == (32, 1e-4, "ranger", 150, 1000)
     total = tr.total_steps
-    assert tr.lr_factor(0) == 1.0 and tr.lr_factor(int(0.72 * total) - 1) == 1.0
+    # linear warm-up from 0.001 over the first 1000 steps, then flat
+    assert tr.lr_factor(0) == pytest.approx(0.001) and tr.lr_factor(500) == pytest.approx(0.5005)
+    assert tr.lr_factor(1000) == 1.0 and tr.lr_factor(int(0.72 * total) - 1) == 1.0
+    assert dataclasses.replace(tr, warmup_steps=0).lr_factor(0) == 1.0
     mid = int(0.72 * total + 0.5 * (0.28 * total))
     assert abs(tr.lr_factor(mid) - 0.5) < 1e-3 and tr.lr_factor(total) == 0.0
