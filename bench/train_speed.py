@@ -14,6 +14,11 @@ Measures, on every device asked for (CPU always; CUDA when torch.cuda.is_availab
 * inference: wall time of ``SSPPose.forward_pose`` (encoder + pose head, eval, no grad) at batch
   1 and 32, median over repeats.
 
+With ``--baseline DIR`` (a checkout of an earlier commit, e.g. ``git worktree add /tmp/base
+<commit>``) the training step is also timed with that tree's code on the same batch, the two trees
+alternating in fresh processes (``--rounds``), and the ratio of their medians is printed: the
+figure survives a machine shared with other jobs, since both sides see the same load.
+
 Without --data a small dataset is generated into a temporary folder first (3 scenes x 2 frames,
 320 x 240). On CPU the default training batch is 8, not the config's 32 (a batch-32 step of the
 full model needs several GB and tens of seconds on a laptop CPU): pass --batch 32 to measure it.
@@ -21,6 +26,7 @@ full model needs several GB and tens of seconds on a laptop CPU): pass --batch 3
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import resource
 import statistics
@@ -94,6 +100,56 @@ def bench_train(cfg, batch: dict, device, steps: int) -> tuple[float, float]:
     return steps * b / dt, mem_gb
 
 
+# Times training steps with whatever ssp_pose is first on sys.path (the tree under test or the
+# baseline checkout); argv: config json, batch file, steps, threads. Prints samples/s.
+_STEP_WORKER = r"""
+import json, sys, time, torch
+cfg_d, batch_path, steps, threads = json.loads(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+torch.set_num_threads(threads)
+from ssp_pose.config import Config
+from ssp_pose.losses import ssp_pose_loss
+from ssp_pose.model import SSPPose
+from ssp_pose.train import build_optimizer
+cfg = Config.from_dict(cfg_d)
+batch = torch.load(batch_path, weights_only=False)
+torch.manual_seed(0)
+model = SSPPose(cfg).train()
+opt = build_optimizer(model, cfg.train)
+def step():
+    loss = ssp_pose_loss(model(batch), batch, cfg)["total"]
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+    opt.step()
+step()
+t = time.perf_counter()
+for _ in range(steps):
+    step()
+print(steps * batch["points"].shape[0] / (time.perf_counter() - t))
+"""
+
+
+def bench_against_baseline(cfg, batch: dict, baseline: Path, steps: int, rounds: int,
+                           threads: int) -> tuple[float, float]:
+    """Median training samples/s of this tree and of ``baseline`` on ``batch``, alternating."""
+    # Only what both trees understand: the network and loss switches, the optimiser.
+    d = cfg.to_dict()
+    cfg_d = {"name": d["name"], "model": d["model"], "loss": d["loss"],
+             "train": {k: d["train"][k] for k in ("batch_size", "lr", "optimizer")}}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "batch.pt"
+        torch.save({k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}, path)
+        speeds: dict[str, list[float]] = {"current": [], "baseline": []}
+        for _ in range(rounds):
+            for name, tree in (("baseline", baseline), ("current", REPO)):
+                env = dict(os.environ, PYTHONPATH=str(tree))
+                out = subprocess.run([sys.executable, "-c", _STEP_WORKER, json.dumps(cfg_d), str(path),
+                                      str(steps), str(threads)], env=env, cwd=str(tree), check=True,
+                                     capture_output=True, text=True)
+                speeds[name].append(float(out.stdout.strip().splitlines()[-1]))
+    return statistics.median(speeds["current"]), statistics.median(speeds["baseline"])
+
+
 def bench_infer(cfg, ds: PoseDataset, device, repeats: int) -> dict[int, float]:
     torch.manual_seed(0)
     model = SSPPose(cfg).to(device).eval()
@@ -122,7 +178,12 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="timed forward_pose calls per batch size")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--device", default="all", choices=["cpu", "cuda", "all"])
+    ap.add_argument("--baseline", default=None, type=Path,
+                    help="checkout of an earlier commit: also time its training step, print the ratio")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds with --baseline")
     args = ap.parse_args(argv)
+    if args.baseline is not None and not (args.baseline / "ssp_pose" / "model.py").is_file():
+        ap.error(f"--baseline {args.baseline}: not a checkout of this repository (no ssp_pose/model.py)")
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = load_config(args.config)
@@ -156,6 +217,12 @@ def main(argv=None) -> int:
             sps, mem = bench_train(cfg, batch_of(ds, b), dev, steps)
             mem_name = "max allocated" if dev.type == "cuda" else "process max RSS"
             print(f"train : {sps:8.2f} samples/s  {name}, batch {b}, {steps} steps; {mem_name} {mem:.2f} GiB")
+            if args.baseline is not None and dev.type == "cpu":
+                cur, base = bench_against_baseline(cfg, batch_of(ds, b), args.baseline.resolve(), steps,
+                                                   args.rounds, torch.get_num_threads())
+                print(f"step  : {cur:8.2f} samples/s this tree vs {base:8.2f} baseline "
+                      f"({args.baseline}): {cur / base:.2f}x (median of {args.rounds} alternating rounds, "
+                      f"batch {b})")
             inf = bench_infer(cfg, ds, dev, args.repeats)
             print(f"infer : forward_pose {inf[1]:8.1f} ms at batch 1, {inf[32]:8.1f} ms at batch 32 "
                   f"({32e3 / inf[32]:.0f} instances/s)  {name}")

@@ -26,5 +26,6 @@ train:
   epochs: 3
   steps_per_epoch: 300
   anneal_start: 0.72
+  warmup_steps: 100
   grad_clip: 5.0
   num_workers: 0

@@ -24,5 +24,6 @@ train:
   epochs: 2
   steps_per_epoch: 10
   anneal_start: 0.72
+  warmup_steps: 2
   grad_clip: 5.0
   num_workers: 0

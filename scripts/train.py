@@ -10,7 +10,13 @@ DIR is our generator's output or an SPD-prepared CAMERA25 root (its CAMERA/train
 --data is a public CAMERA25/REAL275 root read as source --real-source (default Real), mixed with
 the first at --ratio (default 3:1). train.batch_size is the global batch; with torchrun each
 process takes batch_size / W of it. RUN_DIR gets config.yaml, run.json, log.csv, last.pt (resume
-checkpoint) and final.pt ({"config", "model", "step", "total_steps"}).
+checkpoint) and final.pt ({"config", "model", "step", "total_steps"}); with --val-data also the
+validation metrics in log.csv and curves.png (loss and metrics against steps).
+
+Example (the shipped model's recipe, warm start from the shipped weights):
+
+    python scripts/train.py --config configs/D_cpu.yaml --data data/sim --out runs/D_cpu \
+        --val-data data/sim --val-every 100 --init ssp_pose/checkpoints/ssp_pose_d_cpu.pt
 """
 from __future__ import annotations
 
@@ -50,6 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     ap.add_argument("--sync-bn", action="store_true", help="SyncBatchNorm across processes (CUDA)")
+    ap.add_argument("--val-data", default=None, metavar="DIR",
+                    help="score a fixed subset of DIR's --val-split with the NOCS protocol during training")
+    ap.add_argument("--val-split", default="val", choices=["val", "test"])
+    ap.add_argument("--val-frames", type=int, default=60, help="first frames of the split to use")
+    ap.add_argument("--val-every", type=int, default=None,
+                    help="steps between validations (default: every checkpoint)")
     return ap
 
 
@@ -70,7 +82,8 @@ def main(argv=None) -> int:
             num_workers=args.num_workers, device=args.device, log_every=args.log_every,
             ckpt_every=args.ckpt_every, real_source=args.real_source, augment=not args.no_augment,
             mask_mode=args.mask_mode, depth=args.depth, prior=args.prior, progress=not args.no_progress,
-            sync_bn=args.sync_bn)
+            sync_bn=args.sync_bn, val_data=args.val_data, val_split=args.val_split,
+            val_frames=args.val_frames, val_every=args.val_every)
         train(cfg, options)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)

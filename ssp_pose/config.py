@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -131,7 +132,12 @@ OPTIMIZERS = ("ranger", "adam", "adamw")
 class TrainConfig:
     """Training hyper-parameters of the paper (Sec. IV): Ranger, batch 32, lr 1e-4, 150 epochs,
     learning rate flat until 72 % of training then cosine-annealed; gradient-norm clip 5 as
-    GPV-Pose's ``train.py``. ``steps_per_epoch`` follows GPV-Pose's ``train_steps`` = 1000."""
+    GPV-Pose's ``train.py``. ``steps_per_epoch`` follows GPV-Pose's ``train_steps`` = 1000.
+
+    Warm-up (not in the paper; GPV-Pose / RBP-Pose's ``flat_and_anneal`` scheduler has one): the
+    factor rises linearly from ``warmup_factor`` to 1 over the first ``warmup_steps`` steps. The
+    lengths are our choice: 1000 steps (< 1 % of the paper's schedule) by default, configs for
+    short CPU runs use fewer; 0 turns it off."""
 
     batch_size: int = bounded(32, lo=1, integer=True)
     lr: float = bounded(1e-4, lo=0.0, lo_open=True)
@@ -141,6 +147,8 @@ class TrainConfig:
     steps_per_epoch: int = bounded(1000, lo=1, integer=True)
     anneal_start: float = bounded(0.72, lo=0.0, hi=1.0)
     lr_final_factor: float = bounded(0.0, lo=0.0, hi=1.0)
+    warmup_steps: int = bounded(1000, lo=0, integer=True)
+    warmup_factor: float = bounded(0.001, lo=0.0, hi=1.0)
     grad_clip: float | None = bounded(5.0, lo=0.0, optional=True)  # None: no clipping
     num_workers: int = bounded(2, lo=0, integer=True)
     seed: int = bounded(0, lo=0, integer=True)
@@ -154,14 +162,19 @@ class TrainConfig:
         return self.epochs * self.steps_per_epoch
 
     def lr_factor(self, step: int) -> float:
-        """Multiplier of ``lr`` at optimiser step ``step`` (0-based): 1 until ``anneal_start`` of
-        the total steps, then a half cosine down to ``lr_final_factor`` at the last step."""
+        """Multiplier of ``lr`` at optimiser step ``step`` (0-based): a linear warm-up from
+        ``warmup_factor`` over ``warmup_steps``, 1 until ``anneal_start`` of the total steps, then
+        a half cosine down to ``lr_final_factor`` at the last step."""
         total = self.total_steps
         start = self.anneal_start * total
+        warm = 1.0
+        if step < self.warmup_steps:
+            warm = self.warmup_factor + (1.0 - self.warmup_factor) * step / self.warmup_steps
         if step < start:
-            return 1.0
+            return warm
         progress = min(1.0, (step - start) / max(1.0, total - start))
-        return self.lr_final_factor + (1.0 - self.lr_final_factor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+        return warm * (self.lr_final_factor
+                       + (1.0 - self.lr_final_factor) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
 
 @dataclass
@@ -227,3 +240,67 @@ class Config:
         if path is not None:
             atomic_write_text(path, text)
         return text
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+def _set_by_path(data: dict, dotted: str, value) -> None:
+    keys = dotted.split(".")
+    if not all(keys):
+        raise ValueError(f"--set {dotted}: expected KEY or SECTION.KEY")
+    node = data
+    for k in keys[:-1]:
+        child = node.get(k)
+        if child is None:
+            child = node[k] = {}
+        if not isinstance(child, dict):
+            raise ValueError(f"--set {dotted}: {k!r} is not a section")
+        node = child
+    node[keys[-1]] = value
+
+
+def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Config:
+    """Read a config YAML and apply ``SECTION.KEY=VALUE`` overrides (values parsed as YAML, so
+    ``train.lr=1e-3``, ``model.direct=false``, ``model.gcn_widths=[8,8,16,16,32]``).
+    Unknown keys, in the file or an override, are a ValueError naming the file and key."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"--config {path}: file not found")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as e:
+        raise ValueError(f"--config {path}: not valid YAML ({e})") from None
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise ValueError(f"--config {path}: expected a mapping at the top level")
+    for item in overrides:
+        key, sep, text = str(item).partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE")
+        try:
+            value = yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise ValueError(f"--set {item!r}: value is not valid YAML ({e})") from None
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
+            try:
+                value = float(value)
+            except ValueError:
+                pass
+        _set_by_path(data, key.strip(), value)
+    try:
+        return Config.from_dict(data)
+    except (ValueError, TypeError) as e:
+        where = f"{path}" + (f" with --set {list(overrides)}" if overrides else "")
+        raise ValueError(f"{where}: {e}") from None
+
+
+def parse_ratio(text: str) -> tuple[int, ...]:
+    """``"3:1"`` -> (3, 1); ValueError naming ``--ratio`` otherwise."""
+    parts = str(text).split(":")
+    try:
+        ratio = tuple(int(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--ratio {text!r}: expected positive integers separated by ':' (e.g. 3:1)") from None
+    if len(ratio) < 2 or any(r < 1 for r in ratio):
+        raise ValueError(f"--ratio {text!r}: expected two or more positive integers separated by ':' (e.g. 3:1)")
+    return ratio

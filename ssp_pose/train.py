@@ -26,24 +26,31 @@ instance of each global batch (``train.batch_size`` is the *global* batch, so th
 schedule does not change with W), gradients are averaged by DistributedDataParallel, and only
 rank 0 prints, logs and writes checkpoints (with every rank's RNG state).
 
+Validation: with ``--val-data ROOT`` a fixed subset of that root's ``val`` split
+(:class:`ssp_pose.validate.ValidationSet`) is scored with the NOCS protocol every ``--val-every``
+steps; the figures join ``log.csv`` and ``curves.png``.
+
 Run folder ``RUN_DIR``: ``config.yaml`` (the :class:`~ssp_pose.config.Config`), ``run.json`` (the
-data options), ``log.csv`` (every loss term, the learning rate and the gradient norm),
-``last.pt`` (resume checkpoint, written atomically), ``final.pt`` (``{"config", "model", "step",
-"total_steps"}``, read by the inference loader), ``tb/`` (TensorBoard, when installed).
+data options), ``log.csv`` (every loss term, the learning rate, the gradient norm and the
+validation metrics), ``curves.png`` (loss and validation curves), ``last.pt`` (resume checkpoint,
+written atomically), ``final.pt`` (``{"config", "model", "step", "total_steps"}``, read by the
+inference loader), ``tb/`` (TensorBoard, when installed).
+
+The code is split as torchvision's detection references: this module orchestrates (options,
+data, restore, DDP, checkpoints, signals); :mod:`ssp_pose.engine` holds the loop body (optimiser,
+schedule, epoch batches, one step); :mod:`ssp_pose.train_log` the logging helpers;
+:mod:`ssp_pose.checkpoint` checkpoint I/O; config loading is :func:`ssp_pose.config.load_config`.
 """
 from __future__ import annotations
 
-import csv
-import io
 import json
-import math
 import os
 import random
 import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,17 +58,21 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-import yaml
-from torch.utils.data import ConcatDataset, DataLoader, Sampler
 
-from simdata.dataset import SOURCES, AugmentConfig, MixedSampler, PoseDataset, collate
-from simdata.nocs_io import atomic_write_bytes
+from simdata.dataset import SOURCES, AugmentConfig, MixedSampler, PoseDataset
 from simdata.prior import load_prior, subsample_prior
-from ssp_pose.config import Config, TrainConfig
-from ssp_pose.losses import ssp_pose_loss
+from simdata.utils.atomic import atomic_write_text
+from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_diff, init_weights,
+                                 load_resume, rng_state, set_rng_state)
+from ssp_pose.config import Config, load_config, parse_ratio
+from ssp_pose.engine import (EpochBatchSampler, build_optimizer, epoch_loader, learning_rate,
+                             to_device, train_step)
 from ssp_pose.model import SSPPose
+from ssp_pose.train_log import CsvLog, RunningMean, plot_curves, tensorboard_writer
 
-CHECKPOINT_VERSION = 1
+__all__ = ["TrainOptions", "TrainResult", "train", "load_config", "parse_ratio", "build_optimizer",
+           "learning_rate", "EpochBatchSampler", "subsample_prior", "build_datasets", "CHECKPOINT_VERSION"]
+
 #: Sample ratio CAMERA : Real of GPV-Pose's ``CAMERA+Real`` training.
 DEFAULT_RATIO = (3, 1)
 #: Run options that change what is trained on; a resume must not change them.
@@ -69,7 +80,7 @@ _DATA_OPTIONS = ("data", "ratio", "real_source", "augment", "mask_mode", "depth"
 
 
 # --------------------------------------------------------------------------------------------
-# Options and config
+# Options
 @dataclass
 class TrainOptions:
     """How to run a training (everything that is not a hyper-parameter of :class:`Config`).
@@ -97,6 +108,9 @@ class TrainOptions:
         prior: ``.npy`` (6, 1024, 3) category priors; None = ``simdata.prior.load_prior()``.
         progress: tqdm progress bar (rank 0).
         sync_bn: SyncBatchNorm across processes (CUDA only).
+        val_data: root of the validation subset (its ``val_split``), None = no validation.
+        val_split, val_frames: the split and how many of its first frames to use.
+        val_every: steps between validations (and at the last step); None = every checkpoint.
     """
 
     data: Sequence[str | os.PathLike]
@@ -116,6 +130,10 @@ class TrainOptions:
     prior: str | os.PathLike | None = None
     progress: bool = True
     sync_bn: bool = False
+    val_data: str | os.PathLike | None = None
+    val_split: str = "val"
+    val_frames: int = 60
+    val_every: int | None = None
 
     def __post_init__(self):
         if isinstance(self.data, (str, os.PathLike)):
@@ -158,6 +176,15 @@ class TrainOptions:
             if not Path(self.prior).is_file():
                 raise ValueError(f"--prior {self.prior}: file not found")
         self.out = str(self.out)
+        if self.val_data is not None:
+            self.val_data = str(self.val_data)
+            if not (Path(self.val_data) / "CAMERA" / f"{self.val_split}_list.txt").is_file():
+                raise ValueError(f"--val-data {self.val_data}: no CAMERA/{self.val_split}_list.txt")
+        if isinstance(self.val_frames, bool) or not isinstance(self.val_frames, int) or self.val_frames < 1:
+            raise ValueError(f"--val-frames: expected a positive integer, got {self.val_frames!r}")
+        if self.val_every is not None and (isinstance(self.val_every, bool) or not isinstance(self.val_every, int)
+                                           or self.val_every < 1):
+            raise ValueError(f"--val-every: expected a positive integer, got {self.val_every!r}")
 
     @property
     def sources(self) -> list[str]:
@@ -171,117 +198,6 @@ class TrainOptions:
         if self.init is not None:  # absent without --init: older runs resume as before
             d["init"] = str(Path(self.init).resolve())
         return d
-
-
-def _set_by_path(data: dict, dotted: str, value) -> None:
-    keys = dotted.split(".")
-    if not all(keys):
-        raise ValueError(f"--set {dotted}: expected KEY or SECTION.KEY")
-    node = data
-    for k in keys[:-1]:
-        child = node.get(k)
-        if child is None:
-            child = node[k] = {}
-        if not isinstance(child, dict):
-            raise ValueError(f"--set {dotted}: {k!r} is not a section")
-        node = child
-    node[keys[-1]] = value
-
-
-def load_config(path: str | os.PathLike, overrides: Sequence[str] = ()) -> Config:
-    """Read a config YAML and apply ``SECTION.KEY=VALUE`` overrides (values parsed as YAML, so
-    ``train.lr=1e-3``, ``model.direct=false``, ``model.gcn_widths=[8,8,16,16,32]``).
-    Unknown keys, in the file or an override, are a ValueError naming the file and key."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"--config {path}: file not found")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as e:
-        raise ValueError(f"--config {path}: not valid YAML ({e})") from None
-    data = {} if data is None else data
-    if not isinstance(data, dict):
-        raise ValueError(f"--config {path}: expected a mapping at the top level")
-    for item in overrides:
-        key, sep, text = str(item).partition("=")
-        if not sep:
-            raise ValueError(f"--set {item!r}: expected SECTION.KEY=VALUE")
-        try:
-            value = yaml.safe_load(text)
-        except yaml.YAMLError as e:
-            raise ValueError(f"--set {item!r}: value is not valid YAML ({e})") from None
-        if isinstance(value, str):  # YAML 1.1 reads 1e-3 (no dot) as a string
-            try:
-                value = float(value)
-            except ValueError:
-                pass
-        _set_by_path(data, key.strip(), value)
-    try:
-        return Config.from_dict(data)
-    except (ValueError, TypeError) as e:
-        where = f"{path}" + (f" with --set {list(overrides)}" if overrides else "")
-        raise ValueError(f"{where}: {e}") from None
-
-
-def parse_ratio(text: str) -> tuple[int, ...]:
-    """``"3:1"`` -> (3, 1); ValueError naming ``--ratio`` otherwise."""
-    parts = str(text).split(":")
-    try:
-        ratio = tuple(int(p) for p in parts)
-    except ValueError:
-        raise ValueError(f"--ratio {text!r}: expected positive integers separated by ':' (e.g. 3:1)") from None
-    if len(ratio) < 2 or any(r < 1 for r in ratio):
-        raise ValueError(f"--ratio {text!r}: expected two or more positive integers separated by ':' (e.g. 3:1)")
-    return ratio
-
-
-# --------------------------------------------------------------------------------------------
-# Optimiser and schedule
-def build_optimizer(model: torch.nn.Module, train_cfg: TrainConfig) -> torch.optim.Optimizer:
-    """Ranger (``pytorch_optimizer.Ranger``: RAdam + Lookahead k=6, alpha=0.5, gradient
-    centralisation, betas (0.95, 0.999), eps 1e-5 - Less Wright's Ranger defaults, which FS-Net /
-    GPV-Pose use), or Adam / AdamW.
-
-    ``degenerated_to_sgd=True`` as the original Ranger: during the first steps, before RAdam's
-    variance rectification applies, it takes a bias-corrected momentum step. (With False,
-    pytorch_optimizer 4.1's Ranger adds +lr * exp_avg there, i.e. steps *up* the gradient, while
-    its RAdam skips those steps.)
-    """
-    params = [p for p in model.parameters() if p.requires_grad]
-    if train_cfg.optimizer == "ranger":
-        from pytorch_optimizer import Ranger
-
-        return Ranger(params, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay,
-                      degenerated_to_sgd=True)
-    if train_cfg.optimizer == "adam":
-        return torch.optim.Adam(params, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
-    return torch.optim.AdamW(params, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
-
-
-def check_train_config(tc: TrainConfig) -> None:
-    """The numeric fields TrainConfig does not check itself (a YAML ``1e-3`` without a dot is a
-    string, which would fail only deep inside the optimiser); ValueError naming the key."""
-    def number(name, low=None, high=None):
-        v = getattr(tc, name)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            hint = " (YAML reads 1e-3 without a dot as a string: write 1.0e-3)" if isinstance(v, str) else ""
-            raise ValueError(f"train.{name}: expected a number, got {v!r}{hint}")
-        if (low is not None and v < low) or (high is not None and v > high):
-            raise ValueError(f"train.{name}: expected a value in [{low}, {high}], got {v!r}")
-    number("lr", 0.0)
-    number("weight_decay", 0.0)
-    number("anneal_start", 0.0, 1.0)
-    number("lr_final_factor", 0.0, 1.0)
-    number("grad_clip")
-    for name in ("num_workers", "seed"):
-        v = getattr(tc, name)
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-            raise ValueError(f"train.{name}: expected a non-negative integer, got {v!r}")
-
-
-def learning_rate(train_cfg: TrainConfig, step: int) -> float:
-    """Learning rate of optimiser step ``step`` (0-based): ``lr * lr_factor(step)``."""
-    return train_cfg.lr * train_cfg.lr_factor(step)
 
 
 # --------------------------------------------------------------------------------------------
@@ -307,117 +223,6 @@ def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset]:
             raise ValueError(f"--data {root}: the {source} train split has no object instances")
         datasets.append(ds)
     return datasets
-
-
-class EpochBatchSampler(Sampler[list[int]]):
-    """The index batches of one training epoch for one process, from step ``start`` on.
-
-    The epoch's global order is ``MixedSampler`` with ``steps_per_epoch * batch_size`` indices
-    (its ``set_epoch`` already applied); global batch ``s`` is ``order[s B:(s + 1) B]`` and process
-    ``rank`` of ``world_size`` takes its entries ``rank, rank + W, ...`` (DistributedSampler's
-    interleaving), ``B / W`` of them.
-    """
-
-    def __init__(self, sampler: MixedSampler, batch_size: int, steps: int, start: int = 0,
-                 rank: int = 0, world_size: int = 1):
-        if batch_size % world_size:
-            raise ValueError(f"train.batch_size {batch_size} is not divisible by the {world_size} processes")
-        if len(sampler) < steps * batch_size:
-            raise ValueError(f"sampler: {len(sampler)} indices < {steps} steps x {batch_size}")
-        self.sampler, self.batch_size, self.steps = sampler, int(batch_size), int(steps)
-        self.start, self.rank, self.world_size = int(start), int(rank), int(world_size)
-
-    def __len__(self) -> int:
-        return self.steps - self.start
-
-    def __iter__(self) -> Iterator[list[int]]:
-        order = list(iter(self.sampler))
-        b = self.batch_size
-        for s in range(self.start, self.steps):
-            yield order[s * b:(s + 1) * b][self.rank::self.world_size]
-
-
-def _to_device(batch: dict, device: torch.device) -> dict:
-    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v
-            for k, v in batch.items()}
-
-
-# --------------------------------------------------------------------------------------------
-# Checkpoints, RNG, logs
-def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
-    """``torch.save`` written atomically and fsync'ed (temporary file beside it, then rename)."""
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    return atomic_write_bytes(path, buf.getvalue(), fsync=True)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode("utf-8"))
-
-
-def rng_state() -> dict[str, Any]:
-    """This process's torch (CPU and CUDA), numpy-global and Python RNG states."""
-    return {"torch": torch.get_rng_state(),
-            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-            "numpy": np.random.get_state(), "python": random.getstate()}
-
-
-def set_rng_state(state: dict[str, Any]) -> None:
-    torch.set_rng_state(state["torch"])
-    if state.get("cuda") is not None and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
-
-
-def _config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
-    out = []
-    for k in sorted(set(a) | set(b)):
-        va, vb = a.get(k), b.get(k)
-        if isinstance(va, dict) and isinstance(vb, dict):
-            out += _config_diff(va, vb, f"{prefix}{k}.")
-        elif va != vb:
-            out.append(f"{prefix}{k}: {vb!r} -> {va!r}")
-    return out
-
-
-class CsvLog:
-    """``log.csv`` with a fixed header: step, epoch, lr, samples_per_s, then the loss terms.
-    Opening for a resume drops rows past the checkpoint's step (they will be redone)."""
-
-    def __init__(self, path: Path, columns: list[str], resume_step: int | None):
-        self.path, self.columns = path, columns
-        if resume_step is not None and path.is_file():
-            with open(path, newline="") as f:
-                rows = list(csv.reader(f))
-            if rows and rows[0] != columns:
-                raise ValueError(f"{path}: its columns {rows[0]} differ from this run's {columns}")
-            keep = [r for r in rows[1:] if r and int(r[0]) <= resume_step]
-            buf = io.StringIO()
-            csv.writer(buf).writerows([columns] + keep)
-            _atomic_write_text(path, buf.getvalue())
-        else:
-            buf = io.StringIO()
-            csv.writer(buf).writerow(columns)
-            _atomic_write_text(path, buf.getvalue())
-        self.file = open(path, "a", newline="")
-        self.writer = csv.writer(self.file)
-
-    def write(self, row: dict[str, float]) -> None:
-        self.writer.writerow([repr(float(row[c])) if c not in ("step", "epoch") else int(row[c])
-                              for c in self.columns])
-        self.file.flush()
-
-    def close(self) -> None:
-        self.file.close()
-
-
-def _tensorboard(path: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except Exception:  # tensorboard is optional
-        return None
-    return SummaryWriter(str(path))
 
 
 # --------------------------------------------------------------------------------------------
@@ -461,21 +266,6 @@ class TrainResult:
     model: torch.nn.Module | None = None
 
 
-def _init_weights(path, cfg: Config, model: torch.nn.Module, device) -> dict:
-    """The model weights of checkpoint ``path`` (fp16 shipped ones cast back), checked against ``cfg``."""
-    try:
-        ckpt = torch.load(path, map_location=device, weights_only=False)
-    except Exception as e:  # noqa: BLE001 - any unreadable file
-        raise ValueError(f"--init {path}: not a readable checkpoint ({type(e).__name__}: {e})") from e
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
-        raise ValueError(f"--init {path}: not an ssp_pose checkpoint (no 'model' and 'config')")
-    diff = _config_diff(cfg.to_dict()["model"], ckpt["config"].get("model", {}))
-    if diff:
-        raise ValueError(f"--init {path}: its model config differs ({'; '.join(diff)})")
-    reference = model.state_dict()
-    return {k: v.to(reference[k].dtype) if k in reference else v for k, v in ckpt["model"].items()}
-
-
 def train(cfg: Config, options: TrainOptions) -> TrainResult:
     """Train ``cfg`` on ``options.data`` into ``options.out`` (see the module docstring).
 
@@ -486,7 +276,6 @@ def train(cfg: Config, options: TrainOptions) -> TrainResult:
         raise ValueError(f"cfg: expected a Config, got {type(cfg).__name__}")
     if not isinstance(options, TrainOptions):
         raise ValueError(f"options: expected TrainOptions, got {type(options).__name__}")
-    check_train_config(cfg.train)
     use_cuda = options.device == "cuda" or (options.device == "auto" and torch.cuda.is_available())
     dd = _init_distributed(use_cuda)
     try:
@@ -496,16 +285,7 @@ def train(cfg: Config, options: TrainOptions) -> TrainResult:
             dist.destroy_process_group()
 
 
-def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> TrainResult:
-    tc = cfg.train
-    main = dd.rank == 0
-    device = torch.device(f"cuda:{dd.local_rank}" if use_cuda else "cpu")
-    if tc.batch_size % dd.world_size:
-        raise ValueError(f"train.batch_size {tc.batch_size} is not divisible by the {dd.world_size} "
-                         f"processes (it is the global batch)")
-    if tc.batch_size // dd.world_size < 2:
-        raise ValueError(f"train.batch_size {tc.batch_size} over {dd.world_size} processes leaves "
-                         f"fewer than 2 samples per process (batch norm needs 2)")
+def _checked_run_dir(options: TrainOptions) -> tuple[Path, Path, Path]:
     run_dir = Path(options.out)
     last_path, final_path = run_dir / "last.pt", run_dir / "final.pt"
     if options.resume and not last_path.is_file():
@@ -513,12 +293,33 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
     if not options.resume and last_path.is_file():
         raise ValueError(f"--out {run_dir}: holds a checkpoint (last.pt) already; pass --resume to "
                          f"continue it or choose another folder")
+    return run_dir, last_path, final_path
 
-    datasets = build_datasets(cfg, options)  # before anything is written: bad data -> no run folder
-    if main:
-        run_dir.mkdir(parents=True, exist_ok=True)
 
-    # Model: the same initial weights on every process (same seed; DDP also broadcasts rank 0's).
+def _restore(cfg: Config, options: TrainOptions, last_path: Path, model, optimizer, dd: _Dist,
+             device) -> int:
+    """Load ``last.pt`` into model and optimiser (and this process's RNG); the step reached."""
+    ckpt = load_resume(last_path, device)
+    diff = config_diff(cfg.to_dict(), ckpt["config"])
+    if diff:
+        raise ValueError(f"--resume: the config differs from the checkpoint's ({'; '.join(diff)})")
+    diff = config_diff(options.data_options(), ckpt["data_options"])
+    if diff:
+        raise ValueError(f"--resume: the data options differ from the checkpoint's ({'; '.join(diff)})")
+    model.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    states = ckpt["rng"]
+    if len(states) == dd.world_size:
+        set_rng_state(states[dd.rank])
+    elif dd.rank == 0:
+        print(f"warning: checkpoint was written by {len(states)} processes, resuming with "
+              f"{dd.world_size}: the data continue exactly, dropout draws do not", file=sys.stderr)
+    return int(ckpt["step"])
+
+
+def _build_model(cfg: Config, options: TrainOptions, dd: _Dist, device):
+    """Model (the same initial weights on every process), optimiser, the wrapped net."""
+    tc = cfg.train
     torch.manual_seed(tc.seed)
     np.random.seed(tc.seed % 2**32)
     random.seed(tc.seed)
@@ -526,175 +327,198 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
     if dd.rank:  # own dropout streams per process; rank 0 keeps the single-process stream
         torch.manual_seed(int(np.random.SeedSequence([tc.seed, dd.rank]).generate_state(1)[0]))
     optimizer = build_optimizer(model, tc)
-    step = 0
     if options.init is not None and not options.resume:
-        model.load_state_dict(_init_weights(options.init, cfg, model, device))
-    if options.resume:
-        ckpt = torch.load(last_path, map_location=device, weights_only=False)
-        if ckpt.get("version") != CHECKPOINT_VERSION:
-            raise ValueError(f"{last_path}: checkpoint version {ckpt.get('version')!r}, expected "
-                             f"{CHECKPOINT_VERSION}")
-        diff = _config_diff(cfg.to_dict(), ckpt["config"])
-        if diff:
-            raise ValueError(f"--resume: the config differs from the checkpoint's ({'; '.join(diff)})")
-        diff = _config_diff(options.data_options(), ckpt["data_options"])
-        if diff:
-            raise ValueError(f"--resume: the data options differ from the checkpoint's ({'; '.join(diff)})")
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        step = int(ckpt["step"])
-        del ckpt["model"], ckpt["optimizer"]
-        states = ckpt["rng"]
-        if len(states) == dd.world_size:
-            set_rng_state(states[dd.rank])
-        elif main:
-            print(f"warning: checkpoint was written by {len(states)} processes, resuming with "
-                  f"{dd.world_size}: the data continue exactly, dropout draws do not", file=sys.stderr)
+        model.load_state_dict(init_weights(options.init, cfg, model, device))
+    return model, optimizer
+
+
+@dataclass
+class _Run:
+    """The state one training run carries between steps (rank 0 owns the logs)."""
+
+    cfg: Config
+    options: TrainOptions
+    dd: _Dist
+    run_dir: Path
+    last_path: Path
+    model: torch.nn.Module
+    optimizer: torch.optim.Optimizer
+    step: int
+    stop: int
+    validation: Any = None
+    log: CsvLog | None = None
+    tb: Any = None
+    columns: list[str] | None = None
+    mean: RunningMean = field(default_factory=RunningMean)
+    t_last: float = field(default_factory=time.perf_counter)
+    last_terms: dict[str, float] = field(default_factory=dict)
+    saved_at: int = -1
+
+    @property
+    def main(self) -> bool:
+        return self.dd.rank == 0
+
+    def save_checkpoint(self) -> None:
+        states = [None] * self.dd.world_size
+        if self.dd.enabled:
+            dist.all_gather_object(states, rng_state())
+        else:
+            states = [rng_state()]
+        if self.main:
+            spe = self.cfg.train.steps_per_epoch
+            atomic_torch_save({"version": CHECKPOINT_VERSION, "config": self.cfg.to_dict(),
+                               "data_options": self.options.data_options(), "model": self.model.state_dict(),
+                               "optimizer": self.optimizer.state_dict(), "step": self.step,
+                               "epoch": self.step // spe, "batch_in_epoch": self.step % spe,
+                               "total_steps": self.cfg.train.total_steps, "world_size": self.dd.world_size,
+                               "rng": states}, self.last_path)
+        self.saved_at = self.step
+
+    def record(self, terms: dict, grad_norm: torch.Tensor, lr: float) -> None:
+        """Accumulate a step; write a ``log.csv`` row every ``log_every`` steps (and validate)."""
+        if self.columns is None:
+            self.columns = ["step", "epoch", "lr", "samples_per_s", "grad_norm"] + list(terms)
+            if self.validation is not None:
+                from ssp_pose.validate import METRICS
+                self.columns += [f"val_{m}" for m in METRICS]
+            if self.main:
+                resume_step = self.step - 1 if self.options.resume else None
+                self.log = CsvLog(self.run_dir / "log.csv", self.columns, resume_step)
+                self.tb = tensorboard_writer(self.run_dir / "tb")
+        loss_keys = [c for c in self.columns[5:] if not c.startswith("val_")]
+        self.mean.add([grad_norm] + [terms[k] for k in loss_keys])
+        if self.step % self.options.log_every and self.step != self.stop:
+            return
+        mean, n = self.mean.pop()
+        if self.dd.enabled:
+            dist.all_reduce(mean)
+            mean = mean / self.dd.world_size
+        now = time.perf_counter()
+        self.last_terms = dict(zip(["grad_norm"] + loss_keys, mean.cpu().tolist()))
+        row = {"step": self.step, "epoch": (self.step - 1) // self.cfg.train.steps_per_epoch, "lr": lr,
+               "samples_per_s": n * self.cfg.train.batch_size / max(now - self.t_last, 1e-9),
+               **self.last_terms}
+        if self._validation_due():
+            row.update(self.validation.evaluate(self.model, self.cfg, seed=self.cfg.train.seed))
+            now = time.perf_counter()  # validation time is not training time
+        if self.main:
+            self.log.write(row)
+            if self.tb is not None:
+                for k, v in row.items():
+                    if k not in ("step", "epoch"):
+                        self.tb.add_scalar(k if k in ("lr", "samples_per_s", "grad_norm") else f"loss/{k}", v,
+                                           self.step)
+            if self.validation is not None and "val_IoU75" in row:
+                plot_curves(self.run_dir / "log.csv", self.run_dir / "curves.png", self.cfg.name)
+        self.t_last = now
+
+    def _validation_due(self) -> bool:
+        if self.validation is None or not self.main:
+            return False
+        every = self.options.val_every or self.options.ckpt_every or self.cfg.train.steps_per_epoch
+        return self.step % every == 0 or self.step == self.stop
+
+    def close(self) -> None:
+        for h in (self.log, self.tb):
+            if h is not None:
+                h.close()
+        self.log = self.tb = None
+
+
+def _write_run_files(run: _Run, datasets, device, num_workers: int) -> None:
+    cfg, options, dd = run.cfg, run.options, run.dd
+    print(f"SSP-Pose training, config {cfg.name!r}:\n{cfg.to_yaml()}", flush=True)
+    print(f"data: {', '.join(f'{r} ({s}, {len(d)} instances)' for r, s, d in zip(options.data, options.sources, datasets))}"
+          f"{'  ratio ' + ':'.join(map(str, options.ratio)) if len(datasets) > 1 else ''}; "
+          f"{dd.world_size} process(es) on {device.type}; steps {run.step} -> {run.stop} of "
+          f"{cfg.train.total_steps}", flush=True)
+    atomic_write_text(run.run_dir / "config.yaml", cfg.to_yaml())
+    atomic_write_text(run.run_dir / "run.json", json.dumps(
+        {**options.data_options(), "world_size": dd.world_size, "device": device.type,
+         "num_workers": num_workers, "instances": [len(d) for d in datasets]}, indent=1) + "\n")
+
+
+def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> TrainResult:
+    tc = cfg.train
+    device = torch.device(f"cuda:{dd.local_rank}" if use_cuda else "cpu")
+    if tc.batch_size % dd.world_size:
+        raise ValueError(f"train.batch_size {tc.batch_size} is not divisible by the {dd.world_size} "
+                         f"processes (it is the global batch)")
+    if tc.batch_size // dd.world_size < 2:
+        raise ValueError(f"train.batch_size {tc.batch_size} over {dd.world_size} processes leaves "
+                         f"fewer than 2 samples per process (batch norm needs 2)")
+    run_dir, last_path, final_path = _checked_run_dir(options)
+    datasets = build_datasets(cfg, options)  # before anything is written: bad data -> no run folder
+    validation = None
+    if options.val_data is not None and dd.rank == 0:
+        from ssp_pose.validate import ValidationSet
+        validation = ValidationSet(options.val_data, options.val_split, options.val_frames)
+    if dd.rank == 0:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    model, optimizer = _build_model(cfg, options, dd, device)
+    step = _restore(cfg, options, last_path, model, optimizer, dd, device) if options.resume else 0
     if options.sync_bn and use_cuda and dd.enabled:
         model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
-    net = model
-    if dd.enabled:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[dd.local_rank] if use_cuda else None)
+    net = torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=[dd.local_rank] if use_cuda else None) if dd.enabled else model
 
-    concat = ConcatDataset(datasets)
     spe, total = tc.steps_per_epoch, tc.total_steps
     sampler = MixedSampler([len(d) for d in datasets], options.ratio, num_samples=spe * tc.batch_size,
                            seed=tc.seed)
     stop = total if options.max_steps is None else min(int(options.max_steps), total)
     ckpt_every = spe if options.ckpt_every is None else options.ckpt_every
     num_workers = tc.num_workers if options.num_workers is None else options.num_workers
-
-    if main:
-        print(f"SSP-Pose training, config {cfg.name!r}:\n{cfg.to_yaml()}", flush=True)
-        print(f"data: {', '.join(f'{r} ({s}, {len(d)} instances)' for r, s, d in zip(options.data, options.sources, datasets))}"
-              f"{'  ratio ' + ':'.join(map(str, options.ratio)) if len(datasets) > 1 else ''}; "
-              f"{dd.world_size} process(es) on {device.type}; steps {step} -> {stop} of {total}", flush=True)
-        _atomic_write_text(run_dir / "config.yaml", cfg.to_yaml())
-        _atomic_write_text(run_dir / "run.json", json.dumps(
-            {**options.data_options(), "world_size": dd.world_size, "device": device.type,
-             "num_workers": num_workers, "instances": [len(d) for d in datasets]}, indent=1) + "\n")
-
-    def save_checkpoint():
-        states = [None] * dd.world_size
-        if dd.enabled:
-            dist.all_gather_object(states, rng_state())
-        else:
-            states = [rng_state()]
-        if main:
-            atomic_torch_save({"version": CHECKPOINT_VERSION, "config": cfg.to_dict(),
-                               "data_options": options.data_options(), "model": model.state_dict(),
-                               "optimizer": optimizer.state_dict(), "step": step,
-                               "epoch": step // spe, "batch_in_epoch": step % spe, "total_steps": total,
-                               "world_size": dd.world_size, "rng": states}, last_path)
-
-    log = tb = bar = None
-    columns: list[str] | None = None
-    sums: torch.Tensor | None = None
-    n_sum, t_last = 0, time.perf_counter()
-    last_terms: dict[str, float] = {}
-    start_step = step
-    saved_at = step if options.resume else -1
+    run = _Run(cfg, options, dd, run_dir, last_path, model, optimizer, step, stop, validation,
+               saved_at=step if options.resume else -1)
+    if run.main:
+        _write_run_files(run, datasets, device, num_workers)
     stop_signal = _StopSignal() if not dd.enabled else None
+    bar = None
     net.train()
     try:
-        if main and options.progress:
+        if run.main and options.progress:
             from tqdm import tqdm
-            bar = tqdm(total=stop, initial=step, desc=f"train {cfg.name}", dynamic_ncols=True)
-        while step < stop:
-            epoch, pos = divmod(step, spe)
-            sampler.set_epoch(epoch)
-            for d in datasets:
-                d.set_epoch(epoch)
-            batches = EpochBatchSampler(sampler, tc.batch_size, spe, pos, dd.rank, dd.world_size)
-            # A private generator: creating a DataLoader iterator draws a seed, which must not
-            # come from the global torch RNG (it would make a resume diverge from a straight run).
-            loader = DataLoader(concat, batch_sampler=batches, collate_fn=collate, num_workers=num_workers,
-                                pin_memory=use_cuda, generator=torch.Generator().manual_seed(tc.seed + epoch))
+            bar = tqdm(total=stop, initial=run.step, desc=f"train {cfg.name}", dynamic_ncols=True)
+        while run.step < stop:
+            epoch, pos = divmod(run.step, spe)
+            loader = epoch_loader(datasets, sampler, tc, epoch, pos, dd.rank, dd.world_size, num_workers,
+                                  pin_memory=use_cuda)
             for batch in loader:
-                lr = learning_rate(tc, step)
-                for g in optimizer.param_groups:
-                    g["lr"] = lr
-                batch = _to_device(batch, device)
-                outputs = net(batch)
-                terms = ssp_pose_loss(outputs, batch, cfg)
-                loss = terms["total"]
-                if not torch.isfinite(loss):
-                    bad = {k: float(v) for k, v in terms.items()}
-                    raise FloatingPointError(f"step {step}: non-finite loss {bad}")
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                if tc.grad_clip > 0:
-                    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-                else:
-                    grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), math.inf)
-                optimizer.step()
-                step += 1
-
-                if columns is None:
-                    columns = ["step", "epoch", "lr", "samples_per_s", "grad_norm"] + list(terms)
-                    if main:
-                        log = CsvLog(run_dir / "log.csv", columns, start_step if options.resume else None)
-                        tb = _tensorboard(run_dir / "tb")
-                # Summed on the device; read back only when a row is written (no sync a step).
-                vals = torch.stack([grad_norm.detach()] + [terms[k].detach() for k in columns[5:]]).double()
-                sums = vals if sums is None else sums + vals
-                n_sum += 1
-                if step % options.log_every == 0 or step == stop:
-                    mean = sums / n_sum
-                    if dd.enabled:
-                        dist.all_reduce(mean)
-                        mean = mean / dd.world_size
-                    mean = mean.cpu()
-                    now = time.perf_counter()
-                    last_terms = dict(zip(columns[4:], mean.tolist()))
-                    row = {"step": step, "epoch": (step - 1) // spe, "lr": lr,
-                           "samples_per_s": n_sum * tc.batch_size / max(now - t_last, 1e-9), **last_terms}
-                    if main:
-                        log.write(row)
-                        if tb is not None:
-                            for k, v in row.items():
-                                if k not in ("step", "epoch"):
-                                    tb.add_scalar(k if k in ("lr", "samples_per_s", "grad_norm") else f"loss/{k}",
-                                                  v, step)
-                        if bar is not None:
-                            bar.set_postfix(loss=f"{last_terms['total']:.4f}", lr=f"{lr:.2e}")
-                    sums, n_sum, t_last = None, 0, now
+                lr = learning_rate(tc, run.step)
+                terms, grad_norm = train_step(net, model, to_device(batch, device), cfg, optimizer, lr, run.step)
+                run.step += 1
+                run.record(terms, grad_norm, lr)
                 if bar is not None:
+                    bar.set_postfix(loss=f"{run.last_terms.get('total', float('nan')):.4f}", lr=f"{lr:.2e}")
                     bar.update(1)
-                if ckpt_every and step % ckpt_every == 0:
-                    save_checkpoint()
-                    saved_at = step
+                if ckpt_every and run.step % ckpt_every == 0:
+                    run.save_checkpoint()
                 if stop_signal is not None and stop_signal.received:
-                    if saved_at != step:
-                        save_checkpoint()
-                    print(f"\nstopped by signal {stop_signal.received} after step {step}; saved {last_path} "
-                          f"(continue with --resume)", file=sys.stderr)
+                    if run.saved_at != run.step:
+                        run.save_checkpoint()
+                    print(f"\nstopped by signal {stop_signal.received} after step {run.step}; saved "
+                          f"{last_path} (continue with --resume)", file=sys.stderr)
                     raise KeyboardInterrupt
-                if step >= stop:
+                if run.step >= stop:
                     break
-        if saved_at != step:
-            save_checkpoint()
+        if run.saved_at != run.step:
+            run.save_checkpoint()
         if dd.enabled:
             _sync_and_check_replicas(model)
-        if main:
-            atomic_torch_save({"config": cfg.to_dict(), "model": model.state_dict(), "step": step,
+        if run.main:
+            atomic_torch_save({"config": cfg.to_dict(), "model": model.state_dict(), "step": run.step,
                                "total_steps": total}, final_path)
             if bar is not None:
                 bar.close()
                 bar = None
-            print(f"done: step {step} of {total}; wrote {final_path}", flush=True)
+            print(f"done: step {run.step} of {total}; wrote {final_path}", flush=True)
     finally:
         if stop_signal is not None:
             stop_signal.restore()
         if bar is not None:
             bar.close()
-        if log is not None:
-            log.close()
-        if tb is not None:
-            tb.close()
-    return TrainResult(step, run_dir, last_terms, model)
-
+        run.close()
+    return TrainResult(run.step, run_dir, run.last_terms, model)
 
 class _StopSignal:
     """SIGINT / SIGTERM during a single-process run: finish the current step, write last.pt,

@@ -299,9 +299,12 @@ def test_init_warm_starts_from_a_checkpoint(straight_run, tmp_path, capsys):
     dist = lambda m: sum(float((m[k].float() - a[k].float()).norm()) for k in a if a[k].is_floating_point())  # noqa: E731
     assert 0 < dist(b["model"]) < 0.1 * dist(fresh)
     capsys.readouterr()
-    assert cli(*args, "--out", tmp_path / "x", "--init", run_a / "final.pt", "--set", "model.dropout=0.3") == 2
+    assert cli(*args, "--out", tmp_path / "x", "--init", run_a / "final.pt", "--set", "model.support_num=5") == 2
     msg = capsys.readouterr().err
-    assert "--init" in msg and "model config differs" in msg and "dropout" in msg
+    assert "--init" in msg and "model config differs" in msg and "support_num" in msg
+    # what shapes no parameter may change in a warm start: more observed points, other dropout
+    assert cli(*args, "--out", tmp_path / "more_points", "--init", run_a / "final.pt", "--max-steps", 1,
+               "--set", "model.n_points=256", "--set", "model.dropout=0.3") == 0
     assert cli(*args, "--out", tmp_path / "y", "--init", tmp_path / "none.pt") == 2
     assert "no such checkpoint file" in capsys.readouterr().err
 

@@ -1,0 +1,88 @@
+"""Training checkpoints: atomic saves, RNG state, config comparison, warm-start weights.
+
+A resume checkpoint (``RUN_DIR/last.pt``) is ``{"version", "config", "data_options", "model",
+"optimizer", "step", "epoch", "batch_in_epoch", "total_steps", "world_size", "rng"}``; a final one
+(``final.pt``, read by :class:`ssp_pose.infer.Predictor`) is ``{"config", "model", "step",
+"total_steps"}``. Both are written atomically (:func:`atomic_torch_save`). Checkpoints written
+by this project's trainer are loaded with ``weights_only=False`` (they hold RNG states); weights
+from elsewhere (``--init``) with ``weights_only=True``, so such a file cannot run code.
+"""
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from simdata.utils.atomic import atomic_save
+from ssp_pose.config import Config
+
+CHECKPOINT_VERSION = 1
+#: Model-config keys that shape no parameter: a warm start may change them.
+_FREE_MODEL_KEYS = ("n_points", "dropout", "ransac_iterations", "ransac_inlier_threshold", "ransac_seed")
+
+
+def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
+    """``torch.save`` written atomically and fsync'ed (temporary file beside it, then rename)."""
+    return atomic_save(path, lambda f: torch.save(obj, f), fsync=True)
+
+
+def rng_state() -> dict[str, Any]:
+    """This process's torch (CPU and CUDA), numpy-global and Python RNG states."""
+    return {"torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
+            "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    if state.get("cuda") is not None and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """``"key: old -> new"`` for every (nested) key whose value differs between ``b`` and ``a``."""
+    out = []
+    for k in sorted(set(a) | set(b)):
+        va, vb = a.get(k), b.get(k)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += config_diff(va, vb, f"{prefix}{k}.")
+        elif va != vb:
+            out.append(f"{prefix}{k}: {vb!r} -> {va!r}")
+    return out
+
+
+def load_resume(path: Path, device) -> dict:
+    """This trainer's own ``last.pt`` (it holds RNG states, so not ``weights_only``)."""
+    ckpt = torch.load(path, map_location=device, weights_only=False)
+    if not isinstance(ckpt, dict) or ckpt.get("version") != CHECKPOINT_VERSION:
+        got = ckpt.get("version") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise ValueError(f"{path}: checkpoint version {got!r}, expected {CHECKPOINT_VERSION}")
+    return ckpt
+
+
+def init_weights(path, cfg: Config, model: torch.nn.Module, device) -> dict:
+    """The model weights of checkpoint ``path`` for a warm start of ``model`` (config ``cfg``).
+
+    Loaded with ``weights_only=True`` (a file from elsewhere cannot run code); fp16 weights of a
+    shipped checkpoint are cast back to the model's dtypes. The model configs must agree except
+    in the keys that shape no parameter (the observed point count, dropout, RANSAC settings).
+    """
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable or unsafe file
+        raise ValueError(f"--init {path}: not a readable checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+        raise ValueError(f"--init {path}: not an ssp_pose checkpoint (no 'model' and 'config')")
+    mine = {k: v for k, v in cfg.to_dict()["model"].items() if k not in _FREE_MODEL_KEYS}
+    theirs = {k: v for k, v in ckpt["config"].get("model", {}).items() if k not in _FREE_MODEL_KEYS}
+    diff = config_diff(mine, theirs)
+    if diff:
+        raise ValueError(f"--init {path}: its model config differs ({'; '.join(diff)})")
+    reference = model.state_dict()
+    return {k: v.to(reference[k].dtype) if k in reference else v for k, v in ckpt["model"].items()}
