@@ -66,6 +66,18 @@ def _inside(v, lo, hi, lo_open, hi_open) -> bool:
     return not (hi is not None and (v > hi or (hi_open and v == hi)))
 
 
+#: PyYAML (YAML 1.1) reads 1e-3 without a dot as a string; say so where a number was expected.
+_YAML_HINT = " (a string: YAML reads 1e-3 without a dot as a string, write 1.0e-3)"
+
+
+def _is_number_text(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def check_number(value: Any, name: str, lo: float | None = None, hi: float | None = None, *,
                  lo_open: bool = False, hi_open: bool = False, integer: bool = False) -> float | int:
     """A finite number (an ``int`` if ``integer``) within the bounds; returned as float / int.
@@ -82,18 +94,6 @@ def check_number(value: Any, name: str, lo: float | None = None, hi: float | Non
         hint = _YAML_HINT if isinstance(value, str) and _is_number_text(value) else ""
         raise ValueError(f"{name} must be {what}, got {_show(value)}{hint}")
     return int(value) if integer else float(value)
-
-
-#: PyYAML (YAML 1.1) reads 1e-3 without a dot as a string; say so where a number was expected.
-_YAML_HINT = " (a string: YAML reads 1e-3 without a dot as a string, write 1.0e-3)"
-
-
-def _is_number_text(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
 
 
 def check_integer(value: Any, name: str, lo: int | None = None, hi: int | None = None) -> int:
