@@ -129,10 +129,12 @@ def _fmt(v) -> str:
 
 @dataclass
 class Figure:
-    """An image of the report: ``path`` relative to the output folder."""
+    """An image of the report: ``path`` relative to the output folder; ``wide`` ones take the
+    page's width in HTML, the others half of it (two a row)."""
 
     path: str
     caption: str
+    wide: bool = False
 
 
 @dataclass
@@ -147,9 +149,9 @@ class Section:
     figures: list[Figure] = field(default_factory=list)
 
 
-def _figures(out: Path, items) -> list[Figure]:
+def _figures(out: Path, items, wide: bool = False) -> list[Figure]:
     """The (path, caption) items whose file exists, as Figures (a missing plot is left out)."""
-    return [Figure(str(p), c) for p, c in items if (out / p).is_file()]
+    return [Figure(str(p), c, wide) for p, c in items if (out / p).is_file()]
 
 
 def metrics_table(metrics: dict) -> tuple[list[str], list[list[str]]]:
@@ -181,11 +183,11 @@ def report_sections(out: Path, metrics: dict | None, rollouts: dict[str, dict], 
         Section("Shapes", "Procedurally generated test-split instances (shapes never seen in training), "
                 "one row per category, each standing on a board; the label is its size (bounding-box "
                 "diagonal). Meshes and parameters: meshes/ and shapes_manifest.json.",
-                figures=_figures(out, [("contact_sheet.png", "contact sheet")])),
+                figures=_figures(out, [("contact_sheet.png", "contact sheet")], wide=True)),
         Section("Scenes", "The held-out scene set in the NOCS CAMERA25 layout (scenes/), first frames: "
                 "colour | sensor depth (near blue, far red, black = no depth) | instance mask | NOCS "
                 "map (each surface point's coordinate in its object's canonical frame, as colour).",
-                figures=_figures(out, [("scenes_preview.png", "scene preview")])),
+                figures=_figures(out, [("scenes_preview.png", "scene preview")], wide=True)),
     ]
     if metrics is not None:
         absent = f"; absent: {', '.join(metrics['absent'])}" if metrics.get("absent") else ""
@@ -202,7 +204,7 @@ def report_sections(out: Path, metrics: dict | None, rollouts: dict[str, dict], 
             Section("Precision curves", "Average precision against the threshold: 3D IoU (left), "
                     "rotation error (middle, translation ignored) and translation error (right, rotation "
                     "ignored); one line per class, dashed: the mean.",
-                    figures=_figures(out, [("eval/precision.png", "precision")])),
+                    figures=_figures(out, [("eval/precision.png", "precision")], wide=True)),
             Section("Pose overlays", "Ground-truth boxes in green, predicted boxes in red, with the "
                     "predicted object axes (x red, y green, z blue), on the first test frames.",
                     figures=_figures(out, [(p.relative_to(out), p.stem) for p in overlays])),
@@ -237,7 +239,8 @@ def render_markdown(sections: list[Section], out: Path) -> str:
 
 _HTML_STYLE = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
 table{border-collapse:collapse;margin:.5em 0}th,td{border:1px solid #bbb;padding:.25em .6em;text-align:right}
-th:first-child,td:first-child{text-align:left}figure{display:inline-block;margin:.5em 1em .5em 0;vertical-align:top}
+th:first-child,td:first-child{text-align:left}figure{display:inline-block;margin:.5em 1% .5em 0;vertical-align:top;max-width:48%}
+figure.wide{max-width:100%}
 img{max-width:100%;height:auto;border:1px solid #ddd}figcaption{font-size:.85em;color:#555}
 .note{color:#555;font-size:.9em}"""
 
@@ -268,7 +271,8 @@ def render_html(sections: list[Section], out: Path) -> str:
                         + "".join("<tr>" + "".join(_html_cell("td", c) for c in r) + "</tr>" for r in rows)
                         + "</table>")
         for f in sec.figures:
-            body.append(f"<figure><img src=\"{_data_uri(out / f.path)}\" alt=\"{esc(f.caption)}\">"
+            wide = ' class="wide"' if f.wide else ""
+            body.append(f"<figure{wide}><img src=\"{_data_uri(out / f.path)}\" alt=\"{esc(f.caption)}\">"
                         f"<figcaption>{esc(f.caption)}</figcaption></figure>")
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>Demo report</title>"
             f"<style>{_HTML_STYLE}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
