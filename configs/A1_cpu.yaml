@@ -8,7 +8,7 @@ model:
   direct: true
   prior: false
   sym_recon: false
-  n_points: 256
+  n_points: 512
   n_prior_points: 256
   gcn_widths: [32, 32, 64, 64, 128]
   pose_widths: [256, 128, 128]
@@ -28,4 +28,4 @@ train:
   anneal_start: 0.72
   warmup_steps: 100
   grad_clip: 5.0
-  num_workers: 0
+  num_workers: 1
