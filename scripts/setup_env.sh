@@ -36,6 +36,11 @@ if [ "$LOCK" != "none" ] && [ -f "$LOCK" ]; then
     # The exact versions of the lock (refresh it with 'make lock'), then the package without deps.
     "$VENV/bin/python" -m pip install -q -r "$LOCK" ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"}
     "$VENV/bin/python" -m pip install -q --no-deps -e .
+    # A dependency added to pyproject.toml but not yet to the lock: say so, and install it anyway.
+    if ! "$VENV/bin/python" -m pip check >/dev/null 2>&1; then
+        echo "warning: $LOCK does not satisfy pyproject.toml ($("$VENV/bin/python" -m pip check 2>&1 | head -3 | tr '\n' ' ')); run 'make lock'" >&2
+        "$VENV/bin/python" -m pip install -q -e ".[test]" ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"}
+    fi
 else
     "$VENV/bin/python" -m pip install -q -e ".[test]" ${TORCH_INDEX_URL:+--extra-index-url "$TORCH_INDEX_URL"}
 fi
