@@ -77,6 +77,43 @@ def backproject_pixels(us, vs, zs, K: np.ndarray) -> np.ndarray:
     return np.stack([x, y, zs], axis=1)
 
 
+def observed_pixels(depth_mm: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Flat (row-major) indices of the mask's pixels with depth > 0: (M,) int64."""
+    return np.flatnonzero(mask & (depth_mm > 0))
+
+
+def sample_points(depth_mm: np.ndarray, mask: np.ndarray, K: np.ndarray, n_points: int,
+                  rng: np.random.Generator, pixels: np.ndarray | None = None, origin=(0, 0),
+                  dtype=np.float32, return_pixels: bool = False):
+    """The observed points of one instance: the one sampling rule of training and inference.
+
+    ``simdata.dataset.PoseDataset`` (training) and ``ssp_pose.infer.Predictor`` (inference) both
+    draw through this function, so a network sees the same kind of cloud in both.
+
+    Args:
+        depth_mm: (H, W) depth in mm (0 = none); mask: (H, W) bool instance mask. Both may be a
+            window of the image whose top-left pixel is ``origin`` = (x0, y0): the draw is the
+            same as on the whole image (row-major order is kept inside a window).
+        K: (3, 3) intrinsics of the whole image. n_points: points to draw. rng: the only randomness.
+        pixels: :func:`observed_pixels` of (depth_mm, mask) when already computed.
+        dtype: of the returned points. return_pixels: also return the drawn (rows, cols) in the
+            window's coordinates.
+    Returns:
+        (n_points, 3) camera-frame points in metres (and ``(rows, cols)``): the candidate pixels
+        are the mask's pixels with depth in row-major order; ``rng.choice(M, n_points,
+        replace=M < n_points)`` picks them, so the same generator state gives the same points.
+    Raises ValueError when the mask has no pixel with depth.
+    """
+    cand = observed_pixels(depth_mm, mask) if pixels is None else pixels
+    if cand.size == 0:
+        raise ValueError("mask: no pixel of the mask has depth > 0")
+    choose = cand[rng.choice(cand.size, n_points, replace=cand.size < n_points)]
+    rows, cols = np.unravel_index(choose, mask.shape)
+    x0, y0 = origin
+    pts = backproject_pixels(cols + x0, rows + y0, depth_mm[rows, cols] / 1000.0, K).astype(dtype)
+    return (pts, rows, cols) if return_pixels else pts
+
+
 def backproject(depth_m: np.ndarray, K: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """Back-project a depth image.
 

@@ -1,9 +1,10 @@
 """Torch dataset over NOCS-layout data: our generated scenes and the public CAMERA25 / REAL275.
 
-One sample is one object instance of one frame (the sample dict of ../notes/contracts.md):
-observed points back-projected from the (optionally perturbed) instance mask, their NOCS targets
-in SPD's convention, inlier labels, the ground-truth pose and size, the symmetry type, the category
-prior and the instance's model points.
+One sample is one object instance of one frame (:class:`Sample`, the contract between this module,
+the network and the losses): observed points back-projected from the (optionally perturbed)
+instance mask, their NOCS targets in SPD's convention, inlier labels, the ground-truth pose and
+size, the symmetry type, the category prior and the instance's model points. Frames and formats:
+docs/CONVENTIONS.md.
 
 Expected root layout (SPD's prepared data, which our generator writes too)::
 
@@ -26,6 +27,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypedDict
 
 import cv2
 import numpy as np
@@ -34,7 +36,7 @@ from torch.utils.data import ConcatDataset, Dataset, Sampler, default_collate
 
 from simdata import categories
 from simdata import nocs_io
-from simdata.camera import CAMERA25_K, REAL275_K, backproject_pixels, check_intrinsics
+from simdata.camera import CAMERA25_K, REAL275_K, check_intrinsics, observed_pixels, sample_points
 
 SOURCES = ("CAMERA", "Real")
 SPLITS = ("train", "val", "test")
@@ -98,6 +100,53 @@ class AugmentConfig:
         unknown = set(self.cage_categories) - set(categories.NAMES)
         if unknown:
             raise ValueError(f"AugmentConfig.cage_categories: unknown categories {sorted(unknown)}")
+
+
+class Sample(TypedDict):
+    """One training sample, as :meth:`PoseDataset.__getitem__` returns it (``collate`` stacks B of
+    them: a leading batch axis on every array, ``frame`` a list). N = ``n_points``, M = prior
+    points, P = model points (1024). Camera frame: OpenCV, metres. NOCS: the instance's box
+    diagonal 1, centred on the box; mugs body-centred as SPD (``s0 (c + T0)``). Every inlier obeys
+    ``points ~ scale * nocs @ R.T + t``.
+
+    * ``points`` (N, 3) float32 m: observed points, camera frame.
+    * ``nocs`` (N, 3) float32: NOCS target per point (0 where ``nocs_valid`` is False).
+    * ``nocs_valid`` (N,) bool: the point lies on the instance and has a NOCS value.
+    * ``inlier`` (N,) float32 {0, 1}: ``nocs_valid`` and within ``lambda_pt`` of s R c + t (Eq. 4).
+    * ``R`` (3, 3) float32: rotation, object (NOCS) -> camera, det +1.
+    * ``t`` (3,) float32 m: translation (box centre; mugs: body centre).
+    * ``scale`` () float32 m: metric length of one NOCS unit (the box diagonal; mugs: SPD's).
+    * ``size`` (3,) float32 m: metric box extents = ``scale * nocs_size``.
+    * ``nocs_size`` (3,) float32: box extents in NOCS units (norm 1; mugs: s0).
+    * ``class_id`` () int64 1..6; ``category`` () int64 0..5 (= class_id - 1).
+    * ``sym_type`` () int64: index into ``categories.SYMMETRY_TYPES`` of this frame's symmetry
+      (mugs: rotational when the handle is hidden).
+    * ``handle_visible`` () bool: the mug's handle is visible (True for other classes).
+    * ``prior`` (M, 3) float32: the category's shape prior (NOCS units).
+    * ``model`` (P, 3) float32: the instance's model points (NOCS units, as ``nocs``).
+    * ``mean_size`` (3,) float32 m: the category's mean size.
+    * ``instance_id`` () int64: the instance's id in the frame's mask.
+    * ``frame`` str: ``"{source}/{split}/{scene}/{frame}"``.
+    """
+
+    points: np.ndarray
+    nocs: np.ndarray
+    nocs_valid: np.ndarray
+    inlier: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    scale: np.ndarray
+    size: np.ndarray
+    nocs_size: np.ndarray
+    class_id: np.ndarray
+    category: np.ndarray
+    sym_type: np.ndarray
+    handle_visible: np.ndarray
+    prior: np.ndarray
+    model: np.ndarray
+    mean_size: np.ndarray
+    instance_id: np.ndarray
+    frame: str
 
 
 def load_intrinsics(root: Path, source: str, intrinsics) -> np.ndarray:
@@ -272,7 +321,7 @@ class PoseDataset(Dataset):
     def __len__(self) -> int:
         return len(self.instances["frame"])
 
-    def __getitem__(self, index: int) -> dict:
+    def __getitem__(self, index: int) -> Sample:
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for {len(self)} samples")
         rng = np.random.default_rng([self.seed, self.epoch, index])
@@ -307,14 +356,13 @@ class PoseDataset(Dataset):
             op = cv2.dilate if rng.random() < 0.5 else cv2.erode
             morphed = op(obs_mask.astype(np.uint8), kernel).astype(bool)
             obs_mask = morphed if (morphed & (depth > 0)).any() else obs_mask
-        cand = np.flatnonzero(obs_mask & (depth > 0))
+        cand = observed_pixels(depth, obs_mask)
         if cand.size == 0:  # the perturbation lost every pixel with depth: fall back to the GT mask
-            cand = np.flatnonzero(true_mask & (depth > 0))
+            cand = observed_pixels(depth, true_mask)
         if cand.size == 0:
             raise ValueError(f"{prefix}: instance {inst_id} has no mask pixel with depth")
-        choose = cand[rng.choice(cand.size, self.n_points, replace=cand.size < self.n_points)]
-        rows, cols = np.unravel_index(choose, true_mask.shape)
-        points = backproject_pixels(cols + x0, rows + y0, depth[rows, cols] / 1000.0, self.K)
+        points, rows, cols = sample_points(depth, obs_mask, self.K, self.n_points, rng, pixels=cand,
+                                           origin=(x0, y0), dtype=np.float64, return_pixels=True)
 
         nocs_valid = has_nocs[rows, cols]
         nocs = np.where(nocs_valid[:, None], coord[rows, cols].astype(np.float64) - 0.5, 0.0)
@@ -339,7 +387,7 @@ class PoseDataset(Dataset):
 
         residual = np.linalg.norm(points - (scale * nocs @ R.T + t), axis=1)
         inlier = nocs_valid & (residual <= self.lambda_pt)
-        return {
+        return Sample(**{
             "points": points.astype(np.float32),
             "nocs": nocs.astype(np.float32),
             "nocs_valid": nocs_valid,
@@ -358,7 +406,7 @@ class PoseDataset(Dataset):
             "mean_size": categories.MEAN_SIZES_M[cat].astype(np.float32),
             "instance_id": np.asarray(inst_id, dtype=np.int64),
             "frame": self.frames[f],
-        }
+        })
 
     @staticmethod
     def _augment_geometry(rng, aug: AugmentConfig, points, nocs, model, R, t, scale, nocs_size,

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 
 from simdata import categories
-from simdata.camera import backproject_pixels, check_intrinsics
+from simdata.camera import backproject_pixels, check_intrinsics, observed_pixels, sample_points
 from ssp_pose.config import Config
 from ssp_pose.model import SSPPose
 
@@ -62,31 +62,7 @@ SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "ssp_pose_d_cpu.pt"
 # Point sampling (the dataset's rule)
 # --------------------------------------------------------------------------------------------
 
-def observed_pixels(depth_mm: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """Flat (row-major) indices of the mask's pixels with depth > 0: (M,) int64."""
-    return np.flatnonzero(mask & (depth_mm > 0))
-
-
-def sample_points(depth_mm: np.ndarray, mask: np.ndarray, K: np.ndarray, n_points: int,
-                  rng: np.random.Generator, pixels: np.ndarray | None = None) -> np.ndarray:
-    """Observed points of one instance, drawn exactly as :class:`simdata.dataset.PoseDataset` does.
-
-    Args:
-        depth_mm: (H, W) uint16 depth, mm (0 = none). mask: (H, W) bool instance mask.
-        K: (3, 3) intrinsics. n_points: points to draw. rng: the only randomness.
-        pixels: :func:`observed_pixels` of (depth_mm, mask) when already computed.
-    Returns:
-        (n_points, 3) float32 camera-frame points, metres. The candidate pixels are the mask's
-        pixels with depth in row-major order; ``rng.choice(M, n_points, replace=M < n_points)``
-        picks them (the dataset's draw, with the same generator state giving the same points).
-    Raises ValueError when the mask has no pixel with depth.
-    """
-    cand = observed_pixels(depth_mm, mask) if pixels is None else pixels
-    if cand.size == 0:
-        raise ValueError("mask: no pixel of the mask has depth > 0")
-    choose = cand[rng.choice(cand.size, n_points, replace=cand.size < n_points)]
-    rows, cols = np.unravel_index(choose, mask.shape)
-    return backproject_pixels(cols, rows, depth_mm[rows, cols] / 1000.0, K).astype(np.float32)
+# ``observed_pixels`` and ``sample_points`` are simdata.camera's: the dataset's rule, one copy.
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray:

@@ -10,7 +10,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from simdata import categories, nocs_io
-from simdata.dataset import AugmentConfig, MixedSampler, PoseDataset, collate, mixed_dataset
+from simdata.dataset import AugmentConfig, MixedSampler, PoseDataset, Sample, collate, mixed_dataset
 from simdata.noise import MaskPerturbConfig
 from shared_data import NOCS_FIXTURE, needs_nocs_fixture
 
@@ -273,6 +273,19 @@ def test_mask_morphology_augmentation(tree):
         mask_morph_prob=1.0, mask_morph_max_px=3))
     outliers = sum(int((~morph[i]["nocs_valid"]).sum()) for i in range(len(morph)))
     assert outliers > 0  # some draws dilate onto the wall
+
+
+def test_samples_follow_the_sample_contract(tree):
+    s = PoseDataset(tree, n_points=64, prior=PRIOR)[0]
+    assert set(s) == set(Sample.__annotations__)
+    n = 64
+    shapes = {"points": (n, 3), "nocs": (n, 3), "nocs_valid": (n,), "inlier": (n,), "R": (3, 3), "t": (3,),
+              "scale": (), "size": (3,), "nocs_size": (3,), "class_id": (), "category": (), "sym_type": (),
+              "handle_visible": (), "prior": (1024, 3), "model": (1024, 3), "mean_size": (3,), "instance_id": ()}
+    for k, shape in shapes.items():
+        assert s[k].shape == shape, k
+    assert s["points"].dtype == np.float32 and s["nocs_valid"].dtype == bool and s["class_id"].dtype == np.int64
+    assert s["category"] == s["class_id"] - 1 and isinstance(s["frame"], str)
 
 
 def test_collate_and_dataloader(tree):
