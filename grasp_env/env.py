@@ -29,8 +29,6 @@ one of ``FAILURE_REASONS``; a physics blow-up ends the episode with ``info["phys
 """
 from __future__ import annotations
 
-import shutil
-import tempfile
 from dataclasses import replace
 
 import gymnasium as gym
@@ -40,11 +38,11 @@ from gymnasium import spaces
 from scipy.spatial.transform import Rotation
 
 from grasp_env import robot as robot_mod
-from grasp_env.robot import FINGER_JOINTS, MAX_OPENING_M, Panda
+from grasp_env.robot import FINGER_JOINTS, MAX_OPENING_M, ExecutionParams, Panda
 from simdata import categories as categories_mod
-from simdata.camera import CAMERA25_K, look_at, scale_intrinsics
-from simdata.scene import (MAX_INSTANCES, Scene, SceneConfig, SceneObject, convex_body_args, mass_properties,
-                           sample_scene, write_piece_files)
+from simdata.camera import CAMERA25_K, scale_intrinsics
+from simdata.physics import PhysicsWorld, sample_hemisphere_pose
+from simdata.scene import MAX_INSTANCES, Scene, SceneConfig, SceneObject, sample_scene
 
 CONTROL_MODES = ("grasp", "ee_delta")
 FAILURE_REASONS = ("missed", "slipped", "collision", "unreachable", "physics")
@@ -77,6 +75,11 @@ class CategoryGraspEnv(gym.Env):
         min_target_fraction: the target covers at least this fraction of the image (0.2 % is
             614 pixels at 640 x 480): the camera is resampled, and the target drawn among the
             objects it sees, until one does (10 tries; then the most visible object).
+        graspable_targets: offer only targets on which :class:`grasp_env.planner.GraspPlanner`
+            finds a feasible grasp from the true pose (reachable, fits the hand, no collision);
+            a scene without one is resampled (5 tries). Objects that settled where no grasp of
+            the Panda reaches them (an upside-down bowl, a tin wider than the hand, a far
+            object) are obstacles then, never targets, so the benchmark measures the pose.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -108,6 +111,7 @@ class CategoryGraspEnv(gym.Env):
         time_step_s: float = 1.0 / 240.0,
         shadows: bool = True,
         min_target_fraction: float = 0.002,
+        graspable_targets: bool = True,
     ):
         super().__init__()
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -117,15 +121,12 @@ class CategoryGraspEnv(gym.Env):
         for name, v in (("max_attempts", max_attempts), ("max_episode_steps", max_episode_steps)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
-        for name, v in (("pregrasp_offset_m", pregrasp_offset_m), ("lift_height_m", lift_height_m),
-                        ("success_height_m", success_height_m), ("hold_time_s", hold_time_s),
-                        ("ik_tolerance_m", ik_tolerance_m), ("ik_tolerance_rad", ik_tolerance_rad)):
-            if not np.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        # validates each parameter (positive, lift >= success height) with a message naming it
+        self.execution = ExecutionParams(pregrasp_offset_m=pregrasp_offset_m, lift_height_m=lift_height_m,
+                                         success_height_m=success_height_m, hold_time_s=hold_time_s,
+                                         ik_tolerance_m=ik_tolerance_m, ik_tolerance_rad=ik_tolerance_rad)
         if not 0.0 <= min_target_fraction < 1.0:
             raise ValueError(f"min_target_fraction must be in [0, 1), got {min_target_fraction!r}")
-        if lift_height_m < success_height_m:
-            raise ValueError(f"lift_height_m ({lift_height_m}) must be >= success_height_m ({success_height_m})")
         self.render_mode = render_mode
         self.min_target_pixels = int(np.ceil(min_target_fraction * image_width * image_height))
         self.control_mode = control_mode
@@ -148,12 +149,6 @@ class CategoryGraspEnv(gym.Env):
         self.camera_distance_m = tuple(float(v) for v in camera_distance_m)
         self.camera_elevation_deg = tuple(float(v) for v in camera_elevation_deg)
         self.camera_azimuth_deg = tuple(float(v) for v in camera_azimuth_deg)
-        self.pregrasp_offset_m = float(pregrasp_offset_m)
-        self.lift_height_m = float(lift_height_m)
-        self.success_height_m = float(success_height_m)
-        self.hold_time_s = float(hold_time_s)
-        self.ik_tolerance_m = float(ik_tolerance_m)
-        self.ik_tolerance_rad = float(ik_tolerance_rad)
         self.dt = float(time_step_s)
         self.ee_step_m = 0.02
         self.ee_rot_step_rad = 0.1
@@ -174,17 +169,19 @@ class CategoryGraspEnv(gym.Env):
             "camera_pose": spaces.Box(-np.inf, np.inf, (4, 4), np.float64),
             "target_id": spaces.Discrete(MAX_INSTANCES + 1),
             "target_class_id": spaces.Discrete(categories_mod.NUM_CATEGORIES + 1),
+            "target_pixel": spaces.Box(np.zeros(2, np.int64), np.array([W - 1, H - 1], np.int64), (2,), np.int64),
             "gripper_pose": spaces.Box(-np.inf, np.inf, (7,), np.float64),
             "gripper_opening_m": spaces.Box(0.0, MAX_OPENING_M + 0.01, (1,), np.float64),
         })
 
         self._client: int | None = None
+        self._world: PhysicsWorld | None = None
         self._renderer = None
-        self._tmpdir = tempfile.mkdtemp(prefix="grasp_env_")
-        self._piece_files: dict[str, list[str]] = {}
         self._shape_cache: dict = {}
         self._scene: Scene | None = None
         self.robot: Panda | None = None
+        self._planner = None  # ground-truth feasibility of targets (graspable_targets)
+        self.graspable_targets = bool(graspable_targets)
 
     # ---------------------------------------------------------------------------------------
     # Episode
@@ -205,13 +202,20 @@ class CategoryGraspEnv(gym.Env):
         def reachable(objs):
             return [o for o in objs if o.class_id != 0 and np.linalg.norm(o.pose_world[:2, 3]) <= radius]
 
-        for _ in range(10):
-            scene = sample_scene(rng, self.split, self.scene_config, self._shape_cache)
-            if reachable(scene.objects):
+        for attempt in range(5):
+            for _ in range(10):
+                scene = sample_scene(rng, self.split, self.scene_config, self._shape_cache)
+                if reachable(scene.objects):
+                    break
+            self._build_sim(scene, rng)
+            # Targets are category objects, never distractors, and the camera must see them.
+            candidates = reachable(self._scene.objects) or [o for o in self._scene.objects if o.class_id != 0]
+            if not self.graspable_targets:
                 break
-        self._build_sim(scene, rng)
-        # Targets are category objects, never distractors, and the camera must see them.
-        candidates = reachable(self._scene.objects) or [o for o in self._scene.objects if o.class_id != 0]
+            graspable = [o for o in candidates if self._graspable(o)]
+            if graspable or attempt == 4:
+                candidates = graspable or candidates
+                break
         chosen, fallback = None, None  # fallback: (pixels, camera, frame, target) of the most visible
         for _ in range(10):
             camera = self._sample_camera(rng)
@@ -227,6 +231,7 @@ class CategoryGraspEnv(gym.Env):
         self._camera_pose, frame, self.target = chosen or fallback[1:]
         self._target_body = self._bodies[self.target.instance_id]
         self._rest_z = self._com_z(self._target_body)
+        self._last_target_pixel = np.zeros(2, dtype=np.int64)
         self._attempts = 0
         self._steps = 0
         self._held_s = 0.0
@@ -243,13 +248,15 @@ class CategoryGraspEnv(gym.Env):
         return self._step_delta(action)
 
     def close(self):
-        if self._client is not None:
-            p.disconnect(physicsClientId=self._client)
-            self._client = None
+        if self._planner is not None:
+            self._planner.close()
+            self._planner = None
+        if self._world is not None:
+            self._world.close()
+            self._world, self._client = None, None
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-        shutil.rmtree(self._tmpdir, ignore_errors=True)
 
     def render(self):
         """rgb_array: an (H, W, 3) uint8 view of robot and objects (pybullet's TinyRenderer).
@@ -311,97 +318,56 @@ class CategoryGraspEnv(gym.Env):
     # ---------------------------------------------------------------------------------------
 
     def _build_sim(self, scene: Scene, rng: np.random.Generator) -> None:
-        if self._client is None:
-            self._client = p.connect(p.DIRECT)
-        c = self._client
+        if self._world is None:
+            self._world = PhysicsWorld(time_step=self.dt, solver_iterations=100, deterministic_overlapping_pairs=True)
+            self._client = self._world.client
         # A fresh simulation every episode: pybullet's state (contact caches, ids) never carries
         # over, so a seed reproduces an episode exactly.
-        p.resetSimulation(physicsClientId=c)
-        p.setGravity(0, 0, -9.81, physicsClientId=c)
-        p.setPhysicsEngineParameter(fixedTimeStep=self.dt, numSolverIterations=100,
-                                    deterministicOverlappingPairs=1, physicsClientId=c)
+        self._world.reset()
         sup = scene.support
-        half = [sup.size_m[0] / 2, sup.size_m[1] / 2, sup.thickness_m / 2]
-        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=half, physicsClientId=c)
-        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=half, rgbaColor=list(sup.color) + [1.0],
-                                  physicsClientId=c)
-        # Table centred at the origin but extended under the robot's base.
-        self._table = p.createMultiBody(0.0, col, vis, basePosition=[0, 0, sup.top_z_m - half[2]],
-                                        physicsClientId=c)
-        p.changeDynamics(self._table, -1, lateralFriction=sup.friction, physicsClientId=c)
-        self.robot = Panda(c, self.robot_base_position)
+        self._table = self._world.add_table(sup.size_m, sup.thickness_m, sup.top_z_m, friction=sup.friction,
+                                            rgba=list(sup.color) + [1.0])
+        self.robot = Panda(self._client, self.robot_base_position)
         self._bodies: dict[int, int] = {}
-        self._com_frames: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # body -> (R, t) link->COM
         for obj in scene.objects:
             friction = float(rng.uniform(0.5, 0.9))
-            self._bodies[obj.instance_id] = self._add_object(obj, friction)
-        for _ in range(int(round(0.4 / self.dt))):
-            p.stepSimulation(physicsClientId=c)
+            T = obj.pose_world
+            # The environment's contact dynamics (lighter damping than the scene sampler's).
+            self._bodies[obj.instance_id] = self._world.add_shape(
+                obj.shape, T[:3, :3], T[:3, 3], friction=friction, spinning_friction=0.002, rolling_friction=0.0005,
+                restitution=0.05, linear_damping=0.04, angular_damping=0.1, visual=True)
+        self._world.step(int(round(0.4 / self.dt)))
         objects = [SceneObject(o.shape, o.instance_id, self._pose(self._bodies[o.instance_id]))
                    for o in scene.objects]
         self._scene = replace(scene, objects=objects)
 
-    def _piece_paths(self, shape) -> list[str]:
-        key = shape.instance_id
-        if key not in self._piece_files:
-            self._piece_files[key] = write_piece_files(shape, self._tmpdir, key)
-        return self._piece_files[key]
-
-    def _add_object(self, obj: SceneObject, friction: float) -> int:
-        c = self._client
-        shape = obj.shape
-        s = float(shape.scale_m)
-        names = self._piece_paths(shape)
-        # One GEOM_MESH per convex piece (pybullet takes each file's convex hull), scaled to metres,
-        # spread over fixed links in groups of 16 (pybullet's compound limit).
-        shape_args = convex_body_args(c, names, s)
-        colors = np.asarray(shape.mesh.visual.face_colors, dtype=np.float64)[:, :4] / 255.0
-        vis = p.createVisualShape(
-            p.GEOM_MESH, vertices=shape.mesh.vertices.tolist(), indices=shape.mesh.faces.reshape(-1).tolist(),
-            meshScale=[s, s, s], rgbaColor=np.median(colors, axis=0).tolist(), physicsClientId=c,
-        )
-        mass, com, inertia = mass_properties(shape)
-        evals, evecs = np.linalg.eigh(inertia)
-        if np.linalg.det(evecs) < 0:
-            evecs[:, 0] *= -1
-        T = obj.pose_world
-        # createMultiBody takes the link frame's pose (here the metric NOCS frame);
-        # getBasePositionAndOrientation returns the inertial frame's (see _pose).
-        body = p.createMultiBody(
-            baseMass=mass, baseVisualShapeIndex=vis, **shape_args,
-            basePosition=T[:3, 3].tolist(), baseOrientation=Rotation.from_matrix(T[:3, :3]).as_quat().tolist(),
-            baseInertialFramePosition=com.tolist(),
-            baseInertialFrameOrientation=Rotation.from_matrix(evecs).as_quat().tolist(),
-            physicsClientId=c,
-        )
-        p.changeDynamics(body, -1, localInertiaDiagonal=np.maximum(evals, 1e-9).tolist(),
-                         lateralFriction=friction, spinningFriction=0.002, rollingFriction=0.0005,
-                         restitution=0.05, linearDamping=0.04, angularDamping=0.1, physicsClientId=c)
-        self._com_frames[body] = (evecs, com)
-        return body
-
     def _pose(self, body: int) -> np.ndarray:
         """(4, 4) world pose of the body's metric NOCS frame."""
-        pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self._client)
-        evecs, com = self._com_frames[body]
-        R_com = Rotation.from_quat(quat).as_matrix()
-        T = np.eye(4)
-        T[:3, :3] = Rotation.from_matrix(R_com @ evecs.T).as_matrix()
-        T[:3, 3] = np.asarray(pos) - T[:3, :3] @ com
-        return T
+        return self._world.object_pose(body)
 
     def _com_z(self, body: int) -> float:
         return float(p.getBasePositionAndOrientation(body, physicsClientId=self._client)[0][2])
 
+    def _graspable(self, obj: SceneObject) -> bool:
+        """Whether the planner finds a feasible grasp on ``obj`` from its true pose and size (IK at
+        the pre-grasp and grasp poses, no collision of the hand's path with the other objects' boxes)."""
+        from grasp_env.planner import GraspPlanner
+
+        top = float(self._scene.support.top_z_m)
+        if self._planner is None or self._planner.table_top_z_m != top:
+            if self._planner is not None:
+                self._planner.close()
+            self._planner = GraspPlanner(self.robot_base_position, top, self.execution)
+        boxes = {o.instance_id: (self._pose(self._bodies[o.instance_id]), np.asarray(o.shape.size_m))
+                 for o in self._scene.objects}
+        T, size = boxes[obj.instance_id]
+        obstacles = [(P[:3, :3], P[:3, 3], sz) for iid, (P, sz) in boxes.items() if iid != obj.instance_id]
+        return self._planner.plan(obj.shape.category, T[:3, :3], T[:3, 3], size, obstacles).grasp is not None
+
     def _sample_camera(self, rng: np.random.Generator) -> np.ndarray:
         lo, hi = self._scene.objects_bounds()
-        centre = (lo + hi) / 2
-        centre[2] = max(centre[2], 0.0)
-        az = np.deg2rad(rng.uniform(*self.camera_azimuth_deg))
-        el = np.deg2rad(rng.uniform(*self.camera_elevation_deg))
-        dist = rng.uniform(*self.camera_distance_m)
-        eye = centre + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        return look_at(eye, centre, up=(0.0, 0.0, 1.0))
+        return sample_hemisphere_pose(rng, (lo + hi) / 2, self.camera_distance_m, self.camera_elevation_deg,
+                                      self.camera_azimuth_deg, min_target_z_m=0.0)
 
     # ---------------------------------------------------------------------------------------
     # Observation
@@ -432,9 +398,24 @@ class CategoryGraspEnv(gym.Env):
             "camera_pose": self._camera_pose.copy(),
             "target_id": int(self.target.instance_id),
             "target_class_id": int(self.target.class_id),
+            "target_pixel": self._target_pixel(frame.instance),
             "gripper_pose": np.concatenate([pos, quat]).astype(np.float64),
             "gripper_opening_m": np.array([min(max(self.robot.opening(), 0.0), MAX_OPENING_M)]),
         }
+
+    def _target_pixel(self, instance: np.ndarray) -> np.ndarray:
+        """(u, v) of the target pixel farthest from its mask's border: where a person would point.
+        The reset frame's pixel is kept while the target is out of view."""
+        import cv2
+
+        mask = (np.asarray(instance) == self.target.instance_id).astype(np.uint8)
+        if mask.any():
+            dist = cv2.distanceTransform(np.pad(mask, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+            v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
+            self._last_target_pixel = np.array([u, v], dtype=np.int64)
+        elif not hasattr(self, "_last_target_pixel"):
+            self._last_target_pixel = np.zeros(2, dtype=np.int64)
+        return self._last_target_pixel.copy()
 
     def _info(self, extra: dict) -> dict:
         info = {
@@ -442,6 +423,7 @@ class CategoryGraspEnv(gym.Env):
             "target_category": self.target.shape.category,
             "objects": self.object_states(),
             "robot_base_position": self.robot_base_position.copy(),
+            "execution": self.execution,
             "table_top_z_m": float(self._scene.support.top_z_m),
         }
         info.update(extra)
@@ -543,7 +525,7 @@ class CategoryGraspEnv(gym.Env):
         for k in range(1, n_way + 1):
             target = np.asarray(p0) + (np.asarray(p1) - p0) * k / n_way
             q, pos_err, _ = self.robot.solve_ik(target, quat, seed_q=q, rest_q=q, iterations=1)
-            if pos_err > self.ik_tolerance_m:
+            if pos_err > self.execution.ik_tolerance_m:
                 return "unreachable"
             self.robot.command_arm(q)
             err = self._sim(per, check_collisions=check)
@@ -565,11 +547,11 @@ class CategoryGraspEnv(gym.Env):
                "ik_error_m": 0.0, "held_s": 0.0, "attempt": self._attempts}
         R = Rotation.from_quat(quat).as_matrix()
         approach = R[:, 2]
-        pre = position - self.pregrasp_offset_m * approach
+        pre = position - self.execution.pregrasp_offset_m * approach
         q_pre, e_pre, r_pre = self.robot.solve_ik(pre, quat, iterations=6)
         q_grasp, e_grasp, r_grasp = self.robot.solve_ik(position, quat, seed_q=q_pre, rest_q=q_pre, iterations=6)
         out["ik_error_m"] = max(e_pre, e_grasp)
-        if max(e_pre, e_grasp) > self.ik_tolerance_m or max(r_pre, r_grasp) > self.ik_tolerance_rad:
+        if max(e_pre, e_grasp) > self.execution.ik_tolerance_m or max(r_pre, r_grasp) > self.execution.ik_tolerance_rad:
             out["failure_reason"] = "unreachable"
             return out
 
@@ -587,7 +569,7 @@ class CategoryGraspEnv(gym.Env):
         err = self._move_joints(q_pre, 1.2, check=True)
         if err:
             return fail(err)
-        err = self._move_line(pre, position, quat, self.pregrasp_offset_m / 0.12, check=True)
+        err = self._move_line(pre, position, quat, self.execution.pregrasp_offset_m / 0.12, check=True)
         if err:
             return fail(err)
         self.robot.command_gripper(0.0)
@@ -598,21 +580,21 @@ class CategoryGraspEnv(gym.Env):
             return fail("missed")
         # Lift straight up in the world, whatever the approach was.
         p_now, q_now = self.robot.grasp_pose()
-        err = self._move_line(p_now, p_now + np.array([0, 0, self.lift_height_m]), q_now,
-                              self.lift_height_m / 0.15, check=False)
+        err = self._move_line(p_now, p_now + np.array([0, 0, self.execution.lift_height_m]), q_now,
+                              self.execution.lift_height_m / 0.15, check=False)
         if err == "physics":
             return fail(err)
         out["max_lift_height_m"] = self._lift()
-        if err == "unreachable" or self._lift() < self.success_height_m or not self._grasped():
+        if err == "unreachable" or self._lift() < self.execution.success_height_m or not self._grasped():
             return fail("slipped" if self._lift() > 0.01 or self._grasped() else "missed")
         held = 0.0
-        n = int(round(self.hold_time_s / self.dt))
+        n = int(round(self.execution.hold_time_s / self.dt))
         for k in range(0, n, 6):
             err = self._sim(6)
             if err:
                 return fail(err)
             out["max_lift_height_m"] = max(out["max_lift_height_m"], self._lift())
-            if not self._grasped() or self._lift() < self.success_height_m:
+            if not self._grasped() or self._lift() < self.execution.success_height_m:
                 out["held_s"] = held
                 return fail("slipped")
             held += 6 * self.dt
@@ -638,12 +620,12 @@ class CategoryGraspEnv(gym.Env):
                "ik_error_m": pos_err, "collision_with": self._collisions() if not err else []}
         lift = self._lift() if not err else 0.0
         grasped = (not err) and self._grasped()
-        if grasped and lift >= self.success_height_m:
+        if grasped and lift >= self.execution.success_height_m:
             self._held_s += 0.1
         else:
             self._held_s = 0.0
         self._max_lift = max(self._max_lift, lift)
-        success = self._held_s >= self.hold_time_s - 1e-9
+        success = self._held_s >= self.execution.hold_time_s - 1e-9
         out.update(success=success, lift_height_m=lift, max_lift_height_m=self._max_lift, held_s=self._held_s,
                    finger_contacts=self.robot.finger_contacts(self._target_body) if not err else (0, 0))
         if err == "physics":

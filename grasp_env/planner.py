@@ -30,13 +30,17 @@ import pybullet as p
 from scipy.spatial.transform import Rotation
 
 from grasp_env import robot as robot_mod
-from grasp_env.robot import MAX_OPENING_M, Panda, matrix_to_quat
+from grasp_env.robot import MAX_OPENING_M, ExecutionParams, Panda, matrix_to_quat
 from simdata import categories
+from simdata.physics import PhysicsWorld
 
 #: Room left between each finger and the part when the hand opens (m), so opening >= width + 2x.
 FINGER_CLEARANCE_M = 0.004
-#: Typical screen-height / base-depth ratio of a laptop (simdata's laptops and real ones).
-LAPTOP_SCREEN_RATIO = 0.95
+#: Typical screen-height / base-depth ratio of a laptop (simdata's laptops: 0.85-0.95; real ones).
+LAPTOP_SCREEN_RATIO = 0.90
+#: Opening angles a laptop on a desk is assumed to have (a lid opened less than 75 degrees is
+#: rare; below 90 the box alone cannot place the lid's top edge).
+LAPTOP_OPENING_DEG = (75.0, 150.0)
 LAPTOP_BASE_THICKNESS_M = 0.018
 
 
@@ -114,15 +118,29 @@ def _yaws(n: int, full: bool = True) -> np.ndarray:
     return np.linspace(0, 2 * np.pi if full else np.pi, n, endpoint=False)
 
 
+#: Deepest a side grasp reaches into a round part (m): the palm sits ~3.5 cm behind the grasp
+#: point, so on a wide part lying down the hand closes on a chord above the axis, palm clear.
+SIDE_GRASP_DEPTH_M = 0.022
+
+
 def _side_grasps(name, part, y, width, prior, n_yaw, tilts_deg=(0.0, 35.0, 70.0), centre=(0.0, 0.0)):
-    """Around a y-axis at height y: approach toward the axis (tilted from above), closing across."""
+    """Around a y-axis at height y: approach toward the axis (tilted from above), closing across;
+    for a part of radius > ``SIDE_GRASP_DEPTH_M`` also a shallower grasp on the chord that depth in
+    (the palm then stays clear of a part lying on its side)."""
     out = []
+    r = width / 2
+    shallow = r - SIDE_GRASP_DEPTH_M
     for th in _yaws(n_yaw):
         d = -np.array([np.cos(th), 0.0, np.sin(th)])  # horizontal, toward the axis
         tangent = np.cross([0.0, 1.0, 0.0], d)
         for tilt in np.deg2rad(tilts_deg):
             a = np.cos(tilt) * d + np.sin(tilt) * np.array([0.0, -1.0, 0.0])
-            out.append(_t(name, part, [centre[0], y, centre[1]], a, tangent, width, prior))
+            c = np.array([centre[0], y, centre[1]])
+            out.append(_t(name, part, c, a, tangent, width, prior))
+            if shallow > 0.004 and tilt == 0.0:
+                chord = 2 * np.sqrt(max(r * r - shallow * shallow, 0.0))
+                out.append(_t(name, part, c - shallow * d, a, tangent, chord, prior - 0.05,
+                              opening=width + 2.5 * FINGER_CLEARANCE_M))
     return out
 
 
@@ -143,7 +161,7 @@ def _laptop_screen(size) -> tuple[float, np.ndarray, np.ndarray]:
     sx, sy, _ = size
     tb = min(LAPTOP_BASE_THICKNESS_M, 0.3 * sy)
     best = None
-    for a in np.deg2rad(np.linspace(60, 150, 181)):
+    for a in np.deg2rad(np.linspace(*LAPTOP_OPENING_DEG, 151)):
         D = max(sy - tb, 1e-3) / (LAPTOP_SCREEN_RATIO * np.sin(a))
         sx_pred = D + LAPTOP_SCREEN_RATIO * D * max(0.0, -np.cos(a))
         err = abs(sx_pred - sx)
@@ -218,6 +236,13 @@ def category_templates(category: str, size, n_yaw: int = 12) -> list[Template]:
         for sign in (1.0, -1.0):
             out.append(_t("lens_barrel", "lens", [sx / 2 - 0.02, -0.05 * sy, 0.0], [0, -1, 0], [0, 0, sign],
                           lens_w, 0.6))
+        # a camera that settled on a side or its back: across its depth or height from that face
+        for sign in (1.0, -1.0):
+            out.append(_t("side_across_depth", "body", [xc, 0.0, sign * (sz / 2 - 0.02)], [0, 0, -sign], [1, 0, 0],
+                          depth_w, 0.85, opening=MAX_OPENING_M))
+            out.append(_t("side_across_height", "body", [0.0, 0.0, sign * (sz / 2 - 0.02)], [0, 0, -sign],
+                          [0, 1, 0], sy, 0.8))
+        out.append(_t("back_across_height", "body", [-sx / 2 + 0.02, 0.0, 0.0], [1, 0, 0], [0, 1, 0], sy, 0.75))
         narrow = int(np.argmin([sx, sz]))
         ax = np.eye(3)[[0, 2][narrow]]
         for sign in (1.0, -1.0):
@@ -229,11 +254,25 @@ def category_templates(category: str, size, n_yaw: int = 12) -> list[Template]:
         # Along the screen plane (pads on both faces), top-down, and in between: the lid leans
         # back up to 45° and a far laptop is out of the arm's reach for some of them.
         down = np.array([0.0, -1.0, 0.0])
-        for approach, width, prior in ((-u, 0.012, 1.0), (_unit(-u + down), 0.02, 0.95), (down, 0.03, 0.9)):
+        # Straight down only onto a lid within 25° of upright: pads pinching a lid leant farther
+        # back meet it at a slant and slide off.
+        down_prior = 0.9 if a <= np.deg2rad(115.0) else 0.4
+        for approach, width, prior in ((-u, 0.012, 1.0), (_unit(-u + down), 0.02, 0.95), (down, 0.03, down_prior)):
             for dz in (0.0, 0.2 * sz, -0.2 * sz):
                 for sign in (1.0, -1.0):
                     out.append(_t("screen_top", "screen", edge - 0.015 * u + [0, 0, dz], approach, sign * n,
                                   width, prior, opening=min(0.06, width + 0.04)))
+        # From the lid's left or right edge (approach along -+z), pads parallel to the lid, at two
+        # heights on it: reachable whichever way the laptop faces the robot.
+        tb = min(LAPTOP_BASE_THICKNESS_M, 0.3 * sy)
+        H_lid = float(edge[1] + h - tb) / max(float(np.sin(a)), 0.3)
+        for frac in (0.75, 0.5):
+            centre = edge - (1.0 - frac) * H_lid * u
+            for zs in (1.0, -1.0):
+                for tilt in (0.0, 45.0):
+                    ap = _unit(np.cos(np.deg2rad(tilt)) * np.array([0, 0, -zs]) + np.sin(np.deg2rad(tilt)) * -u)
+                    out.append(_t("screen_side", "screen", centre + [0, 0, zs * (sz / 2 - 0.015)], ap, n, 0.012,
+                                  0.92, opening=0.05))
         for sign in (1.0, -1.0):
             out.append(_t("base_front", "base", [sx / 2 - 0.015, -h + LAPTOP_BASE_THICKNESS_M / 2, 0.0],
                           [-1, 0, 0], [0, sign, 0], LAPTOP_BASE_THICKNESS_M, 0.5))
@@ -278,32 +317,38 @@ class GraspPlanner:
     Args:
         robot_base_position: the Panda's base in the world (the environment's).
         table_top_z_m: height of the table's top face.
-        pregrasp_offset_m: the environment's pre-grasp distance along the approach axis.
-        ik_tolerance_m, ik_tolerance_rad: largest IK residual accepted.
+        execution: the environment's :class:`grasp_env.robot.ExecutionParams` (pre-grasp offset,
+            IK tolerances): a grasp is planned for the motion the environment will run.
         n_yaw: angles per symmetric template.
         max_checks: at most this many candidates are checked (best score first).
     """
 
     def __init__(self, robot_base_position=robot_mod.DEFAULT_BASE_POSITION, table_top_z_m: float = 0.0,
-                 pregrasp_offset_m: float = 0.10, ik_tolerance_m: float = 0.006,
-                 ik_tolerance_rad: float = 0.05, n_yaw: int = 12, max_checks: int = 60):
+                 execution: ExecutionParams | None = None, n_yaw: int = 12, max_checks: int = 60):
+        self.execution = ExecutionParams() if execution is None else execution
+        if not isinstance(self.execution, ExecutionParams):
+            raise ValueError(f"execution must be a grasp_env.robot.ExecutionParams, got {type(execution).__name__}")
         self.table_top_z_m = float(table_top_z_m)
-        self.pregrasp_offset_m = float(pregrasp_offset_m)
-        self.ik_tolerance_m = float(ik_tolerance_m)
-        self.ik_tolerance_rad = float(ik_tolerance_rad)
         self.n_yaw = int(n_yaw)
         self.max_checks = int(max_checks)
         self.base = np.asarray(robot_base_position, dtype=np.float64)
-        self._client = p.connect(p.DIRECT)
+        self._world = PhysicsWorld()
+        self._client = self._world.client
         self.robot = Panda(self._client, self.base)
-        col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[2.0, 2.0, 0.05], physicsClientId=self._client)
-        self._table = p.createMultiBody(0.0, col, basePosition=[0, 0, self.table_top_z_m - 0.05],
-                                        physicsClientId=self._client)
-        self._boxes: list[int] = []
+        # a table larger than any: the robot's reach ends well inside it
+        self._table = self._world.add_table((4.0, 4.0), 0.1, self.table_top_z_m)
+        self._boxes: list[tuple[int, int]] = []  # (body, collision shape) of the target and obstacles
+
+    @classmethod
+    def for_env(cls, info: dict, **kwargs) -> "GraspPlanner":
+        """A planner for the environment whose ``reset``/``step`` returned ``info`` (its robot base,
+        table height and execution parameters)."""
+        return cls(robot_base_position=info["robot_base_position"], table_top_z_m=info["table_top_z_m"],
+                   execution=info["execution"], **kwargs)
 
     def close(self):
         if self._client is not None:
-            p.disconnect(physicsClientId=self._client)
+            self._world.close()
             self._client = None
 
     def __del__(self):
@@ -339,15 +384,17 @@ class GraspPlanner:
     # ---- feasibility --------------------------------------------------------------------------
 
     def _set_boxes(self, boxes):
-        for b in self._boxes:
-            p.removeBody(b, physicsClientId=self._client)
+        for body, col in self._boxes:  # bodies and their shapes: nothing accumulates over plans
+            p.removeBody(body, physicsClientId=self._client)
+            p.removeCollisionShape(col, physicsClientId=self._client)
         self._boxes = []
         for R, t, size in boxes:
             col = p.createCollisionShape(p.GEOM_BOX, halfExtents=(np.asarray(size) / 2).tolist(),
                                          physicsClientId=self._client)
-            self._boxes.append(p.createMultiBody(0.0, col, basePosition=np.asarray(t).tolist(),
-                                                 baseOrientation=Rotation.from_matrix(R).as_quat().tolist(),
-                                                 physicsClientId=self._client))
+            body = p.createMultiBody(0.0, col, basePosition=np.asarray(t).tolist(),
+                                     baseOrientation=Rotation.from_matrix(R).as_quat().tolist(),
+                                     physicsClientId=self._client)
+            self._boxes.append((body, col))
 
     def _set_q(self, q, opening):
         for j, v in zip(robot_mod.ARM_JOINTS, q):
@@ -365,13 +412,23 @@ class GraspPlanner:
         if grasp.width_m + 2 * FINGER_CLEARANCE_M > MAX_OPENING_M + 1e-9:
             return "too_wide"
         R = grasp.rotation
-        pre = grasp.position - self.pregrasp_offset_m * R[:, 2]
+        ex = self.execution
+        pre = grasp.position - ex.pregrasp_offset_m * R[:, 2]
         q_pre, e1, r1 = self.robot.solve_ik(pre, grasp.quat, iterations=5)
         q, e2, r2 = self.robot.solve_ik(grasp.position, grasp.quat, seed_q=q_pre, rest_q=q_pre, iterations=5)
-        if max(e1, e2) > self.ik_tolerance_m or max(r1, r2) > self.ik_tolerance_rad:
+        if max(e1, e2) > ex.plan_margin * ex.ik_tolerance_m or max(r1, r2) > ex.plan_margin * ex.ik_tolerance_rad:
             return "unreachable"
+        # The environment follows the straight approach line by IK from the pre-grasp pose:
+        # check that line too (at 2 cm waypoints, each IK seeded from the one before).
+        n_way = max(2, int(np.ceil(ex.pregrasp_offset_m / 0.02)))
+        q_way = q_pre
+        for k in range(1, n_way):
+            q_way, e, _ = self.robot.solve_ik(pre + (grasp.position - pre) * k / n_way, grasp.quat, seed_q=q_way,
+                                              rest_q=q_way, iterations=2)
+            if e > ex.plan_margin * ex.ik_tolerance_m:
+                return "unreachable"
         every = robot_mod.ARM_LINKS + robot_mod.FINGER_JOINTS
-        target, others = self._boxes[0], self._boxes[1:]
+        target, others = self._boxes[0][0], [b for b, _ in self._boxes[1:]]
         try:
             for s in (0.0, 0.35, 0.7, 1.0):  # along the straight-line approach
                 self._set_q(q_pre + s * (q - q_pre), grasp.opening_m)

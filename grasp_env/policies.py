@@ -7,8 +7,9 @@ it was chosen (the pose used, the planner's verdict). Policies that use a pose h
 * :class:`GroundTruthPolicy` — the simulator's pose and size (the ceiling of the benchmark);
 * :class:`NoisyPolicy` — ground truth with controlled errors (rotation about a random axis by a
   fixed angle, translation by a fixed distance in a random direction, size scaled by 1 +- f);
-* :class:`SSPPosePolicy` — SSP-Pose estimates on the rendered frame with the environment's
-  instance mask;
+* :class:`SSPPosePolicy` — SSP-Pose estimates on the rendered frame, with the environment's
+  instance mask (``masks="gt"``) or a mask found in the depth image alone (``masks="segment"``,
+  :mod:`grasp_env.segment`, the target named by ``obs["target_pixel"]``);
 * :class:`HeuristicPolicy` — no pose: a top-down grasp at the observed point cloud's centroid.
 
 When the planner finds no feasible grasp a policy still acts: it sends the best-scoring candidate
@@ -33,8 +34,9 @@ from simdata.prior import load_prior
 REFINE_MODES = ("none", "icp")
 
 
-def _planner_from_info(info: dict) -> GraspPlanner:
-    return GraspPlanner(robot_base_position=info["robot_base_position"], table_top_z_m=info["table_top_z_m"])
+#: Where the vision policies take the target's mask from: the simulator's instance mask, or
+#: :func:`grasp_env.segment.segment_tabletop` on the depth image and the observation's ``target_pixel``.
+MASK_SOURCES = ("gt", "segment")
 
 
 class _PlannerPolicy:
@@ -45,7 +47,7 @@ class _PlannerPolicy:
 
     def _plan(self, info, category, R, t, size, obstacles) -> tuple[np.ndarray, dict]:
         if self.planner is None:
-            self.planner = _planner_from_info(info)
+            self.planner = GraspPlanner.for_env(info)
         result: PlanResult = self.planner.plan(category, R, t, size, obstacles)
         meta = {"planner": result.reason, "num_candidates": result.num_candidates,
                 "num_checked": len(result.evaluated), "pose_R": np.asarray(R), "pose_t": np.asarray(t),
@@ -60,12 +62,18 @@ class _PlannerPolicy:
         action[:3] = np.clip(action[:3], WORKSPACE_LOW, WORKSPACE_HIGH)  # keep inside the action space
         return action, meta
 
+    def reset(self, seed: int) -> None:
+        """Start an episode: policies with randomness re-seed it from ``seed``, so an episode's
+        outcome depends on its seed alone (not on the episodes before it)."""
+
     def close(self):
         if self.planner is not None:
             self.planner.close()
 
 
-def _gt_target_and_obstacles(info: dict):
+def gt_target_and_obstacles(info: dict):
+    """Ground-truth boxes from an environment ``info``: the target's (R (3, 3), t (3,), size (3,)),
+    world frame, metres, and the list of the other objects' boxes."""
     target, obstacles = None, []
     for o in info["objects"]:
         T = np.asarray(o["pose_world"])
@@ -81,22 +89,33 @@ class GroundTruthPolicy(_PlannerPolicy):
     """Plans on the simulator's ground-truth pose and size of the target."""
 
     def act(self, obs: dict, info: dict):
-        (R, t, size), obstacles = _gt_target_and_obstacles(info)
+        (R, t, size), obstacles = gt_target_and_obstacles(info)
         return self._plan(info, info["target_category"], R, t, size, obstacles)
 
 
-def perturb_pose(R, t, size, rot_deg: float, trans_m: float, size_frac: float, rng: np.random.Generator):
+#: Axes a rotation error can be drawn about: a uniformly random one, or one of the object's own.
+NOISE_AXES = ("random", "x", "y", "z")
+
+
+def perturb_pose(R, t, size, rot_deg: float, trans_m: float, size_frac: float, rng: np.random.Generator,
+                 axis: str = "random"):
     """GT pose with controlled errors: rotation by exactly ``rot_deg`` about a uniformly random
-    axis, translation by exactly ``trans_m`` in a uniformly random direction, size scaled by
-    1 + f or 1 - f (random sign, one factor for all three axes)."""
+    axis (``axis="random"``) or about the object's own x, y or z axis (random sign), translation by
+    exactly ``trans_m`` in a uniformly random direction, size scaled by 1 + f or 1 - f (random sign,
+    one factor for all three axes)."""
     for name, v in (("rot_deg", rot_deg), ("trans_m", trans_m), ("size_frac", size_frac)):
         if not np.isfinite(v) or v < 0:
             raise ValueError(f"{name} must be a non-negative number, got {v!r}")
     if size_frac >= 1:
         raise ValueError(f"size_frac must be < 1, got {size_frac!r}")
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    dR = Rotation.from_rotvec(np.deg2rad(rot_deg) * axis).as_matrix()
+    if axis not in NOISE_AXES:
+        raise ValueError(f"axis must be one of {NOISE_AXES}, got {axis!r}")
+    if axis == "random":
+        axis_w = rng.normal(size=3)
+        axis_w /= np.linalg.norm(axis_w)
+    else:
+        axis_w = np.asarray(R, dtype=np.float64)[:, "xyz".index(axis)] * (1.0 if rng.uniform() < 0.5 else -1.0)
+    dR = Rotation.from_rotvec(np.deg2rad(rot_deg) * axis_w).as_matrix()
     d = rng.normal(size=3)
     d /= np.linalg.norm(d)
     scale = 1.0 + size_frac * (1.0 if rng.uniform() < 0.5 else -1.0)
@@ -108,38 +127,65 @@ class NoisyPolicy(_PlannerPolicy):
 
     Args:
         rot_deg: rotation error (degrees); trans_cm: translation error (cm); size_frac: size error.
-        seed: seed of the error directions (reproducible).
+        seed: seed of the error directions (reproducible); :meth:`reset` re-seeds from (seed,
+            episode seed), so an episode's errors depend on that episode alone.
+        axis: ``"random"`` or the object axis the rotation error is about (:func:`perturb_pose`).
     """
 
     def __init__(self, rot_deg: float = 0.0, trans_cm: float = 0.0, size_frac: float = 0.0, seed: int = 0,
-                 planner: GraspPlanner | None = None):
+                 planner: GraspPlanner | None = None, axis: str = "random"):
         super().__init__(planner)
         self.rot_deg, self.trans_m, self.size_frac = float(rot_deg), float(trans_cm) / 100.0, float(size_frac)
+        self.axis = axis
         perturb_pose(np.eye(3), np.zeros(3), np.ones(3), self.rot_deg, self.trans_m, self.size_frac,
-                     np.random.default_rng(0))  # validates the arguments
+                     np.random.default_rng(0), axis)  # validates the arguments
+        self.seed = int(seed)
         self.rng = np.random.default_rng(seed)
 
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng([self.seed, int(seed)])
+
     def act(self, obs: dict, info: dict):
-        (R, t, size), obstacles = _gt_target_and_obstacles(info)
-        R, t, size = perturb_pose(R, t, size, self.rot_deg, self.trans_m, self.size_frac, self.rng)
+        (R, t, size), obstacles = gt_target_and_obstacles(info)
+        R, t, size = perturb_pose(R, t, size, self.rot_deg, self.trans_m, self.size_frac, self.rng, self.axis)
         return self._plan(info, info["target_category"], R, t, size, obstacles)
 
 
-def observed_points_world(obs: dict, instance_id: int) -> np.ndarray:
-    """(N, 3) world points of an instance from the observation's depth and mask."""
+def observed_points_world(obs: dict, mask) -> np.ndarray:
+    """(N, 3) world points of ``mask`` ((H, W) bool, or an instance id of ``obs["mask"]``) from the
+    observation's depth."""
+    if not isinstance(mask, np.ndarray) or mask.dtype != bool:
+        mask = obs["mask"] == int(mask)
     depth_m = obs["depth_mm"].astype(np.float64) / 1000.0
-    pts = backproject(depth_m, obs["K"], mask=obs["mask"] == instance_id)
+    pts = backproject(depth_m, obs["K"], mask=mask)
     T = obs["camera_pose"]
     return pts @ T[:3, :3].T + T[:3, 3]
 
 
-def _observed_obstacles(obs: dict, table_z: float) -> list:
-    """Axis-aligned world boxes (down to the table) of every visible non-target instance."""
+def observed_masks(obs: dict, masks: str = "gt") -> tuple[np.ndarray, list[np.ndarray]]:
+    """The target's (H, W) bool mask and the other objects' masks, from the simulator's instance
+    mask (``"gt"``) or from the depth image alone (``"segment"``: the tabletop segmentation and the
+    segment under ``obs["target_pixel"]``)."""
+    if masks not in MASK_SOURCES:
+        raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
+    if masks == "gt":
+        labels, target = obs["mask"], int(obs["target_id"])
+        target_mask = labels == target
+    else:
+        from grasp_env.segment import mask_at_pixel, segment_tabletop
+
+        labels = segment_tabletop(obs["depth_mm"].astype(np.float64) / 1000.0, obs["K"])
+        target_mask = mask_at_pixel(labels, obs["target_pixel"])
+        target = int(labels[target_mask][0]) if target_mask.any() else -1
+    others = [labels == v for v in np.unique(labels) if v != 0 and v != target]
+    return target_mask, others
+
+
+def _observed_obstacles(obs: dict, table_z: float, others: list[np.ndarray]) -> list:
+    """Axis-aligned world boxes (down to the table) of the other objects' masks."""
     out = []
-    for iid in np.unique(obs["mask"]):
-        if iid == 0 or iid == obs["target_id"]:
-            continue
-        pts = observed_points_world(obs, int(iid))
+    for m in others:
+        pts = observed_points_world(obs, m)
         if len(pts) < 10:
             continue
         lo, hi = pts.min(0), pts.max(0)
@@ -150,10 +196,24 @@ def _observed_obstacles(obs: dict, table_z: float) -> list:
 
 class HeuristicPolicy:
     """No pose: top-down at the target's observed centroid, closing across its narrower
-    horizontal principal axis, 2 cm below its highest observed point (not below the centroid)."""
+    horizontal principal axis, 2 cm below its highest observed point (not below the centroid).
 
-    def act(self, obs: dict, info: dict):
-        pts = observed_points_world(obs, int(obs["target_id"]))
+    Args:
+        masks: where the target's mask comes from (``MASK_SOURCES``, :func:`observed_masks`).
+    """
+
+    def __init__(self, masks: str = "gt"):
+        if masks not in MASK_SOURCES:
+            raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
+        self.masks = masks
+
+    def reset(self, seed: int) -> None:
+        """No randomness: nothing to re-seed."""
+
+    def act(self, obs: dict, info: dict, target_mask: np.ndarray | None = None):
+        if target_mask is None:
+            target_mask, _ = observed_masks(obs, self.masks)
+        pts = observed_points_world(obs, target_mask)
         if len(pts) < 3:
             centre, closing = np.array([0.0, 0.0, 0.05]), np.array([0.0, 1.0, 0.0])
         else:
@@ -186,11 +246,15 @@ class SSPPosePolicy(_PlannerPolicy):
             of ssp_pose's training data), ``"box"`` if box-centred.
         refine: ``"none"`` or ``"icp"``: fit the category prior to the target's depth points
             before planning (:func:`grasp_env.refine.refine_pose`; needs ``mug_frame="body"``).
+        masks: where the masks come from (``MASK_SOURCES``, :func:`observed_masks`).
     """
 
     def __init__(self, checkpoint: str | None = None, device: str = "cpu", mug_frame: str = "body",
-                 planner: GraspPlanner | None = None, predictor=None, refine: str = "none"):
+                 planner: GraspPlanner | None = None, predictor=None, refine: str = "none", masks: str = "gt"):
         super().__init__(planner)
+        if masks not in MASK_SOURCES:
+            raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
+        self.masks = masks
         if mug_frame not in ("body", "box"):
             raise ValueError(f"mug_frame must be 'body' or 'box', got {mug_frame!r}")
         if refine not in REFINE_MODES:
@@ -210,15 +274,15 @@ class SSPPosePolicy(_PlannerPolicy):
         self.mug_frame = mug_frame
 
     def act(self, obs: dict, info: dict):
-        target = int(obs["target_id"])
         class_id = int(obs["target_class_id"])
-        mask = obs["mask"] == target
+        mask, others = observed_masks(obs, self.masks)
         category = categories.get(class_id).name
-        obstacles = _observed_obstacles(obs, info["table_top_z_m"])
-        preds = self.predictor.predict(obs["rgb"], obs["depth_mm"], mask[None], np.array([class_id]), obs["K"])
+        obstacles = _observed_obstacles(obs, info["table_top_z_m"], others)
+        preds = self.predictor.predict(obs["rgb"], obs["depth_mm"], mask[None], np.array([class_id]), obs["K"]) \
+            if mask.sum() >= 3 else []
         if not preds or not preds[0].get("valid", True) or not np.all(np.isfinite(preds[0]["R"])):
             # no estimate: fall back to the point-cloud heuristic, and say so
-            action, meta = HeuristicPolicy().act(obs, info)
+            action, meta = HeuristicPolicy().act(obs, info, target_mask=mask)
             meta["planner"] = "no_estimate"
             return action, meta
         pred = preds[0]
@@ -233,7 +297,7 @@ class SSPPosePolicy(_PlannerPolicy):
         R_est, t_est, size_est = to_box(R, t, size)
         refined = None
         if self.refine == "icp":
-            pts = observed_points_world(obs, target)
+            pts = observed_points_world(obs, mask)
             refined = refine_pose(category, R, t, size, pts, self._prior[class_id - 1],
                                   support_z=info["table_top_z_m"], viewpoint=obs["camera_pose"][:3, 3])
             R, t, size = to_box(refined.R, refined.t, refined.size)
@@ -252,16 +316,19 @@ POLICIES = ("gt", "ssp", "heuristic", "noisy")
 
 
 def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float = 0.0, noise_trans_cm: float = 0.0,
-                noise_size_frac: float = 0.0, seed: int = 0, device: str = "cpu", refine: str = "none"):
-    """A policy by name (``POLICIES``)."""
+                noise_size_frac: float = 0.0, seed: int = 0, device: str = "cpu", refine: str = "none",
+                masks: str = "gt", noise_axis: str = "random"):
+    """A policy by name (``POLICIES``); ``masks`` applies to the vision policies (ssp, heuristic)."""
+    if masks not in MASK_SOURCES:
+        raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
     if name == "gt":
         return GroundTruthPolicy()
     if name == "noisy":
-        return NoisyPolicy(noise_rot_deg, noise_trans_cm, noise_size_frac, seed)
+        return NoisyPolicy(noise_rot_deg, noise_trans_cm, noise_size_frac, seed, axis=noise_axis)
     if name == "heuristic":
-        return HeuristicPolicy()
+        return HeuristicPolicy(masks)
     if name == "ssp":
         if not checkpoint:
             raise ValueError("the ssp policy needs a checkpoint (--checkpoint)")
-        return SSPPosePolicy(checkpoint, device=device, refine=refine)
+        return SSPPosePolicy(checkpoint, device=device, refine=refine, masks=masks)
     raise ValueError(f"unknown policy {name!r}: expected one of {POLICIES}")

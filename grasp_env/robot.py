@@ -15,6 +15,8 @@ client, so several environments and a planner's scratch scene coexist in one pro
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pybullet as p
 import pybullet_data
@@ -38,6 +40,42 @@ HOME_Q = (0.0, -0.855, 0.0, -2.356, 0.0, 1.5, 0.785)
 REST_Q = (0.0, 0.2, 0.0, -2.2, 0.0, 2.4, 0.785)
 ARM_FORCES_NM = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 FINGER_FORCE_N = 40.0
+
+
+@dataclass(frozen=True)
+class ExecutionParams:
+    """How the environment executes a grasp; the planner plans for exactly these motions.
+
+    Attributes:
+        pregrasp_offset_m: the pre-grasp pose lies this far back along the approach axis.
+        lift_height_m: straight-up lift after closing.
+        success_height_m: the lift that counts as a success (held for ``hold_time_s``).
+        hold_time_s: simulated time the object must stay lifted and held by both fingers.
+        ik_tolerance_m, ik_tolerance_rad: largest IK residual of an executable grasp.
+        plan_margin: the planner accepts a grasp only with this fraction of the IK tolerances
+            (the straight-line motion between IK poses drifts a little from each solution).
+    """
+
+    pregrasp_offset_m: float = 0.10
+    lift_height_m: float = 0.20
+    success_height_m: float = 0.10
+    hold_time_s: float = 1.0
+    ik_tolerance_m: float = 0.01
+    ik_tolerance_rad: float = 0.1
+    plan_margin: float = 0.55
+
+    def __post_init__(self):
+        for name in ("pregrasp_offset_m", "lift_height_m", "success_height_m", "hold_time_s", "ik_tolerance_m",
+                     "ik_tolerance_rad", "plan_margin"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
+                    or not np.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if self.lift_height_m < self.success_height_m:
+            raise ValueError(f"lift_height_m ({self.lift_height_m}) must be >= success_height_m "
+                             f"({self.success_height_m})")
+        if self.plan_margin > 1:
+            raise ValueError(f"plan_margin must be in (0, 1], got {self.plan_margin!r}")
 
 
 def _limits(body: int, client: int):

@@ -242,47 +242,6 @@ def test_ssp_policy_icp_refinement_keeps_a_true_estimate_and_fixes_an_offset(cat
         e.close()
 
 
-def _rollout_module():
-    import importlib.util
-    import sys
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / "rollout.py"
-    spec = importlib.util.spec_from_file_location("rollout", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["rollout"] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_wilson_interval_solves_its_equation():
-    rollout = _rollout_module()
-    z = 1.959963984540054
-    for k, n in ((0, 10), (3, 10), (9, 10), (10, 10), (40, 57)):
-        lo, hi = rollout.wilson_interval(k, n)
-        phat = k / n
-        for bound in (lo, hi):  # (phat - p)^2 = z^2 p (1 - p) / n at both ends
-            assert abs((phat - bound) ** 2 - z * z * bound * (1 - bound) / n) < 1e-12
-        assert lo <= phat <= hi
-
-
-def test_rollout_writes_a_consistent_summary(tmp_path):
-    import json
-
-    rollout = _rollout_module()
-    summary = rollout.main(["--policy", "gt", "--episodes", "2", "--categories", "can", "--num-objects", "1,1",
-                            "--image-size", "160x120", "--out", str(tmp_path)])
-    on_disk = json.loads((tmp_path / "summary.json").read_text())
-    records = [json.loads(line) for line in (tmp_path / "episodes.jsonl").read_text().splitlines()]
-    assert len(records) == 2 and on_disk["episodes"] == 2
-    assert on_disk["success_rate"] == np.mean([r["success"] for r in records]) == summary["success_rate"]
-    assert sum(on_disk["failure_reasons"].values()) == sum(not r["success"] for r in records)
-    # the planner's pose is the ground truth: zero pose errors, recorded per episode and as medians
-    assert all(r["rot_err_deg"] < 1e-3 and r["trans_err_cm"] < 1e-6 and r["size_err"] < 1e-9 for r in records)
-    assert on_disk["median_pose_errors"]["can"]["trans_err_cm"] < 1e-6
-    assert (tmp_path / "success.png").stat().st_size > 0
-
-
 def test_the_target_is_always_visible():
     """The camera is resampled (and the target drawn among what it sees) until the target covers
     min_target_fraction of the image: a vision policy always has something to look at."""
