@@ -392,3 +392,28 @@ def test_every_declared_bound_of_the_project_configs_is_enforced():
                 _one_line_error(e, f"{prefix}{name}")
                 checked += 1
     assert checked > 100
+
+
+def _imported_packages(path: Path) -> set[str]:
+    """Top-level project packages that ``path`` imports (anywhere in the file, lazily too)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            found.add(node.module.split(".")[0])
+        elif isinstance(node, ast.Import):
+            found.update(alias.name.split(".")[0] for alias in node.names)
+    return found & set(PACKAGES)
+
+
+def test_data_flows_one_way_simdata_ssp_pose_grasp_env():
+    upstream = {"simdata": {"simdata"}, "ssp_pose": {"simdata", "ssp_pose"},
+                "grasp_env": {"simdata", "ssp_pose", "grasp_env"}}
+    wrong = [f"{p.relative_to(ROOT)} imports {sorted(_imported_packages(p) - allowed)}"
+             for package, allowed in upstream.items() for p in sorted((ROOT / package).rglob("*.py"))
+             if _imported_packages(p) - allowed]
+    assert not wrong, "imports against the flow simdata -> ssp_pose -> grasp_env:\n" + "\n".join(wrong)
+    utils = [p for p in (ROOT / "simdata" / "utils").rglob("*.py")
+             if any(node.module.startswith("simdata.") and not node.module.startswith("simdata.utils")
+                    for node in ast.walk(ast.parse(p.read_text())) if isinstance(node, ast.ImportFrom)
+                    and node.module)]
+    assert not utils, f"simdata.utils must not import the rest of the project: {utils}"
