@@ -2,23 +2,37 @@
 """Generate CAMERA25-style synthetic RGB-D scenes in the NOCS / SPD file layout.
 
     python scripts/generate_scenes.py --out DIR --num-scenes N --frames-per-scene F --seed S \
-        --split {train,val,test} [--workers W] [--resume] [--ray ADDRESS] [--config FILE]
+        --split {train,val,test} [--workers W] [--resume] [--ray ADDRESS] [--config FILE] \
+        [--meshes DIR] [--mix procedural:P]
 
 Same seed -> identical files. ``--resume`` completes a killed run (partial frames are removed and
 redone, complete ones kept). ``--ray local`` starts a local Ray instance; ``--ray HOST:PORT`` joins
 a cluster. ``--config`` is a YAML file with ``scene:`` and ``noise:`` sections (see README).
+``--meshes DIR`` draws the objects from your own meshes, ``DIR/<category>/<name>.{obj,ply,glb,stl}``
+with optional ``<name>.json`` sidecars (``simdata.meshes``); ``--mix procedural:0.5`` makes half the
+objects procedural. Both override the config file's ``meshes`` / ``mix``.
+
+Bad input (a missing or unwritable --out, a bad config file, a bad meshes folder) ends with one
+line ``error: ...`` naming the argument or file, exit status 2, and nothing written.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 
 from simdata.generate import MAX_FRAMES_PER_SCENE, GenerateConfig, run
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, not usage + message
+        sys.stderr.write(f"error: {message} (see --help)\n")
+        sys.exit(2)
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="dataset root folder")
     ap.add_argument("--num-scenes", type=int, required=True)
     ap.add_argument("--frames-per-scene", type=int, required=True, help=f"1..{MAX_FRAMES_PER_SCENE}")
@@ -28,16 +42,26 @@ def main(argv=None) -> int:
     ap.add_argument("--resume", action="store_true", help="complete an interrupted run")
     ap.add_argument("--ray", metavar="ADDRESS", default=None, help="run on Ray ('local' or HOST:PORT)")
     ap.add_argument("--config", default=None, help="YAML with 'scene' and 'noise' sections")
+    ap.add_argument("--meshes", metavar="DIR", default=None,
+                    help="folder of your own meshes: DIR/<category>/<name>.{obj,ply,glb,stl} (+ <name>.json)")
+    ap.add_argument("--mix", metavar="procedural:P", default=None,
+                    help="with --meshes: draw each object procedurally with probability P (default 0)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     try:
         config = GenerateConfig.from_yaml(args.config) if args.config else GenerateConfig()
+        overrides = {k: v for k, v in (("meshes", args.meshes), ("mix", args.mix)) if v is not None}
+        if overrides:
+            try:
+                config.scene = dataclasses.replace(config.scene, **overrides)
+            except ValueError as e:  # "meshes: ... is not a folder" -> "--meshes: ..."
+                raise ValueError(f"--{e}") from None
         print("config:", json.dumps(config.to_dict(), sort_keys=True), flush=True)
         result = run(args.out, args.num_scenes, args.frames_per_scene, args.seed, args.split,
                      workers=args.workers, resume=args.resume, ray_address=args.ray, config=config,
                      progress=not args.quiet)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print("error: " + " ".join(str(e).split()), file=sys.stderr)  # one line, even for YAML errors
         return 2
     print(json.dumps(result, indent=1))
     print(f"wrote {result['frames']} frames ({result['models']} models) to {args.out}")

@@ -31,7 +31,7 @@ import numpy as np
 from simdata import categories, nocs_io, shapes
 from simdata.utils.atomic import atomic_write_json
 from simdata.noise import DepthNoiseConfig, add_depth_noise
-from simdata.scene import SceneConfig, sample_camera_poses, sample_scene
+from simdata.scene import SceneConfig, mesh_pool, sample_camera_poses, sample_scene
 
 DISTRACTOR_SYNSET = "00000000"
 MAX_FRAMES_PER_SCENE = nocs_io.FRAMES_PER_SCENE
@@ -44,18 +44,31 @@ CAMERA_RETRIES = 8
 class GenerateConfig:
     """Scene sampling and sensor-noise settings of a generation run (``--config FILE`` YAML:
     top-level keys ``scene`` and ``noise`` mapped onto :class:`SceneConfig` and
-    :class:`DepthNoiseConfig`)."""
+    :class:`DepthNoiseConfig`; ``meshes`` and ``mix`` may also stand at the top level, as on the
+    command line, and then go to ``scene``)."""
 
     scene: SceneConfig = field(default_factory=SceneConfig)
     noise: DepthNoiseConfig = field(default_factory=DepthNoiseConfig)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any] | None) -> "GenerateConfig":
+        if d is not None and not isinstance(d, dict):
+            raise ValueError(f"config: expected a mapping, got {type(d).__name__}")
         d = dict(d or {})
-        unknown = set(d) - {"scene", "noise"}
+        unknown = set(d) - {"scene", "noise", "meshes", "mix"}
         if unknown:
-            raise ValueError(f"config: unknown top-level keys {sorted(unknown)}; expected 'scene', 'noise'")
-        return cls(SceneConfig.from_dict(d.get("scene") or {}), DepthNoiseConfig.from_dict(d.get("noise") or {}))
+            raise ValueError(f"config: unknown top-level keys {sorted(unknown)}; expected 'scene', 'noise' "
+                             "(and 'meshes', 'mix')")
+        scene = d.get("scene") or {}
+        if not isinstance(scene, dict):
+            raise ValueError(f"config: 'scene' must be a mapping, got {type(scene).__name__}")
+        scene = dict(scene)
+        for key in ("meshes", "mix"):
+            if key in d:
+                if key in scene:
+                    raise ValueError(f"config: {key!r} given both at the top level and under 'scene'")
+                scene[key] = d[key]
+        return cls(SceneConfig.from_dict(scene), DepthNoiseConfig.from_dict(d.get("noise") or {}))
 
     @classmethod
     def from_yaml(cls, path: str | os.PathLike) -> "GenerateConfig":
@@ -224,13 +237,18 @@ def code_version() -> str:
 
 def check_output_dir(root: Path, split: str, resume: bool) -> None:
     """Refuse an unwritable folder, or one that already has frames of ``split`` unless resuming."""
-    root.mkdir(parents=True, exist_ok=True)
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"--out {root}: exists and is not a folder")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--out {root}: cannot create the folder: {e.strerror}") from e
     probe = root / f".write-test-{os.getpid()}"
     try:
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as e:
-        raise ValueError(f"output folder {root} is not writable: {e.strerror}") from e
+        raise ValueError(f"--out {root}: the folder is not writable: {e.strerror}") from e
     split_dir = root / "CAMERA" / split
     if not resume and split_dir.exists() and any(split_dir.iterdir()):
         raise ValueError(f"{split_dir} already holds scenes: pass --resume to complete the run, or choose another --out")
@@ -256,8 +274,10 @@ def write_dataset_meta(root: Path, split: str, run: dict[str, Any]) -> None:
     atomic_write_json(path, meta, indent=1, sort_keys=True)
 
 
-def finalize(root: Path, split: str, num_scenes: int, frames: int) -> dict[str, int]:
-    """Write the list file, model-point pickle and mug_meta from the complete frames of ``split``."""
+def finalize(root: Path, split: str, num_scenes: int, frames: int,
+             config: GenerateConfig | None = None) -> dict[str, int]:
+    """Write the list file, model-point pickle and mug_meta from the complete frames of ``split``
+    (``config`` names the meshes folder whose models the frames may hold)."""
     from simdata.prior import instance_points
 
     entries, model_ids = [], set()
@@ -271,6 +291,8 @@ def finalize(root: Path, split: str, num_scenes: int, frames: int) -> dict[str, 
     nocs_io.write_list(root / "CAMERA" / f"{split}_list.txt", entries)
     points, mug_meta = {}, {}
     known = {s.instance_id: s for s in _SHAPE_CACHE.values()}  # this process's shapes (one worker)
+    for items in (mesh_pool(config.scene, split) or {}).values() if config else ():
+        known.update((s.instance_id, s) for s in items)
     for model_id in sorted(model_ids):
         shape = known.get(model_id) or shapes.from_instance_id(model_id)
         points[model_id] = instance_points(shape, 1024, seed=shape.seed).astype(np.float32)
@@ -307,6 +329,7 @@ def run(
     if seed < 0:
         raise ValueError(f"--seed must be non-negative, got {seed}")
     config = config or GenerateConfig()
+    mesh_pool(config.scene, split)  # a bad meshes folder fails here, before anything is written
     root = Path(out)
     check_output_dir(root, split, resume)
     run_info = {"seed": seed, "num_scenes": num_scenes, "frames_per_scene": frames_per_scene,
@@ -317,7 +340,7 @@ def run(
     start = time.perf_counter()
     stats = list(_execute(tasks, workers, ray_address, progress))
     wall = time.perf_counter() - start
-    counts = finalize(root, split, num_scenes, frames_per_scene)
+    counts = finalize(root, split, num_scenes, frames_per_scene, config)
     written = sum(s["frames_written"] for s in stats)
     breakdown = {k: sum(s[k] for s in stats) for k in ("physics", "render", "noise", "write")}
     run_info.update(status="complete", **counts)

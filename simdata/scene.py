@@ -104,6 +104,13 @@ class SceneConfig:
             real scenes).
         background_dir: folder of background images (needed for ``"images"``).
         image_width, image_height, intrinsics: the camera (fx, fy, cx, cy) in pixels.
+        meshes: a folder of your own meshes (:mod:`simdata.meshes`: ``DIR/<category>/<name>.obj``,
+            ``.ply``, ``.glb`` or ``.stl``, optional ``<name>.json`` sidecars); objects (and
+            distractors, if it has a ``distractor`` folder) are drawn from it.
+        mix: with ``meshes``: ``"procedural:P"`` draws each object procedurally with probability P
+            (category from ``categories``), else a mesh of the folder (category from those of
+            ``categories`` it has, uniformly, then a file uniformly); None means
+            ``"procedural:0"``.
     """
 
     categories: tuple[str, ...] = categories.NAMES
@@ -139,6 +146,8 @@ class SceneConfig:
     image_width: int = bounded(640, lo=8, hi=8192, integer=True)
     image_height: int = bounded(480, lo=8, hi=8192, integer=True)
     intrinsics: tuple[float, float, float, float] = (577.5, 577.5, 319.5, 239.5)
+    meshes: str | None = None
+    mix: str | None = None
 
     def __post_init__(self):
         cats = tuple(self.categories) if not isinstance(self.categories, str) else (self.categories,)
@@ -191,6 +200,21 @@ class SceneConfig:
                 f"{self.image_width}x{self.image_height} image"
             )
         self.intrinsics = (fx, fy, cx, cy)
+        if self.meshes is not None:
+            if not isinstance(self.meshes, (str, os.PathLike)) or not Path(self.meshes).is_dir():
+                raise ValueError(f"meshes: {self.meshes!r} is not a folder")
+            self.meshes = str(self.meshes)
+        if self.mix is not None:
+            if self.meshes is None:
+                raise ValueError("mix needs meshes (a folder of your own meshes) to mix with")
+            parse_mix(self.mix)
+
+    @property
+    def procedural_fraction(self) -> float:
+        """Probability that an object is procedural (1 without ``meshes``)."""
+        if self.meshes is None:
+            return 1.0
+        return 0.0 if self.mix is None else parse_mix(self.mix)
 
     @property
     def K(self) -> np.ndarray:
@@ -221,6 +245,32 @@ class SceneConfig:
             return cls.from_dict(data)
         except ValueError as e:
             raise ValueError(f"{path}: {e}") from None
+
+
+def parse_mix(text: str) -> float:
+    """The procedural fraction P of a ``"procedural:P"`` mix (P within [0, 1])."""
+    kind, _, value = str(text).partition(":")
+    try:
+        fraction = float(value)
+    except ValueError:
+        fraction = float("nan")
+    if kind != "procedural" or not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"mix must be 'procedural:P' with P within [0, 1], got {text!r}")
+    return fraction
+
+
+def mesh_pool(config: SceneConfig, split: str) -> dict[str, list[ShapeInstance]] | None:
+    """The shapes of ``config.meshes`` (:func:`simdata.meshes.load_mesh_folder`, cached per
+    process), None without meshes. ``ValueError`` if objects could never be drawn from it."""
+    if config.meshes is None:
+        return None
+    from simdata.meshes import load_mesh_folder
+
+    pool = load_mesh_folder(config.meshes, split)
+    if config.procedural_fraction == 0.0 and not any(pool.get(c) for c in config.categories):
+        raise ValueError(f"meshes folder {config.meshes}: no meshes of the categories {list(config.categories)} "
+                         f"(it has {sorted(pool)}); add some, or mix in procedural shapes (mix procedural:P)")
+    return pool
 
 
 def background_images(folder: str | os.PathLike) -> list[str]:
@@ -465,6 +515,7 @@ def sample_scene(
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     config = SceneConfig() if config is None else config
+    pool = mesh_pool(config, split)
     support = _sample_support(rng, config)
     removed_total = 0
     sim_total = wall = shapes_wall = 0.0
@@ -472,15 +523,9 @@ def sample_scene(
     for attempt in range(1, 6):
         n_obj = int(rng.integers(config.num_objects[0], config.num_objects[1] + 1))
         n_dis = int(rng.integers(config.num_distractors[0], config.num_distractors[1] + 1))
-        wanted = []
         t0 = time.perf_counter()
-        for _ in range(n_obj):
-            cat = str(rng.choice(config.categories))
-            seed = int(rng.integers(config.instances_per_category))
-            wanted.append(get_shape(cat, seed, split, shape_cache))
-        for _ in range(n_dis):
-            seed = int(rng.integers(config.distractor_pool))
-            wanted.append(get_shape("distractor", seed, split, shape_cache))
+        wanted = [_draw_shape(rng, config, split, shape_cache, pool, False) for _ in range(n_obj)]
+        wanted += [_draw_shape(rng, config, split, shape_cache, pool, True) for _ in range(n_dis)]
         t1 = time.perf_counter()
         placed, sim_s, removed = _drop_and_settle(rng, wanted, support, config)
         shapes_wall += t1 - t0
@@ -511,6 +556,20 @@ def sample_scene(
         stats={"settle_sim_s": sim_total, "settle_wall_s": wall, "shapes_wall_s": shapes_wall,
                "removed": removed_total, "attempts": attempt},
     )
+
+
+def _draw_shape(rng, config: SceneConfig, split: str, shape_cache, pool, distractor: bool) -> ShapeInstance:
+    """One object (or distractor): a mesh of the pool with probability 1 - procedural_fraction
+    (when the pool has one of the wanted categories), else a procedural instance."""
+    wanted = ("distractor",) if distractor else config.categories
+    mesh_cats = [c for c in wanted if pool and pool.get(c)]
+    if mesh_cats and rng.uniform() >= config.procedural_fraction:
+        items = pool[str(rng.choice(mesh_cats))]
+        return items[int(rng.integers(len(items)))]
+    if distractor:
+        return get_shape("distractor", int(rng.integers(config.distractor_pool)), split, shape_cache)
+    cat = str(rng.choice(config.categories))
+    return get_shape(cat, int(rng.integers(config.instances_per_category)), split, shape_cache)
 
 
 def _initial_rotation(rng: np.random.Generator, config: SceneConfig) -> Rotation:

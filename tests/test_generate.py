@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import cv2
+import trimesh
 import numpy as np
 import pytest
 
@@ -184,3 +185,72 @@ def test_ray_local_matches_local_run(dataset, tmp_path):
     run(out, num_scenes=2, frames_per_scene=2, seed=3, split="test", config=_config(), ray_address="local",
         progress=False)
     assert _digest(out) == _digest(dataset)
+
+
+def _main():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("generate_scenes_cli", ROOT / "scripts" / "generate_scenes.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.main
+
+
+@pytest.mark.parametrize("case, message", [
+    ("no_out", "--out"),
+    ("out_is_file", "--out"),
+    ("out_unwritable", "--out"),
+    ("yaml_key", "num_objectz"),
+    ("yaml_value", "num_objects"),
+    ("yaml_syntax", "not valid YAML"),
+    ("yaml_top", "unknown top-level"),
+    ("meshes_missing", "--meshes"),
+    ("meshes_category", "unknown category folder"),
+    ("meshes_file", "bad sidecar JSON"),
+    ("mix", "--mix"),
+])
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, case, message):
+    """scripts/generate_scenes.py: one line on stderr naming the argument or file, status 2, no
+    traceback, no output folder."""
+    out = tmp_path / "out"
+    args = ["--out", str(out), "--num-scenes", "1", "--frames-per-scene", "1", "--seed", "0", "--split", "val",
+            "--quiet"]
+    cfg = tmp_path / "c.yaml"
+    meshes = tmp_path / "meshes"
+    if case == "no_out":
+        args = args[2:]
+    elif case == "out_is_file":
+        out.write_text("")
+    elif case == "out_unwritable":
+        (tmp_path / "file").write_text("")
+        out = tmp_path / "file" / "sub"  # a folder cannot be made under a file (root ignores chmod)
+        args[1] = str(out)
+    elif case.startswith("yaml"):
+        cfg.write_text({"yaml_key": "scene:\n  num_objectz: 3\n", "yaml_value": "scene:\n  num_objects: [1, 9]\n",
+                        "yaml_syntax": "scene: [1,\n", "yaml_top": "scenes: {}\n"}[case])
+        args += ["--config", str(cfg)]
+    elif case == "meshes_missing":
+        args += ["--meshes", str(meshes)]
+    elif case == "meshes_category":
+        (meshes / "spoon").mkdir(parents=True)
+        args += ["--meshes", str(meshes)]
+    elif case == "meshes_file":
+        (meshes / "can").mkdir(parents=True)
+        trimesh.creation.box((0.05, 0.05, 0.1)).export(meshes / "can" / "box.obj")
+        (meshes / "can" / "box.json").write_text("{up: +z}")
+        args += ["--meshes", str(meshes)]
+    elif case == "mix":
+        args += ["--mix", "procedural:0.5"]  # without --meshes
+    main = _main()
+    try:
+        code = main(args)
+    except SystemExit as e:  # argparse
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("error: ") and err.count("\n") == 1 and message in err, err
+    assert "Traceback" not in err
+    if case == "meshes_file":
+        assert "box.json" in err
+    if case != "out_is_file":
+        assert not out.exists()

@@ -201,7 +201,7 @@ class Built:
     convex_pieces: list[trimesh.Trimesh] | None = None  # metric frame of ``mesh``
 
 
-def _finish(built: Built, name: str, class_id: int, split: str, seed: int, params, _) -> ShapeInstance:
+def _finish(built: Built, name: str, class_id: int, split: str, seed: int, params, instance_id: str = "") -> ShapeInstance:
     nocs, diag, centre = to_nocs(built.mesh)
     pieces = None
     if built.convex_pieces is not None:
@@ -220,11 +220,13 @@ def _finish(built: Built, name: str, class_id: int, split: str, seed: int, param
         body_shift[1] = 0.0
         shifted = nocs.vertices + body_shift
         body_scale = float(1.0 / np.linalg.norm(2.0 * np.abs(shifted).max(axis=0)))
-    digest = hashlib.sha1(f"{name}/{split}/{seed}".encode()).hexdigest()[:8]
+    if not instance_id:
+        digest = hashlib.sha1(f"{name}/{split}/{seed}".encode()).hexdigest()[:8]
+        instance_id = f"{name}-{split}-{seed:07d}-{digest}"
     return ShapeInstance(
         category=name,
         class_id=class_id,
-        instance_id=f"{name}-{split}-{seed:07d}-{digest}",
+        instance_id=instance_id,
         split=split,
         seed=seed,
         mesh=nocs,
@@ -237,6 +239,16 @@ def _finish(built: Built, name: str, class_id: int, split: str, seed: int, param
         body_scale=body_scale,
         convex_pieces=pieces,
     )
+
+
+def from_built(built: Built, category: str, split: str, seed: int, params: dict[str, Any],
+               instance_id: str) -> ShapeInstance:
+    """A :class:`ShapeInstance` from a metric mesh in the canonical orientation (a :class:`Built`:
+    y up, the category's front toward +x), normalised to the NOCS frame (box-centred, diagonal 1)
+    exactly as the generators' instances are, a mug's ``body_shift`` / ``body_scale`` included.
+    ``instance_id`` is the model id (no spaces); ``category`` a category name or "distractor"."""
+    class_id = 0 if category == "distractor" else categories.get(category).class_id
+    return _finish(built, category, class_id, split, int(seed), params, instance_id)
 
 
 def parse_instance_id(instance_id: str) -> tuple[str, str, int]:
