@@ -280,8 +280,13 @@ def run_results(args) -> dict:
                   {"results": [str(p) for p in args.results]})
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # a usage mistake is one line too: exit 2, no usage block
+        self.exit(2, f"error: {message} (see --help)\n")
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="checkpoint {'config', 'model'} (RUN_DIR/final.pt)")
     src.add_argument("--results", nargs="+", help="result pickles or folders of results_*.pkl to score")

@@ -38,6 +38,11 @@ Bad input (missing or corrupt files, wrong sizes, dtypes or counts, NaN / infini
 unknown classes, malformed intrinsics, an unwritable OUT) stops with a one-line error naming the
 file or argument, exit status 2.
 
+A tabletop scene without masks: one pixel x,y on each object, metric depth in a .npy:
+
+    python scripts/predict.py --rgb color.png --depth depth.npy --intrinsics K.json \\
+        --masks segment --points 320,260 410,250 --classes can,mug --out out/predict
+
 Example on the frame shipped with the tests:
 
     python scripts/predict.py --rgb tests/data/rgbd_frame/color.png \\
@@ -358,8 +363,13 @@ def predict(args) -> Path:
     return out
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # a usage mistake is one line too: exit 2, no usage block
+        self.exit(2, f"error: {message} (see --help)\n")
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rgb", required=True, help="8-bit colour image")
     ap.add_argument("--depth", required=True, help="uint16 PNG (mm) or float .npy (m)")
     ap.add_argument("--intrinsics", required=True, help="fx,fy,cx,cy or a JSON file")

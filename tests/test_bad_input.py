@@ -453,6 +453,8 @@ EVAL_CASES = [
     ("label missing", lambda d: _frame_file(d, "0001", "label.pkl").unlink(), ["0001_label.pkl", "not found"]),
     ("depth truncated", lambda d: _truncate(_frame_file(d, "0001", "depth.png"), _frame_file(d, "0001", "depth.png")),
      ["0001_depth.png"]),
+    ("depth 8-bit", lambda d: cv2.imwrite(str(_frame_file(d, "0001", "depth.png")), np.full((60, 80), 7, np.uint8)),
+     ["0001_depth.png", "unsupported depth image"]),
     ("mask other size", lambda d: cv2.imwrite(str(_frame_file(d, "0001", "mask.png")), np.full((30, 40), 255, np.uint8)),
      ["0001", "differ in size"]),
     ("colour missing", lambda d: _frame_file(d, "0001", "color.png").unlink(), ["0001_color.png", "not found"]),
@@ -554,3 +556,18 @@ def test_safe_pickles_refuse_any_other_global(module, name, tmp_path):
     path.write_bytes(f"c{module}\n{name}\n(S'true'\ntR.".encode())  # protocol 0: module.name('true')
     with pytest.raises(pickles.UnsafePickleError, match=rf"^{path}: refused: .*{module}\.{name}"):
         pickles.load(path)
+
+
+@pytest.mark.parametrize("script, argv, needle", [
+    ("predict", ["--rgb", "x.png"], "the following arguments are required: --depth"),
+    ("predict", ["--seed", "one"], "argument --seed: invalid int value: 'one'"),
+    ("eval", ["--out", "o"], "one of the arguments --checkpoint --results is required"),
+    ("eval", ["--results", "r", "--out", "o", "--iou-mode", "box"], "argument --iou-mode: invalid choice"),
+])
+def test_usage_mistakes_are_one_line_too(script, argv, needle, capfd):
+    main = {"predict": predict_script.main, "eval": eval_script.main}[script]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0], err
