@@ -51,6 +51,7 @@ from scipy.spatial.transform import Rotation
 
 from simdata.camera import look_at
 from simdata.shapes import ShapeInstance
+from simdata.utils.atomic import atomic_write_text
 
 #: pybullet's limit of children in one compound collision shape (MAX_COMPOUND_COLLISION_SHAPES).
 MAX_COMPOUND_CHILDREN = 16
@@ -137,14 +138,12 @@ def mass_properties(shape: ShapeInstance, density: float | None = None):
 def write_piece_files(shape: ShapeInstance, folder: str, prefix: str) -> list[str]:
     """One small OBJ per convex piece of ``shape`` (NOCS frame) in ``folder``: pybullet builds its
     compound collision shapes from mesh files (see :func:`convex_body_args`)."""
-    from simdata.nocs_io import atomic_write_bytes
-
     names = []
     for k, piece in enumerate(shape.collision_parts):
         name = os.path.join(folder, f"{prefix}_{k}.obj")
         text = "".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in piece.vertices)
         text += "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in piece.faces)
-        atomic_write_bytes(name, text.encode())
+        atomic_write_text(name, text)
         names.append(name)
     return names
 
