@@ -10,7 +10,8 @@ Inputs
                       too) or a float .npy in metres (0 or NaN = no depth), the colour's size and
                       registered to it.
   --intrinsics K      fx,fy,cx,cy (pixels), or a JSON file holding {"fx", "fy", "cx", "cy"}, a 3x3
-                      matrix, or either under "intrinsics" / "K" (our meta.json).
+                      matrix or [fx, fy, cx, cy], or one of those under "intrinsics" / "K" (our
+                      meta.json).
   --masks M           an instance-id PNG (each value one object; 0 and 255 are background), or a
                       folder of one PNG per object (non-zero = object; files in natural name order
                       are instances 1, 2, ...), or ``segment`` with --points: the tabletop
@@ -109,15 +110,13 @@ def read_rgb(path: Path) -> np.ndarray:
 
 def read_depth_mm(path: Path) -> np.ndarray:
     """(H, W) uint16 millimetres from a uint16 PNG or a float .npy in metres (0 / NaN = none)."""
-    if path.suffix.lower() != ".npy":
-        if not path.is_file():
-            raise ValueError(f"--depth {path}: file not found")
-        try:
-            return nocs_io.read_depth(path)
-        except ValueError as e:
-            raise ValueError(f"--depth {e}") from None
     if not path.is_file():
         raise ValueError(f"--depth {path}: file not found")
+    if path.suffix.lower() != ".npy":
+        try:
+            return nocs_io.read_depth(path)
+        except ValueError as e:  # names the file
+            raise ValueError(f"--depth {e}") from None
     try:
         depth = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as e:
@@ -160,6 +159,8 @@ def parse_intrinsics(arg: str) -> np.ndarray:
         where = f"--intrinsics {path}"
         if isinstance(value, dict) and not {"fx", "fy", "cx", "cy"} <= set(value):
             value = value.get("intrinsics", value.get("K", value))
+    if isinstance(value, list) and len(value) == 4 and not any(isinstance(v, list) for v in value):
+        value = dict(zip(("fx", "fy", "cx", "cy"), value))  # [fx, fy, cx, cy]
     if isinstance(value, dict):
         missing = [k for k in ("fx", "fy", "cx", "cy") if k not in value]
         if missing:
