@@ -304,7 +304,7 @@ def build_outputs(rgb, K, preds: list[dict], ids: list[int], sources: list[str],
     result = {"gt_class_ids": np.zeros(0, np.int64), "gt_bboxes": np.zeros((0, 4), np.int32),
               "gt_RTs": np.zeros((0, 4, 4)), "gt_scales": np.zeros((0, 3)),
               "gt_handle_visibility": np.zeros(0, np.int64), **predictions_to_nocs(preds)}
-    result = normalise_result(result, "poses.pkl")
+    normalise_result(result, "poses.pkl")  # the scorer's own checks; stored as eval.py stores it
     valid = np.array([p["valid"] for p in preds], bool)
     overlay = draw_pose_overlay(rgb, K, np.zeros((0, 4, 4)), np.zeros((0, 3)),
                                 result["pred_RTs"][valid], result["pred_scales"][valid],
