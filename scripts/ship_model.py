@@ -2,11 +2,18 @@
 """Package a trained run as the shipped checkpoint, with its model card.
 
     python scripts/ship_model.py --run RUN_DIR --data DATA_ROOT --eval EVAL_DIR [--out ssp_pose/checkpoints]
+        [--previous-eval EVAL_DIR]
 
-Writes ``ssp_pose_d_cpu.pt`` (``{"config", "model", "step", ...}``, weights in fp16 to stay small;
-``Predictor.from_checkpoint`` casts them back to fp32) and ``MODEL_CARD.md``: config, training data
-(frames, object observations, distinct training shapes, seed), steps, wall time, hardware, and the
-NOCS metrics measured by ``scripts/eval.py`` on the held-out test split (unseen instances).
+Writes ``ssp_pose_d_cpu.pt`` (``{"config", "model", "step", "history", ...}``, weights in fp16 to stay
+small; ``Predictor.from_checkpoint`` casts them back to fp32), ``MODEL_CARD.md`` and, when the run
+has one, ``curves.png`` (loss and validation metrics against steps). The card lists config,
+training data (frames, object observations, distinct training shapes, seed), every stage of a
+warm-restart chain (steps, samples, hours), hardware, and the NOCS metrics measured by
+``scripts/eval.py`` on the held-out test split (unseen instances), beside the previous model's on
+the same split when ``--previous-eval`` is given.
+
+A chain is followed through ``run.json``'s ``init``: a run folder, or a shipped checkpoint whose
+``history`` (written here) lists the stages before it.
 """
 from __future__ import annotations
 
@@ -50,17 +57,25 @@ def training_wall_s(log_csv: Path, batch_size: int) -> float:
     return total
 
 
-def run_chain(run: Path) -> list[Path]:
-    """The run and, for a warm restart (``run.json`` "init"), the runs it started from, oldest first."""
+def run_chain(run: Path) -> tuple[list[Path], list[dict]]:
+    """The run and, for a warm restart (``run.json`` "init"), the runs it started from, oldest
+    first; plus the ``history`` of a shipped checkpoint at the chain's start (else [])."""
     chain = [run]
     while True:
         init = json.loads((chain[-1] / "run.json").read_text()).get("init")
         if not init:
-            return chain[::-1]
+            return chain[::-1], []
         parent = Path(init).parent
-        if parent in chain or not (parent / "run.json").exists() or not (parent / "log.csv").exists():
-            raise SystemExit(f"error: {chain[-1] / 'run.json'}: its --init {init} is not in a run folder "
-                             f"with run.json and log.csv (needed for the model card)")
+        if not (parent / "run.json").exists() or not (parent / "log.csv").exists():
+            history = []
+            if Path(init).is_file():
+                history = torch.load(init, map_location="cpu", weights_only=True).get("history") or []
+            if not history:
+                raise SystemExit(f"error: {chain[-1] / 'run.json'}: its --init {init} is neither in a run folder "
+                                 f"with run.json and log.csv nor a shipped checkpoint with a history")
+            return chain[::-1], list(history)
+        if parent in chain:
+            raise SystemExit(f"error: {chain[-1] / 'run.json'}: --init chain loops at {parent}")
         chain.append(parent)
 
 
@@ -75,6 +90,8 @@ def main(argv=None) -> None:
     ap.add_argument("--eval", required=True, help="scripts/eval.py output folder on the test split")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "ssp_pose" / "checkpoints"))
     ap.add_argument("--name", default="ssp_pose_d_cpu")
+    ap.add_argument("--previous-eval", default=None,
+                    help="scripts/eval.py output of the previous shipped model on the same test split")
     args = ap.parse_args(argv)
     run, data, ev, out = Path(args.run), Path(args.data), Path(args.eval), Path(args.out)
     for path in (run / "final.pt", run / "run.json", ev / "metrics.json", data / "meta.json"):
@@ -82,35 +99,47 @@ def main(argv=None) -> None:
             raise SystemExit(f"error: {path} is missing")
     ckpt = torch.load(run / "final.pt", map_location="cpu", weights_only=True)
     ckpt["model"] = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
+    chain, history = run_chain(run)
+    cfg = ckpt["config"]
+    for r in chain:
+        fin = ckpt if r == run else torch.load(r / "final.pt", map_location="cpu", weights_only=True)
+        history.append({"run": r.name, "steps": int(fin["step"]), "seed": fin["config"]["train"]["seed"],
+                        "batch_size": fin["config"]["train"]["batch_size"],
+                        "n_points": fin["config"]["model"]["n_points"],
+                        "hours": training_wall_s(r / "log.csv", fin["config"]["train"]["batch_size"]) / 3600,
+                        "data": json.loads((r / "run.json").read_text()).get("data")})
+    ckpt["history"] = history
     atomic_save(out / f"{args.name}.pt", lambda f: torch.save(ckpt, f), fsync=True)
+    curves = next((r / "curves.png" for r in reversed(chain) if (r / "curves.png").exists()), None)
+    if curves is not None:
+        atomic_save(out / "curves.png", lambda f: f.write(curves.read_bytes()))
 
     metrics = json.loads((ev / "metrics.json").read_text())
     stats = training_data_stats(data)
     test_meta = Path(metrics["data"]) / "meta.json"  # the set eval.py scored
     test = json.loads(test_meta.read_text())["splits"].get(metrics["split"], {}) if test_meta.exists() else {}
-    cfg = ckpt["config"]
     n_params = sum(v.numel() for v in ckpt["model"].values())
-    chain = run_chain(run)
-    walls = [training_wall_s(r / "log.csv", cfg["train"]["batch_size"]) for r in chain]
-    finals = [ckpt if r == run else torch.load(r / "final.pt", map_location="cpu", weights_only=True) for r in chain]
-    steps = [int(c["step"]) for c in finals]
-    seeds = [c["config"]["train"]["seed"] for c in finals]
-    wall = sum(walls)
-    stages = "; ".join(f"`{r.name}` {n} steps, seed {sd}, {w / 3600:.2f} h"
-                       for r, n, sd, w in zip(chain, steps, seeds, walls))
+    steps = sum(h["steps"] for h in history)
+    samples = sum(h["steps"] * h["batch_size"] for h in history)
+    wall = 3600 * sum(h["hours"] for h in history)
+    stages = "; ".join(f"`{h['run']}` {h['steps']} steps at {h.get('n_points', '?')} points, seed {h['seed']}, "
+                       f"{h['hours']:.2f} h" for h in history)
+    previous = None
+    if args.previous_eval:
+        previous = json.loads((Path(args.previous_eval) / "metrics.json").read_text())
     lines = [
         f"# Model card: `{args.name}.pt`", "",
         f"SSP-Pose, config `{cfg['name']}` (row D of the paper's Table II: Direct, Prior, Sym. loss, Sym. recon,"
         " Removal), trained on synthetic simdata scenes only"
-        + (f", in {len(chain)} stages (each a warm restart of the one before: `scripts/train.py --init`)."
-           if len(chain) > 1 else ", from scratch."), "",
+        + (f", in {len(history)} stages (each a warm restart of the one before: `scripts/train.py --init`)."
+           if len(history) > 1 else ", from scratch."), "",
         "## Training", "",
         f"- data: {stats['frames']} frames, **{stats['observations']} object observations** of "
         f"**{stats['distinct_shapes']} distinct training-split shapes** (`scripts/generate_scenes.py --seed "
         f"{stats['seed']} --split train`, 640x480, default noise; code {stats['code_version']})",
-        f"- steps: {sum(steps)} at batch {cfg['train']['batch_size']} ({sum(steps) * cfg['train']['batch_size']} "
-        f"samples; {stages}), Ranger lr {cfg['train']['lr']}, flat then cosine from "
-        f"{cfg['train']['anneal_start']:.0%} in each stage",
+        f"- steps: {steps} in all, {samples} samples ({stages}); the last stage: batch "
+        f"{cfg['train']['batch_size']}, Ranger lr {cfg['train']['lr']}, {cfg['train'].get('warmup_steps', 0)} "
+        f"warm-up steps, flat then cosine from {cfg['train']['anneal_start']:.0%}",
         f"- training time: {wall / 3600:.2f} h (summed from log.csv; data loading included)",
         f"- hardware: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, no GPU"
         f" (torch {torch.__version__})",
@@ -126,9 +155,20 @@ def main(argv=None) -> None:
     ]
     for name, row in metrics["per_class"].items():
         lines.append(f"| {name} | " + " | ".join(_fmt(row[m]) if isinstance(row, dict) else "absent" for m in METRICS) + " |")
-    lines += ["", "Trained on a 2-core CPU for as long as was practical: far fewer steps than the"
-              " paper's 150 epochs x 1000 batches, at a quarter of its width and 256 points; it is a working"
-              " baseline, not a reproduction of the paper's numbers. Continue it with `scripts/train.py --init`.", ""]
+    if previous is not None:
+        lines += ["", "The previous shipped model on the same test split (`scripts/eval.py`, same command):", "",
+                  "| class | " + " | ".join(METRICS) + " |", "|---" * (len(METRICS) + 1) + "|",
+                  "| **mean** | " + " | ".join(_fmt(previous["mean"][m]) for m in METRICS) + " |"]
+        for name, row in previous["per_class"].items():
+            lines.append(f"| {name} | " + " | ".join(_fmt(row[m]) if isinstance(row, dict) else "absent"
+                                                    for m in METRICS) + " |")
+    if curves is not None:
+        lines += ["", "## Training curves", "", "Loss terms and the validation subset's NOCS metrics against "
+                  "steps (the last stage's `curves.png`):", "", "![training curves](curves.png)"]
+    lines += ["", f"Trained on a 2-core CPU for as long as was practical: far fewer steps than the"
+              f" paper's 150 epochs x 1000 batches, at a quarter of its width and {cfg['model']['n_points']}"
+              " points; it is a working baseline, not a reproduction of the paper's numbers. Continue it with"
+              " `scripts/train.py --init`.", ""]
     atomic_write_text(out / "MODEL_CARD.md", "\n".join(lines))
     print(f"wrote {out / (args.name + '.pt')} and {out / 'MODEL_CARD.md'}")
 

@@ -353,9 +353,20 @@ def test_ship_model_card_covers_warm_restarts(straight_run, data_root, tmp_path)
     subprocess.run([sys.executable, str(REPO / "scripts" / "ship_model.py"), "--run", str(run_b), "--data",
                     str(data_root), "--eval", str(ev), "--out", str(out)], check=True, capture_output=True)
     card = (out / "MODEL_CARD.md").read_text()
-    assert "in 2 stages" in card and "- steps: 10 at batch" in card, card
-    assert f"`{run_a.name}` 8 steps, seed 0" in card and "`warm` 2 steps, seed 0" in card
+    assert "in 2 stages" in card and "- steps: 10 in all, 80 samples" in card, card
+    assert f"`{run_a.name}` 8 steps at 128 points, seed 0" in card and "`warm` 2 steps at 128 points, seed 0" in card
     from ssp_pose.infer import Predictor
 
     pred = Predictor.from_checkpoint(out / "ssp_pose_d_cpu.pt")
     assert pred is not None
+    # the shipped file carries its history: a warm start from it is a third stage on the next card
+    shipped = torch.load(out / "ssp_pose_d_cpu.pt", weights_only=True)
+    assert [h["steps"] for h in shipped["history"]] == [8, 2]
+    run_c = tmp_path / "from_shipped"
+    assert cli(*args, "--out", run_c, "--init", out / "ssp_pose_d_cpu.pt", "--max-steps", 1) == 0
+    out2 = tmp_path / "ship2"
+    subprocess.run([sys.executable, str(REPO / "scripts" / "ship_model.py"), "--run", str(run_c), "--data",
+                    str(data_root), "--eval", str(ev), "--out", str(out2), "--previous-eval", str(ev)],
+                   check=True, capture_output=True)
+    card = (out2 / "MODEL_CARD.md").read_text()
+    assert "in 3 stages" in card and "- steps: 11 in all" in card and "previous shipped model" in card
