@@ -571,3 +571,22 @@ def test_usage_mistakes_are_one_line_too(script, argv, needle, capfd):
     assert e.value.code == 2
     err = capfd.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and needle in err[0], err
+
+
+@pytest.mark.parametrize("change, needle", [
+    (lambda l: l.update(poses=np.full((2, 4, 4), np.inf)), "the poses of instance(s) [1, 2] hold NaN or inf"),
+    (lambda l: (l.pop("poses"), l.update(translations=np.array([[0, 0, 0.6], [np.nan, 0, 0.6]]))),
+     "the scales / rotations / translations of instance(s) [2] hold NaN or inf"),
+    (lambda l: l.update(class_ids=[4, 0]), "label class ids [0] are not object classes 1..6"),
+    (lambda l: l.update(size=np.array([[0.4, 0.8, 0.4], [0.4, -1, 0.4]])), "the size of instance(s) [2]"),
+    (lambda l: l.update(bboxes=[[1, 2, 3], [1, 2, 3]]), "label['bboxes'] must hold 2 numeric entries of shape (4,)"),
+    (lambda l: l.pop("size"), "label has no 'size'"),
+])
+def test_ground_truth_from_a_bad_label_names_the_label(change, needle):
+    from ssp_pose.evaluate import ground_truth_from_label
+
+    label = _label()
+    change(label)
+    with pytest.raises(ValueError) as e:
+        ground_truth_from_label(label, "scene/0001_label.pkl")
+    assert str(e.value).startswith("scene/0001_label.pkl: ") and needle in str(e.value), str(e.value)
