@@ -53,8 +53,11 @@ ALLOWED_GLOBALS: frozenset[tuple[str, str]] = frozenset(
 ALLOWED_TEXT = "NumPy arrays, scalars and dtypes in builtin containers"
 
 
-class UnsafePickleError(ValueError):
-    """A pickle named a global outside :data:`ALLOWED_GLOBALS` (loading it could run code)."""
+class UnsafePickleError(ValueError, pickle.UnpicklingError):
+    """A pickle named a global outside :data:`ALLOWED_GLOBALS` (loading it could run code).
+
+    Both a ``ValueError`` (what every reader of this project raises for bad input) and a
+    ``pickle.UnpicklingError`` (what code written against ``pickle.load`` catches)."""
 
 
 def _allowed(module: str, name: str) -> bool:
