@@ -22,6 +22,8 @@ import json
 import os
 import subprocess
 import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -187,31 +189,46 @@ def generate_scene(
         nocs_io.write_model(root, split, _synset(obj.shape), obj.shape.instance_id, obj.shape.mesh)
     timing["write"] += time.perf_counter() - t0
     renderer = _renderer(config.scene)
-    written = 0
-    for f in range(frames):
-        if nocs_io.frame_complete(out, f):
-            continue
-        record = None
-        for attempt in range(CAMERA_RETRIES):
-            frng = np.random.default_rng([seed, scene_index, f, attempt])
-            cam = sample_camera_poses(frng, scene, 1, config.scene)[0]
-            t0 = time.perf_counter()
-            frame = renderer.render(scene, cam)
-            timing["render"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            noisy = add_depth_noise(frame.depth_m, frame.K, frng, config.noise)
-            timing["noise"] += time.perf_counter() - t0
-            t0 = time.perf_counter()
-            record = _frame_record(scene, frame, noisy, split)
-            timing["write"] += time.perf_counter() - t0
-            if record is not None:
-                break
-        if record is None:
-            raise RuntimeError(f"scene {scene_index}: no camera pose in {CAMERA_RETRIES} tries sees a labelled object")
+
+    def render(f: int, attempt: int):
+        frng = np.random.default_rng([seed, scene_index, f, attempt])
+        cam = sample_camera_poses(frng, scene, 1, config.scene)[0]
         t0 = time.perf_counter()
-        nocs_io.write_frame(out, f, record)
-        timing["write"] += time.perf_counter() - t0
-        written += 1
+        frame = renderer.render(scene, cam)
+        timing["render"] += time.perf_counter() - t0
+        return frame, frng
+
+    def finish(f: int, frame, frng) -> bool:
+        """Noise, encode and write frame ``f``; False if no object is labelled (try another view)."""
+        t0 = time.perf_counter()
+        noisy = add_depth_noise(frame.depth_m, frame.K, frng, config.noise)
+        t1 = time.perf_counter()
+        record = _frame_record(scene, frame, noisy, split)
+        if record is not None:
+            nocs_io.write_frame(out, f, record)
+        timing["noise"] += t1 - t0
+        timing["write"] += time.perf_counter() - t1
+        return record is not None
+
+    # Noise and encoding of a frame run in a thread while the next frame renders (numpy, OpenCV
+    # and the GL calls release the GIL); each frame's random stream is its own, so the bytes do
+    # not depend on the overlap. A frame that sees no labelled object is redone with the next
+    # attempt's camera once the first attempts are through.
+    todo = [f for f in range(frames) if not nocs_io.frame_complete(out, f)]
+    retry = []
+    with ThreadPoolExecutor(max_workers=1) as worker:
+        in_flight: deque = deque()
+        for f in todo:
+            frame, frng = render(f, 0)
+            in_flight.append((f, worker.submit(finish, f, frame, frng)))
+            while len(in_flight) > 1 or (f == todo[-1] and in_flight):  # at most one frame waits
+                g, job = in_flight.popleft()
+                if not job.result():
+                    retry.append(g)
+    for f in retry:
+        if not any(finish(f, *render(f, attempt)) for attempt in range(1, CAMERA_RETRIES)):
+            raise RuntimeError(f"scene {scene_index}: no camera pose in {CAMERA_RETRIES} tries sees a labelled object")
+    written = len(todo)
     return {"scene": scene_index, "frames_written": written, "objects": len(scene.objects), **timing}
 
 
