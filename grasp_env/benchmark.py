@@ -370,3 +370,60 @@ def write_failure_images(records: list[dict], folder: Path, per_category: int) -
         atomic_write_bytes(folder / name, png)
         written.append(name)
     return written
+
+
+# ---- soak ---------------------------------------------------------------------------------------
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _pybullet_census(client: int) -> tuple[int, int]:
+    """(bodies, next collision-shape id) of a pybullet client. pybullet never frees a collision
+    shape, so the id counts every shape the client ever made (this probe included)."""
+    import pybullet as p
+
+    return p.getNumBodies(physicsClientId=client), int(
+        p.createCollisionShape(p.GEOM_SPHERE, radius=0.01, physicsClientId=client))
+
+
+def soak(env, policy, episodes: int, seed: int = 0, warmup: int = 5, log=None) -> dict:
+    """Run ``episodes`` episodes (reset + act + step) in one environment and report memory and
+    pybullet resources: RSS after ``warmup`` episodes and at the end (MB); per pybullet client
+    (the environment's, its target check's, the policy's planner) the most bodies and the highest
+    collision-shape id seen after any episode, and for the environment the bodies it should hold
+    (table, robot, objects) against those it holds."""
+    unwrapped = env.unwrapped
+
+    def clients():
+        out = {"env": unwrapped.physics_client}
+        if getattr(unwrapped, "_planner", None) is not None:
+            out["env_target_check"] = unwrapped._planner._client
+        if getattr(policy, "planner", None) is not None:
+            out["policy_planner"] = policy.planner._client
+        return out
+
+    rss_after_warmup, t0 = None, time.perf_counter()
+    most = collections.defaultdict(lambda: (0, 0))
+    extra_bodies = 0
+    category = unwrapped.scene_config.categories[0]
+    for i in range(episodes):
+        run_episode(env, policy, category, seed + i)
+        for k, c in clients().items():
+            census = _pybullet_census(c)
+            most[k] = (max(most[k][0], census[0]), max(most[k][1], census[1]))
+            if k == "env":
+                extra_bodies = max(extra_bodies, census[0] - (2 + len(unwrapped.scene.objects)))
+        if i + 1 == min(warmup, episodes):
+            rss_after_warmup = _rss_mb()
+        if log and (i + 1) % 50 == 0:
+            log(f"soak: {i + 1}/{episodes} episodes, RSS {_rss_mb():.1f} MB, pybullet {dict(most)}")
+    rss_end = _rss_mb()
+    return {"episodes": episodes, "rss_after_warmup_mb": rss_after_warmup, "rss_end_mb": rss_end,
+            "rss_growth_mb": rss_end - rss_after_warmup, "wall_s": time.perf_counter() - t0,
+            "env_bodies_beyond_scene": extra_bodies,
+            "max_bodies_and_shape_id": {k: list(v) for k, v in most.items()}}

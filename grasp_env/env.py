@@ -80,6 +80,10 @@ class CategoryGraspEnv(gym.Env):
             a scene without one is resampled (5 tries). Objects that settled where no grasp of
             the Panda reaches them (an upside-down bowl, a tin wider than the hand, a far
             object) are obstacles then, never targets, so the benchmark measures the pose.
+        meshes: a folder of your own meshes (``DIR/<category>/<name>.obj`` ..., see
+            :mod:`simdata.meshes`): targets and objects are drawn from it instead of simdata's
+            procedural shapes. ``mix="procedural:P"`` draws each object procedurally with
+            probability P.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -109,9 +113,11 @@ class CategoryGraspEnv(gym.Env):
         ik_tolerance_m: float = 0.01,
         ik_tolerance_rad: float = 0.1,
         time_step_s: float = 1.0 / 240.0,
-        shadows: bool = True,
+        shadows: bool = False,
         min_target_fraction: float = 0.002,
         graspable_targets: bool = True,
+        meshes: str | None = None,
+        mix: str | None = None,
     ):
         super().__init__()
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -139,7 +145,7 @@ class CategoryGraspEnv(gym.Env):
             instances_per_category=instances_per_category, distractor_pool=max(instances_per_category, 1),
             p_upright=p_upright, placement_radius_m=placement_radius_m, table_size_m=(1.2, 1.6),
             image_width=image_width, image_height=image_height,
-            intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]), shadows=shadows,
+            intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]), shadows=shadows, meshes=meshes, mix=mix,
         )
         if split not in ("train", "val", "test"):
             raise ValueError(f"split must be train, val or test, got {split!r}")
@@ -434,7 +440,11 @@ class CategoryGraspEnv(gym.Env):
     # ---------------------------------------------------------------------------------------
 
     def _check_action(self, action) -> np.ndarray:
-        a = np.asarray(action, dtype=np.float64)
+        try:
+            a = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"action must be an array of {self.action_space.shape[0]} numbers, got "
+                             f"{type(action).__name__} {str(action)[:60]!r}") from None
         if a.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
         if not np.all(np.isfinite(a)):

@@ -232,6 +232,12 @@ def category_templates(category: str, size, n_yaw: int = 12) -> list[Template]:
             # the same across the bottom, for a camera lying on its top
             out.append(_t("bottom_across_depth", "body", [xc, -h + 0.02, 0.0], [0, 1, 0], [sign, 0, 0],
                           depth_w, 0.9, opening=MAX_OPENING_M))
+        # the same off the middle, deeper: clear of a DSLR's prism hump on the top and of a lens
+        # in the middle of the front
+        for zs in (0.3, -0.3):
+            for sign in (1.0, -1.0):
+                out.append(_t("top_across_depth_off", "body", [xc, h - 0.035, zs * sz], [0, -1, 0], [sign, 0, 0],
+                              depth_w, 1.05, opening=MAX_OPENING_M))
         lens_w = float(np.clip(0.45 * sy, 0.03, 0.07))
         for sign in (1.0, -1.0):
             out.append(_t("lens_barrel", "lens", [sx / 2 - 0.02, -0.05 * sy, 0.0], [0, -1, 0], [0, 0, sign],
@@ -338,6 +344,8 @@ class GraspPlanner:
         # a table larger than any: the robot's reach ends well inside it
         self._table = self._world.add_table((4.0, 4.0), 0.1, self.table_top_z_m)
         self._boxes: list[tuple[int, int]] = []  # (body, collision shape) of the target and obstacles
+        self._shapes_made = 0
+        self.max_scratch_shapes = 256
 
     @classmethod
     def for_env(cls, info: dict, **kwargs) -> "GraspPlanner":
@@ -384,10 +392,17 @@ class GraspPlanner:
     # ---- feasibility --------------------------------------------------------------------------
 
     def _set_boxes(self, boxes):
-        for body, col in self._boxes:  # bodies and their shapes: nothing accumulates over plans
+        for body, _ in self._boxes:
             p.removeBody(body, physicsClientId=self._client)
-            p.removeCollisionShape(col, physicsClientId=self._client)
         self._boxes = []
+        # pybullet never frees a collision shape (removeCollisionShape only says "TODO: dealloc"):
+        # the scratch world is rebuilt once it holds max_scratch_shapes, so nothing accumulates.
+        self._shapes_made += len(boxes)
+        if self._shapes_made > self.max_scratch_shapes:
+            self._world.reset()
+            self._table = self._world.add_table((4.0, 4.0), 0.1, self.table_top_z_m)
+            self.robot = Panda(self._client, self.base)
+            self._shapes_made = len(boxes)
         for R, t, size in boxes:
             col = p.createCollisionShape(p.GEOM_BOX, halfExtents=(np.asarray(size) / 2).tolist(),
                                          physicsClientId=self._client)

@@ -124,6 +124,10 @@ def test_physics_blow_up_ends_the_episode_with_a_flag(env):
     np.array([0, 0, 0.1, 0, 0, 0, 0, 0.05], np.float32),  # zero quaternion
     np.array([np.nan, 0, 0.1, 0, 0, 0, 1, 0.05], np.float32),
     np.array([2.0, 0, 0.1, 0, 0, 0, 1, 0.05], np.float32),  # outside the workspace
+    np.array([0, 0, 0.1, 0, 0, 0, np.inf, 0.05]),  # inf
+    ["a"] * 8,  # not numbers
+    None,
+    [[0, 0, 0.1, 0], [0, 0, 1, 0.05]],  # wrong shape (2, 4)
 ])
 def test_bad_actions_are_rejected(env, bad):
     env.reset(seed=0)
@@ -256,3 +260,29 @@ def test_the_target_is_always_visible():
         e.close()
     with pytest.raises(ValueError, match="min_target_fraction"):
         grasp_env.env.CategoryGraspEnv(min_target_fraction=1.5)
+
+
+def test_env_draws_objects_from_a_mesh_folder(tmp_path):
+    """gymnasium.make(..., meshes=DIR): the objects are the folder's meshes (trimesh primitives
+    here), placed, seen and grasped like procedural ones."""
+    import trimesh
+
+    (tmp_path / "can").mkdir()
+    trimesh.creation.cylinder(radius=0.03, height=0.12, sections=32).export(tmp_path / "can" / "tin.obj")
+    (tmp_path / "can" / "tin.json").write_text('{"up": "+z"}')
+    (tmp_path / "bowl").mkdir()
+    trimesh.creation.box(extents=(0.05, 0.05, 0.05)).export(tmp_path / "bowl" / "cube.obj")
+    e = gym.make(grasp_env.ENV_ID, categories=("can",), meshes=str(tmp_path), **SMALL)
+    try:
+        obs, info = e.reset(seed=0)
+        target = next(o for o in e.unwrapped.scene.objects if o.instance_id == info["target_id"])
+        assert target.shape.instance_id.startswith("can-mesh-tin-")
+        assert np.allclose(target.shape.size_m, [0.06, 0.12, 0.06], atol=2e-3)  # z-up file -> NOCS y up
+        assert (obs["mask"] == obs["target_id"]).sum() > 20
+        action, meta = GroundTruthPolicy().act(obs, info)
+        _, reward, _, _, info = e.step(action)
+        assert reward == 1.0 and info["success"], info["failure_reason"]
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="meshes"):
+        grasp_env.env.CategoryGraspEnv(meshes=str(tmp_path / "missing"))

@@ -1,0 +1,49 @@
+"""Soak of ``grasp_env/CategoryGrasp-v0``: many episodes in one environment instance with ``reset``.
+
+    python bench/env_soak.py [--episodes 500] [--category can] [--image-size 160x120]
+
+Prints the process's resident memory after the warm-up episodes and at the end (target: growth
+< 50 MB over 500 episodes) and, for every pybullet client (the environment's, its target check's,
+the gt policy's planner), the most bodies and the highest collision-shape id seen (bounded: no
+body or shape left behind), and the bodies the environment held beyond its table, robot and
+objects (target: 0). ``grasp_env.benchmark.soak`` does the work.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import gymnasium as gym  # noqa: E402
+
+import grasp_env  # noqa: E402
+from grasp_env.benchmark import soak  # noqa: E402
+from grasp_env.policies import GroundTruthPolicy  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--episodes", type=int, default=500)
+    ap.add_argument("--warmup", type=int, default=20)
+    ap.add_argument("--category", default="can")
+    ap.add_argument("--image-size", default="160x120")
+    ap.add_argument("--seed", type=int, default=5000)
+    a = ap.parse_args(argv)
+    w, h = (int(v) for v in a.image_size.split("x"))
+    env = gym.make(grasp_env.ENV_ID, categories=(a.category,), num_objects=(1, 3), image_width=w, image_height=h)
+    policy = GroundTruthPolicy()
+    try:
+        report = soak(env, policy, a.episodes, a.seed, warmup=a.warmup, log=print)
+    finally:
+        policy.close()
+        env.close()
+    print(json.dumps(report, indent=1))
+    print(f"RSS growth after warm-up: {report['rss_growth_mb']:.1f} MB over {a.episodes} episodes (target < 50 MB); "
+          f"bodies beyond the scene: {report['env_bodies_beyond_scene']}")
+
+
+if __name__ == "__main__":
+    main()
