@@ -1,8 +1,8 @@
 # SSP-Pose ablation row B1 (paper Table II).
 # Direct=no  Prior=yes  Sym.L=yes  Sym.recon=no  Removal=no
 # Prior + Sym. loss. As A2 (pose by Umeyama + RANSAC) with the symmetry-aware
-# coordinate loss (Eq. 9: min over 30 GT rotations about y / identity and mirror / identity)
-# and the symmetry-aware shape deformation loss (Eq. 8) in L_SP instead of SPD's
+# coordinate loss (Eq. 8: min over 30 GT rotations about y for rotational samples, identity otherwise)
+# and the symmetry-aware shape deformation loss (Eq. 7) in L_SP instead of SPD's
 # correspondence loss.
 # Everything not listed here takes the defaults of ssp_pose/config.py (paper values).
 name: B1

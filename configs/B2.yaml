@@ -1,6 +1,6 @@
 # SSP-Pose ablation row B2 (paper Table II).
 # Direct=yes  Prior=yes  Sym.L=yes  Sym.recon=no  Removal=no
-# Direct + Prior + Sym. loss. As A3 with the symmetry-aware L_SP (Eq. 8, 9).
+# Direct + Prior + Sym. loss. As A3 with the symmetry-aware L_SP (Eq. 7, 8).
 # Loss: lambda1 L_pose + lambda2 L_SP + lambda5 L_con.
 # Everything not listed here takes the defaults of ssp_pose/config.py (paper values).
 name: B2

@@ -1,7 +1,7 @@
 # SSP-Pose ablation row C (paper Table II).
 # Direct=yes  Prior=yes  Sym.L=yes  Sym.recon=yes  Removal=no
 # B2 + Sym. recon. Adds the reconstruction head: per point its mirrored point under the
-# sample's symmetry type (Eq. 6-7, target built with the GT pose). No outlier removal: the
+# sample's symmetry type (Eq. 5-6, target built with the GT pose). No outlier removal: the
 # inlier mask is not supervised and every point-wise loss uses all points (the coordinate
 # loss all points with a NOCS value). Loss: lambda1 L_pose + lambda2 L_SP + lambda4 L_recon
 # + lambda5 L_con.

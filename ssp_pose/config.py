@@ -10,13 +10,13 @@ The five ablation switches of Table II:
   solved from the predicted NOCS by Umeyama + RANSAC (SPD's post-processing).
 * ``model.prior``     - the shape prior is encoded, deformed (deformation head) and matched
   (matching head) to give NOCS coordinates ``C = M (P_prior + D)``.
-* ``loss.sym_loss``   - the symmetry-aware shape deformation loss (Eq. 8) and coordinate loss
-  (Eq. 9); otherwise SPD's smooth-L1 correspondence loss on SPD's canonicalised NOCS.
-* ``model.sym_recon`` - the reconstruction head and its symmetry reconstruction loss (Eq. 7).
+* ``loss.sym_loss``   - the symmetry-aware shape deformation loss (Eq. 7) and coordinate loss
+  (Eq. 8); otherwise SPD's smooth-L1 correspondence loss on SPD's canonicalised NOCS.
+* ``model.sym_recon`` - the reconstruction head and its symmetry reconstruction loss (Eq. 6).
 * ``loss.removal``    - the inlier mask is predicted and supervised (L_mask) and the point-wise
   terms L_SP, L_con, L_recon are taken on GT inliers only.
 
-The consistency loss L_con (Eq. 3-4) is on whenever both ``direct`` and ``prior`` are.
+The consistency loss L_con (Eq. 2-3) is on whenever both ``direct`` and ``prior`` are.
 """
 from __future__ import annotations
 
@@ -95,10 +95,10 @@ class ModelConfig:
 class LossConfig:
     """Loss switches and weights.
 
-    ``lambda_*`` are Eq. 10's (8, 10, 1, 1, 1). The SPD weights inside L_SP are SPD's
+    ``lambda_*`` are Eq. 9's (8, 10, 1, 1, 1). The SPD weights inside L_SP are SPD's
     ``train_deform.py`` values (corr 1.0, Chamfer 5.0, entropy 1e-4, deformation 0.01, smooth-L1
     threshold 0.1). ``conf_k`` is GPV-Pose's 13.7 in the confidence target exp(-k |r - r_gt|^2).
-    ``recon_use_pred_pose`` switches Eq. 7's target from the GT pose (default, as GPV-Pose's
+    ``recon_use_pred_pose`` switches Eq. 6's target from the GT pose (default, as GPV-Pose's
     analogous reconstruction loss) to the predicted pose.
     """
 
