@@ -201,7 +201,8 @@ def main(argv=None) -> int:
             aug[i % len(aug)]
         print(f"config {cfg.name}: {cfg.model.n_points} points, prior {cfg.model.n_prior_points}; "
               f"torch {torch.__version__}, {torch.get_num_threads()} CPU threads")
-        print(f"data  : {n / (time.perf_counter() - t):8.1f} samples/s  (PoseDataset with augmentation, "
+        data_rate = n / (time.perf_counter() - t)
+        print(f"data  : {data_rate:8.1f} samples/s  (PoseDataset with augmentation, "
               f"1 process, {len(ds)} instances in {root})")
         devices = []
         if args.device in ("cpu", "all"):
@@ -223,6 +224,14 @@ def main(argv=None) -> int:
                 print(f"step  : {cur:8.2f} samples/s this tree vs {base:8.2f} baseline "
                       f"({args.baseline}): {cur / base:.2f}x (median of {args.rounds} alternating rounds, "
                       f"batch {b})")
+                # The baseline loaded data in the training process (num_workers 0: data time adds to
+                # the step); this tree's configs load it in a worker process beside the step.
+                serial = 1.0 / (1.0 / base + 1.0 / data_rate)
+                overlapped = min(cur, data_rate * max(cfg.train.num_workers, 1)) if cfg.train.num_workers else \
+                    1.0 / (1.0 / cur + 1.0 / data_rate)
+                print(f"loop  : {overlapped:8.2f} samples/s this tree ({cfg.train.num_workers} loader worker(s)) vs "
+                      f"{serial:8.2f} baseline (data in the training process): {overlapped / serial:.2f}x "
+                      f"(from the step and data rates above; spare cores assumed for the workers)")
             inf = bench_infer(cfg, ds, dev, args.repeats)
             print(f"infer : forward_pose {inf[1]:8.1f} ms at batch 1, {inf[32]:8.1f} ms at batch 32 "
                   f"({32e3 / inf[32]:.0f} instances/s)  {name}")
