@@ -25,8 +25,8 @@ from grasp_env.env import FAILURE_REASONS
 from grasp_env.policies import MASK_SOURCES, gt_target_and_obstacles, make_policy
 from simdata.utils.atomic import atomic_write_bytes
 
-SWEEP_ROT_DEG = (0.0, 5.0, 10.0, 20.0, 30.0, 45.0)
-SWEEP_TRANS_CM = (0.0, 1.0, 2.0, 3.0, 5.0, 8.0)
+SWEEP_ROT_DEG = (0.0, 10.0, 20.0, 40.0)
+SWEEP_TRANS_CM = (0.0, 1.0, 2.0, 4.0)
 ENV_ID = "grasp_env/CategoryGrasp-v0"
 
 
@@ -55,6 +55,9 @@ class RolloutConfig:
     failure_images: int = 3
     #: noisy policy: rotate about a random axis or this axis of the object (policies.NOISE_AXES)
     noise_axis: str = "random"
+    #: sweep points (degrees, cm)
+    sweep_rot_deg: tuple[float, ...] = SWEEP_ROT_DEG
+    sweep_trans_cm: tuple[float, ...] = SWEEP_TRANS_CM
 
 
 # ---- pose errors and intervals ------------------------------------------------------------------
@@ -286,19 +289,22 @@ def summarise(records: list[dict]) -> dict:
 
 
 def run_sweep(cfg: RolloutConfig, log=print) -> tuple[dict, list[dict]]:
-    """Success against rotation error (translation 0) and against translation error (rotation 0),
-    every category at every point; returns (sweep, records)."""
+    """Success against rotation error (translation 0, about ``cfg.noise_axis``) and against
+    translation error (rotation 0), every category at every point; the zero-error point is run
+    once and shared by both curves. Returns (sweep, records)."""
     sweep = {"rotation": [], "translation": []}
-    records = []
-    for key, values in (("rotation", SWEEP_ROT_DEG), ("translation", SWEEP_TRANS_CM)):
+    records, done = [], {}
+    for key, values in (("rotation", cfg.sweep_rot_deg), ("translation", cfg.sweep_trans_cm)):
         for v in values:
-            kw = {"noise_rot_deg": v if key == "rotation" else 0.0,
-                  "noise_trans_cm": v if key == "translation" else 0.0, "noise_size_frac": cfg.noise_size,
+            kw = {"noise_rot_deg": float(v) if key == "rotation" else 0.0,
+                  "noise_trans_cm": float(v) if key == "translation" else 0.0, "noise_size_frac": cfg.noise_size,
                   "noise_axis": cfg.noise_axis}
-            recs = run_episodes(cfg, kw, log)
-            records += recs
-            s = summarise(recs)
-            sweep[key].append({"error": v, **{k: s[k] for k in ("success_rate", "ci95", "episodes")},
+            point = (kw["noise_rot_deg"], kw["noise_trans_cm"])
+            if point not in done:
+                done[point] = run_episodes(cfg, kw, log)
+                records += done[point]
+            s = summarise(done[point])
+            sweep[key].append({"error": float(v), **{k: s[k] for k in ("success_rate", "ci95", "episodes")},
                                "per_category": s["per_category"], "failure_reasons": s["failure_reasons"]})
     return sweep, records
 
@@ -347,11 +353,15 @@ def plot_sweep(sweep: dict, path: Path, title: str) -> None:
         y = [pt["success_rate"] for pt in pts]
         lo = [pt["ci95"][0] for pt in pts]
         hi = [pt["ci95"][1] for pt in pts]
-        ax.errorbar(x, y, yerr=np.maximum([np.subtract(y, lo), np.subtract(hi, y)], 0), fmt="o-", capsize=3)
+        for cat in pts[0].get("per_category", {}):
+            ax.plot(x, [pt["per_category"][cat]["success_rate"] for pt in pts], "-", lw=0.8, alpha=0.6, label=cat)
+        ax.errorbar(x, y, yerr=np.maximum([np.subtract(y, lo), np.subtract(hi, y)], 0), fmt="ko-", capsize=3,
+                    lw=2, label="all (95 % CI)")
         ax.set_xlabel(label)
         ax.set_ylim(0, 1.05)
         ax.grid(alpha=0.3)
-    axes[0].set_ylabel("grasp success (95 % Wilson CI)")
+    axes[0].set_ylabel("grasp success")
+    axes[1].legend(fontsize=7, loc="lower left")
     fig.suptitle(title)
     atomic_savefig(fig, path)
     plt.close(fig)

@@ -497,8 +497,10 @@ class CategoryGraspEnv(gym.Env):
             lin, ang = p.getBaseVelocity(body, physicsClientId=self._client)
             if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(lin)) and np.all(np.isfinite(ang))):
                 return True
+            if pos[2] < self._scene.support.top_z_m - 0.3:
+                continue  # fell off the table's edge (there is no floor): gone, not a blow-up
             if np.linalg.norm(lin) > 10.0 or np.linalg.norm(ang) > 200.0 or abs(pos[0]) > 3 \
-                    or abs(pos[1]) > 3 or pos[2] < -2 or pos[2] > 3:
+                    or abs(pos[1]) > 3 or pos[2] > 3:
                 return True
         return not np.all(np.isfinite(self.robot.arm_q()))
 

@@ -96,6 +96,10 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
     ap.add_argument("--noise-axis", default="random", choices=NOISE_AXES,
                     help="noisy policy: rotate about a random axis or the object's x, y or z")
     ap.add_argument("--sweep", action="store_true", help="success against rotation / translation error")
+    ap.add_argument("--sweep-rot", default=",".join(f"{v:g}" for v in benchmark.SWEEP_ROT_DEG),
+                    help="sweep: rotation errors (degrees)")
+    ap.add_argument("--sweep-trans", default=",".join(f"{v:g}" for v in benchmark.SWEEP_TRANS_CM),
+                    help="sweep: translation errors (cm)")
     ap.add_argument("--num-objects", default="1,3", help="min,max objects per scene")
     ap.add_argument("--image-size", default="640x480", help="WxH")
     ap.add_argument("--device", default="cpu")
@@ -116,6 +120,15 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
         ap.error("--refine applies to --policy ssp only")
     if a.masks != "gt" and a.policy not in ("ssp", "heuristic"):
         ap.error(f"--masks {a.masks} applies to --policy ssp and heuristic only")
+    sweep_pts = []
+    for name, text in (("--sweep-rot", a.sweep_rot), ("--sweep-trans", a.sweep_trans)):
+        try:
+            vals = tuple(float(v) for v in text.split(",") if v.strip())
+        except ValueError:
+            ap.error(f"{name} must be comma-separated numbers, got {text!r}")
+        if not vals or any(not (v >= 0 and v < 1e3) for v in vals):
+            ap.error(f"{name} must be non-negative numbers, got {text!r}")
+        sweep_pts.append(vals)
     if a.noise_size >= 1:
         ap.error(f"--noise-size must be < 1, got {a.noise_size}")
     if a.failure_images < 0:
@@ -143,7 +156,7 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
     return benchmark.RolloutConfig(
         a.policy, a.episodes, a.seed, a.out, cats, a.checkpoint, a.noise_rot, a.noise_trans, a.noise_size, a.sweep,
         (lo, hi), w, h, a.device, a.refine, a.masks, a.workers, a.failure_images,
-        a.noise_axis if a.policy == "noisy" else "random")
+        a.noise_axis if a.policy == "noisy" else "random", sweep_pts[0], sweep_pts[1])
 
 
 def _check_policy(cfg: benchmark.RolloutConfig) -> None:

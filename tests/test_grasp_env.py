@@ -286,3 +286,31 @@ def test_env_draws_objects_from_a_mesh_folder(tmp_path):
         e.close()
     with pytest.raises(ValueError, match="meshes"):
         grasp_env.env.CategoryGraspEnv(meshes=str(tmp_path / "missing"))
+
+
+def test_vision_policies_with_segment_masks_use_no_simulator_mask():
+    """masks="segment": the mask handed to the estimator comes from the depth image and the target
+    pixel (the simulator's mask is blanked out), and it covers the target."""
+    from grasp_env.policies import HeuristicPolicy
+
+    e = gym.make(grasp_env.ENV_ID, categories=("can", "bowl"), num_objects=(2, 2), **SMALL)
+    try:
+        obs, info = e.reset(seed=4)
+        truth = obs["mask"] == obs["target_id"]
+        seen = {}
+
+        class Spy(_OraclePredictor):
+            def predict(self, rgb, depth_mm, masks, class_ids, K):
+                seen["mask"] = masks[0]
+                return super().predict(rgb, depth_mm, masks, class_ids, K)
+
+        blind = dict(obs, mask=np.zeros_like(obs["mask"]), target_id=0)
+        action, meta = SSPPosePolicy(predictor=Spy(info, obs), masks="segment").act(blind, info)
+        iou = (seen["mask"] & truth).sum() / (seen["mask"] | truth).sum()
+        assert iou > 0.7 and e.action_space.contains(action)
+        action, meta = HeuristicPolicy(masks="segment").act(blind, info)
+        assert meta["num_points"] > 20 and e.action_space.contains(action)
+        with pytest.raises(ValueError, match="masks"):
+            HeuristicPolicy(masks="oracle")
+    finally:
+        e.close()
