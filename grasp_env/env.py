@@ -225,6 +225,8 @@ class CategoryGraspEnv(gym.Env):
         chosen, fallback = None, None  # fallback: (pixels, camera, frame, target) of the most visible
         for _ in range(10):
             camera = self._sample_camera(rng)
+            if not any(self._may_see(camera, o) for o in candidates):
+                continue  # no candidate can cover min_target_pixels from here: skip the render
             frame = self._render(camera)
             pixels = np.bincount(frame.instance.ravel(), minlength=256)
             seen = [o for o in candidates if pixels[o.instance_id] >= self.min_target_pixels]
@@ -234,6 +236,10 @@ class CategoryGraspEnv(gym.Env):
             most = max(candidates, key=lambda o: pixels[o.instance_id])
             if fallback is None or pixels[most.instance_id] > fallback[0]:
                 fallback = (pixels[most.instance_id], camera, frame, most)
+        if chosen is None and fallback is None:  # every camera hopeless: the last one, as it is
+            frame = self._render(camera)
+            pixels = np.bincount(frame.instance.ravel(), minlength=256)
+            fallback = (0, camera, frame, max(candidates, key=lambda o: pixels[o.instance_id]))
         self._camera_pose, frame, self.target = chosen or fallback[1:]
         self._target_body = self._bodies[self.target.instance_id]
         self._rest_z = self._com_z(self._target_body)
@@ -369,6 +375,20 @@ class CategoryGraspEnv(gym.Env):
         T, size = boxes[obj.instance_id]
         obstacles = [(P[:3, :3], P[:3, 3], sz) for iid, (P, sz) in boxes.items() if iid != obj.instance_id]
         return self._planner.plan(obj.shape.category, T[:3, :3], T[:3, 3], size, obstacles).grasp is not None
+
+    def _may_see(self, camera_pose: np.ndarray, obj: SceneObject) -> bool:
+        """Upper bound test: the object's box, projected, can cover ``min_target_pixels`` of the
+        image (occlusion ignored; only the render says what is seen)."""
+        T = np.linalg.inv(camera_pose) @ self._pose(self._bodies[obj.instance_id])
+        half = np.asarray(obj.shape.size_m) / 2
+        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * half
+        pts = corners @ T[:3, :3].T + T[:3, 3]
+        if np.any(pts[:, 2] <= 0.01):
+            return True  # partly behind the camera: let the render decide
+        uv = pts[:, :2] / pts[:, 2:] * [self.K[0, 0], self.K[1, 1]] + self.K[:2, 2]
+        lo = np.clip(uv.min(0), 0, [self.width, self.height])
+        hi = np.clip(uv.max(0), 0, [self.width, self.height])
+        return float(np.prod(hi - lo)) >= self.min_target_pixels
 
     def _sample_camera(self, rng: np.random.Generator) -> np.ndarray:
         lo, hi = self._scene.objects_bounds()
