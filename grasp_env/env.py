@@ -23,6 +23,17 @@ Control modes:
   to ``ee_step_m`` and rotation (world axis-angle) of up to ``ee_rot_step_rad`` per step, and the
   gripper gap (-1 closed, +1 open 8 cm). The episode succeeds once the target has been held.
 
+Observation (a dict): ``rgb`` (H, W, 3) uint8, ``depth_mm`` (H, W) uint16 (0 = no depth), ``mask``
+(H, W) uint8 instance ids (0 = table/background; privileged: a robot has none), ``K`` (3, 3),
+``camera_pose`` (4, 4) OpenCV camera -> world, ``target_id``, ``target_class_id`` (1..6),
+``target_pixel`` (2,) int64 (u, v) inside the target (the pixel farthest from its mask's border:
+how a person points at it), ``gripper_pose`` (7,) position + xyzw quaternion, ``gripper_opening_m``.
+Info: ``objects`` (ground truth of every object: ``pose_world``, ``size_m``, ...), ``target_id``,
+``target_category``, ``robot_base_position``, ``table_top_z_m``, ``execution``
+(:class:`grasp_env.robot.ExecutionParams`, what a planner must plan for) and, after a step, the
+outcome (``success``, ``failure_reason``, ``lift_height_m``, ``finger_contacts``, ...).
+Reward: 1.0 on the step that succeeds, else 0.0.
+
 Success: the target's centre of mass ends at least ``success_height_m`` above its resting height and
 stays so, held by both fingers, for ``hold_time_s`` of simulated time. ``info["failure_reason"]`` is
 one of ``FAILURE_REASONS``; a physics blow-up ends the episode with ``info["physics_error"]``.

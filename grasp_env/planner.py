@@ -2,7 +2,7 @@
 
 The planner never sees the object's shape. Each category has grasp *templates* in its canonical
 (NOCS) frame, placed from the estimated box ``size`` alone, on the parts that fit the Panda's
-8 cm opening (../shared/CONVENTIONS.md, "Robot"): a bottle's cap/neck (its body when narrow),
+8 cm opening (docs/CONVENTIONS.md, "Robot"): a bottle's cap/neck (its body when narrow),
 a can's body, a bowl's or mug's rim as a pinch, a mug's handle, a camera's top across its depth
 or its lens barrel, a laptop's screen top edge (the opening angle is inferred from the box's
 aspect) or its base's front edge. Symmetric categories get every template at ``n_yaw`` angles

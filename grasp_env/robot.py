@@ -1,6 +1,6 @@
 """The Franka Panda of ``pybullet_data/franka_panda/panda.urdf``: kinematics, gripper and contacts.
 
-Conventions (../shared/CONVENTIONS.md, "Robot"):
+Conventions (docs/CONVENTIONS.md, "Robot"):
 
 * arm joints 0-6, finger joints 9 and 10 (each 0-0.04 m, so the hand opens 8 cm at most);
   pybullet ignores the URDF's ``<mimic>``, so the fingers are tied by a gear constraint and both
