@@ -76,7 +76,9 @@ def init_weights(path, cfg: Config, model: torch.nn.Module, device) -> dict:
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unreadable or unsafe file
-        raise ValueError(f"--init {path}: not a readable checkpoint ({type(e).__name__}: {e})") from e
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise ValueError(f"--init {path}: not a readable checkpoint or not weights only "
+                         f"({type(e).__name__}: {first})") from None
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         raise ValueError(f"--init {path}: not an ssp_pose checkpoint (no 'model' and 'config')")
     mine = {k: v for k, v in cfg.to_dict()["model"].items() if k not in _FREE_MODEL_KEYS}

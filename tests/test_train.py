@@ -326,8 +326,8 @@ def test_bad_input(data_root, tmp_path, capsys, straight_run):
     msg = err("--config", bad, "--data", data_root, "--out", tmp_path / "run")
     assert str(bad) in msg and "unknown key(s) ['batch_sise']" in msg
     bad.write_text("train:\n  lr: 1e-3\n")  # YAML 1.1: a string
-    assert "train.lr: expected a number, got '1e-3'" in err("--config", bad, "--data", data_root,
-                                                           "--out", tmp_path / "run")
+    msg = err("--config", bad, "--data", data_root, "--out", tmp_path / "run")
+    assert "train.lr must be a number" in msg and "'1e-3'" in msg and "write 1.0e-3" in msg
     assert "unknown key(s) ['widht']" in err(*base, "--data", data_root, "--set", "model.widht=3")
     assert "--config /no/such.yaml: file not found" in err("--config", "/no/such.yaml", "--data", data_root,
                                                            "--out", tmp_path / "run")
