@@ -189,3 +189,19 @@ def test_folder_errors(tmp_path):
     with pytest.raises(ValueError, match="category folders"):
         load_mesh_folder(tmp_path)
     os.remove(tmp_path / "loose.obj")
+
+
+def test_handle_faces_from_the_sidecar_and_a_mug_facing_elsewhere(tmp_path):
+    """A mug whose handle points along the file's -z: with "front": "-z" the handle is found along
+    NOCS +x; "handle_faces" names the faces directly (file face order)."""
+    mug = _mug()
+    _save(mug, tmp_path / "mug" / "found.obj", "+y", "-z", sidecar={"front": "-z"})
+    handle_faces = np.nonzero(mug.triangles_center[:, 0] > BODY_R * 1.02)[0]
+    _save(mug, tmp_path / "mug" / "named.obj", "+y", "-z",
+          sidecar={"front": "-z", "handle_faces": handle_faces.tolist()})
+    found, named = sorted(load_mesh_folder(tmp_path)["mug"], key=lambda s: s.instance_id)
+    assert "found" in found.instance_id and "named" in named.instance_id
+    np.testing.assert_array_equal(named.part_mask("handle"), found.part_mask("handle"))
+    assert named.part_mask("handle").sum() == len(handle_faces)
+    np.testing.assert_allclose(named.body_shift, found.body_shift, atol=1e-9)
+    assert found.mesh.triangles_center[found.part_mask("handle"), 0].min() > 0
