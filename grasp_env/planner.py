@@ -232,12 +232,12 @@ def category_templates(category: str, size, n_yaw: int = 12) -> list[Template]:
             # the same across the bottom, for a camera lying on its top
             out.append(_t("bottom_across_depth", "body", [xc, -h + 0.02, 0.0], [0, 1, 0], [sign, 0, 0],
                           depth_w, 0.9, opening=MAX_OPENING_M))
-        # the same off the middle, deeper: clear of a DSLR's prism hump on the top and of a lens
-        # in the middle of the front
+        # the same off the middle, deeper, when the middle is blocked: clear of a DSLR's prism hump
+        # and of a central lens, but one side may hold a grip that makes the body too deep
         for zs in (0.3, -0.3):
             for sign in (1.0, -1.0):
                 out.append(_t("top_across_depth_off", "body", [xc, h - 0.035, zs * sz], [0, -1, 0], [sign, 0, 0],
-                              depth_w, 1.05, opening=MAX_OPENING_M))
+                              depth_w, 0.97, opening=MAX_OPENING_M))
         lens_w = float(np.clip(0.45 * sy, 0.03, 0.07))
         for sign in (1.0, -1.0):
             out.append(_t("lens_barrel", "lens", [sx / 2 - 0.02, -0.05 * sy, 0.0], [0, -1, 0], [0, 0, sign],
