@@ -1,17 +1,19 @@
 #!/usr/bin/env python
-"""Scene-generation speed: frames per second for full 640x480 output, one worker and two, with the
-time breakdown (physics, render, noise, encoding + writing), summed over workers, beside a ceiling
-probe measured in the same run.
+"""Scene-generation speed: frames per second for full 640x480 output with one worker and two, the
+time per stage (physics, render, noise, encoding + writing; summed over workers), and the
+generator's frames/s per core as a share of a ceiling probe's, measured in the same run.
 
     python bench/generate.py [--scenes 16] [--frames 10] [--shadows] [--probe-frames 40]
 
 The ceiling probe is what rasterisation plus encoding alone costs on this machine: a fixed scene
 of five objects and a table (no physics, no noise, meshes uploaded once), and per frame a lit
 colour pass, a flat NOCS pass (NOCS coordinates as vertex colours), a segmentation pass, and five
-PNGs encoded with OpenCV's defaults (colour, depth, clean depth, mask, NOCS). The generator's
-frames/s per core is printed as a share of the probe's frames/s (one process): with one worker
-that share is the generator's efficiency; with two workers it also shows how well two processes
-share the cores.
+PNGs encoded with OpenCV's defaults (colour, depth, clean depth, mask, NOCS).
+
+One worker is measured in turns with the probe in this process (a scene of the generator, then as
+many probe frames, and so on), so both see the same machine load, which drifts during a run on a
+shared machine. Two workers (``simdata.generate.run(workers=2)``) are compared with the probe run
+alone just before and just after.
 
 Shapes are generated (and their convex pieces built) once per worker process and cached, as in a
 real run; the first scenes of a run pay for that, so use several scenes.
@@ -31,6 +33,7 @@ import numpy as np  # noqa: E402
 from simdata.generate import GenerateConfig, run  # noqa: E402
 
 PROBE_CATEGORIES = ("bottle", "bowl", "can", "mug", "camera")
+STAGES = ("physics", "render", "noise", "write")
 
 
 def _probe_scene():
@@ -68,40 +71,88 @@ def _probe_scene():
     return g, nocs, seg, g.add(cam), nocs.add(cam)
 
 
-def ceiling_probe(frames: int) -> float:
-    """Frames/s of the probe (see the module docstring) at 640x480 in this process."""
-    import cv2
-    import pyrender
+class CeilingProbe:
+    """The probe's scene and renderer (see the module docstring), built once; :meth:`run` draws
+    and encodes frames and returns the seconds they took."""
 
-    from simdata.camera import look_at, opencv_to_opengl
+    def __init__(self):
+        import pyrender
 
-    g, nocs, seg, cam_g, cam_n = _probe_scene()
-    osr = pyrender.OffscreenRenderer(640, 480)
-    try:
-        def frame(i: int) -> None:
-            az = 2 * np.pi * i / max(frames, 1)
-            eye = np.array([0.8 * np.cos(az), 0.8 * np.sin(az), 0.6])
-            pose = opencv_to_opengl(look_at(eye, np.zeros(3)))
-            g.set_pose(cam_g, pose)
-            nocs.set_pose(cam_n, pose)
-            color, _ = osr.render(g, flags=pyrender.RenderFlags.RGBA)
-            coord, _ = osr.render(nocs, flags=pyrender.RenderFlags.FLAT)
-            labels, depth = osr.render(g, flags=pyrender.RenderFlags.SEG, seg_node_map=seg)
-            depth_mm = np.round(depth * 1000).astype(np.uint16)
-            for img in (color[..., :3], depth_mm, depth_mm, labels[..., 0], coord[..., :3]):
-                ok, _ = cv2.imencode(".png", np.ascontiguousarray(img))
-                assert ok
+        self.g, self.nocs, self.seg, self.cam_g, self.cam_n = _probe_scene()
+        self.osr = pyrender.OffscreenRenderer(640, 480)
+        self.count = 0
+        self.run(3)  # warm-up: shader compilation, uploads
 
-        for i in range(3):  # warm-up: shader compilation, uploads
-            frame(i)
+    def close(self) -> None:
+        self.osr.delete()
+
+    def run(self, frames: int) -> float:
         t0 = time.perf_counter()
-        for i in range(frames):
-            frame(i)
-        return frames / (time.perf_counter() - t0)
+        for _ in range(frames):
+            self._frame(self.count)
+            self.count += 1
+        return time.perf_counter() - t0
+
+    def _frame(self, i: int) -> None:
+        import cv2
+        import pyrender
+
+        from simdata.camera import look_at, opencv_to_opengl
+
+        g, nocs, osr = self.g, self.nocs, self.osr
+        az = 2 * np.pi * i / 40
+        eye = np.array([0.8 * np.cos(az), 0.8 * np.sin(az), 0.6])
+        pose = opencv_to_opengl(look_at(eye, np.zeros(3)))
+        g.set_pose(self.cam_g, pose)
+        nocs.set_pose(self.cam_n, pose)
+        color, _ = osr.render(g, flags=pyrender.RenderFlags.RGBA)
+        coord, _ = osr.render(nocs, flags=pyrender.RenderFlags.FLAT)
+        labels, depth = osr.render(g, flags=pyrender.RenderFlags.SEG, seg_node_map=self.seg)
+        depth_mm = np.round(depth * 1000).astype(np.uint16)
+        for img in (color[..., :3], depth_mm, depth_mm, labels[..., 0], coord[..., :3]):
+            ok, _ = cv2.imencode(".png", np.ascontiguousarray(img))
+            assert ok
+
+
+def ceiling_probe(frames: int) -> float:
+    """Frames/s of the probe at 640x480 in this process."""
+    probe = CeilingProbe()
+    try:
+        return frames / probe.run(frames)
     finally:
-        osr.delete()
+        probe.close()
 
 
+def interleaved_share(scenes: int, frames: int, config: GenerateConfig) -> tuple[float, float, dict]:
+    """(generator frames/s, probe frames/s, generator time per stage in s), one worker, measured in
+    turns in this process: one scene of the generator, then as many probe frames, and so on, so
+    that both see the same load (the machine's load drifts within a run)."""
+    from simdata.generate import generate_scene
+
+    probe = CeilingProbe()
+    gen_s = probe_s = 0.0
+    written = 0
+    stages = dict.fromkeys(STAGES, 0.0)
+    cache: dict = {}
+    try:
+        with tempfile.TemporaryDirectory() as d:
+            generate_scene(d, "train", scenes, 1, 1, config, cache)  # warm-up: GL context, shaders
+            for i in range(scenes):
+                t0 = time.perf_counter()
+                stats = generate_scene(d, "train", i, 0, frames, config, cache)
+                gen_s += time.perf_counter() - t0
+                written += stats["frames_written"]
+                for k in STAGES:
+                    stages[k] += stats[k]
+                probe_s += probe.run(frames)
+    finally:
+        probe.close()
+    return written / gen_s, scenes * frames / probe_s, stages
+
+
+def _stages(b: dict) -> str:
+    total = sum(b.values()) or 1.0
+    return ", ".join(f"{k} {v:.1f} s ({100 * v / total:.0f}%)" for k, v in b.items())
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", type=int, default=16)
@@ -111,18 +162,18 @@ def main() -> None:
     args = ap.parse_args()
     config = GenerateConfig.from_dict({"scene": {"shadows": args.shadows}})
     print(f"{args.scenes} scenes x {args.frames} frames, 640x480, shadows={'on' if args.shadows else 'off'}")
-    probe = ceiling_probe(args.probe_frames)
-    print(f"ceiling probe (5 objects + table; colour, NOCS and label passes; 5 PNGs; one process): {probe:.2f} frames/s")
-    for workers in (1, 2):
-        with tempfile.TemporaryDirectory() as d:
-            r = run(d, args.scenes, args.frames, seed=0, split="train", workers=workers, config=config, progress=False)
-        b = r["breakdown_s"]
-        total = sum(b.values()) or 1.0
-        parts = ", ".join(f"{k} {v:.1f} s ({100 * v / total:.0f}%)" for k, v in b.items())
-        per_core = r["fps"] / workers
-        print(f"workers={workers}: {r['frames_written']} frames in {r['wall_s']:.1f} s = {r['fps']:.2f} frames/s "
-              f"({per_core:.2f} per core = {100 * per_core / probe:.0f}% of the probe); {parts}")
-    print(f"probe again: {ceiling_probe(args.probe_frames):.2f} frames/s (the machine's load can drift during a run)")
+    gen, probe, stages = interleaved_share(args.scenes, args.frames, config)
+    print(f"workers=1, in turns with the ceiling probe (5 objects + table; colour, NOCS and label passes; "
+          f"5 PNGs): generator {gen:.2f} frames/s, probe {probe:.2f} frames/s: generator = {100 * gen / probe:.0f}% "
+          f"of the probe; {_stages(stages)}")
+    before = ceiling_probe(args.probe_frames)
+    with tempfile.TemporaryDirectory() as d:
+        r = run(d, args.scenes, args.frames, seed=0, split="train", workers=2, config=config, progress=False)
+    after = ceiling_probe(args.probe_frames)
+    per_core = r["fps"] / 2
+    print(f"workers=2: {r['frames_written']} frames in {r['wall_s']:.1f} s = {r['fps']:.2f} frames/s "
+          f"({per_core:.2f} per core = {100 * per_core / ((before + after) / 2):.0f}% of the probe, measured alone "
+          f"before and after: {before:.2f}, {after:.2f} frames/s); {_stages(r['breakdown_s'])}")
 
 
 if __name__ == "__main__":
