@@ -11,7 +11,7 @@
 #    50 steps (log.csv, curves.png), checkpoints every 50 steps;
 # 3. evaluation on the test split and packaging (scripts/ship_model.py) with the previous model's
 #    figures beside the new ones.
-# Environment: WORKERS (generation processes, default 2), THREADS (torch threads, default 2),
+# Environment: WORKERS (generation processes, default 2), THREADS (torch threads, default 1: on a machine shared with other jobs two OpenMP threads spin-wait on each other and run up to 10x slower),
 # STEPS (training steps of this stage, default 800), STAGE (run folder name, default D_cpu_s1).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -31,7 +31,7 @@ OUT="$RUNS/$STAGE"
 RESUME=(); [ -f "$OUT/last.pt" ] && RESUME=(--resume)
 "$PY" scripts/train.py --config configs/D_cpu.yaml --data "$DATA" --out "$OUT" \
     --init ssp_pose/checkpoints/ssp_pose_d_cpu.pt --val-data "$DATA" --val-every 50 --val-frames 60 \
-    --set train.epochs=4 --set "train.steps_per_epoch=$((STEPS / 4))" --seed 2 --threads "${THREADS:-2}" \
+    --set train.epochs=4 --set "train.steps_per_epoch=$((STEPS / 4))" --seed 2 --threads "${THREADS:-1}" \
     --ckpt-every 50 --no-progress "${RESUME[@]}"
 "$PY" scripts/eval.py --checkpoint ssp_pose/checkpoints/ssp_pose_d_cpu.pt --data "$DATA" --split test \
     --out "$RUNS/eval_previous"
