@@ -118,8 +118,9 @@ def make_env(cfg: RolloutConfig, category: str):
 
     import grasp_env  # noqa: F401  (registers the environment)
 
+    # pybullet's view of failures needs visual meshes (never freed by pybullet): only when asked
     return gym.make(ENV_ID, categories=(category,), num_objects=cfg.num_objects, image_width=cfg.image_width,
-                    image_height=cfg.image_height, render_mode="rgb_array")
+                    image_height=cfg.image_height, render_mode="rgb_array" if cfg.failure_images > 0 else None)
 
 
 def build_policy(cfg: RolloutConfig, policy_kwargs: dict):
@@ -150,7 +151,7 @@ def run_episode(env, policy, category: str, seed: int, policy_kwargs: dict | Non
         **errors, **dict(policy_kwargs or {}),
     }
     if image and not rec["success"]:
-        rec["_image_png"] = failure_image(obs, action, env.render(), rec)
+        rec["_image_png"] = failure_image(obs, action, env.render() if env.render_mode else None, rec)
     return rec
 
 

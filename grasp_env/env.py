@@ -72,7 +72,9 @@ class CategoryGraspEnv(gym.Env):
         split: simdata instance split (the estimator was trained on others: default ``"test"``).
         instances_per_category: objects come from seeds 0..N-1 of their category in the split.
         image_width, image_height: camera image size; the intrinsics are CAMERA25's scaled to it.
-        render_mode: None or ``"rgb_array"`` (:meth:`render` returns an (H, W, 3) uint8 view).
+        render_mode: None or ``"rgb_array"`` (:meth:`render` returns an (H, W, 3) uint8 view). The
+            view needs pybullet visual meshes, which pybullet never frees (about 0.25 MB a
+            1,400-face can per episode): watch with it, run long soaks and benchmarks without.
         control_mode: ``"grasp"`` or ``"ee_delta"``.
         max_attempts: grasp mode: grasps per episode before it is truncated.
         max_episode_steps: ee_delta mode: steps before the episode is truncated.
@@ -358,7 +360,7 @@ class CategoryGraspEnv(gym.Env):
             # The environment's contact dynamics (lighter damping than the scene sampler's).
             self._bodies[obj.instance_id] = self._world.add_shape(
                 obj.shape, T[:3, :3], T[:3, 3], friction=friction, spinning_friction=0.002, rolling_friction=0.0005,
-                restitution=0.05, linear_damping=0.04, angular_damping=0.1, visual=True)
+                restitution=0.05, linear_damping=0.04, angular_damping=0.1, visual=self.render_mode is not None)
         self._world.step(int(round(0.4 / self.dt)))
         objects = [SceneObject(o.shape, o.instance_id, self._pose(self._bodies[o.instance_id]))
                    for o in scene.objects]
