@@ -205,3 +205,25 @@ def test_handle_faces_from_the_sidecar_and_a_mug_facing_elsewhere(tmp_path):
     assert named.part_mask("handle").sum() == len(handle_faces)
     np.testing.assert_allclose(named.body_shift, found.body_shift, atol=1e-9)
     assert found.mesh.triangles_center[found.part_mask("handle"), 0].min() > 0
+
+
+def test_mix_draws_meshes_and_procedural_shapes(folder, pool):
+    """mix procedural:P: both kinds in the scenes; without mix only the folder's meshes; the
+    scene types and sampler are the ordinary ones."""
+    from simdata.scene import SceneConfig, sample_scene
+
+    base = dict(categories=("mug", "can"), num_objects=(3, 4), num_distractors=(0, 0), instances_per_category=2)
+    seen = {"mesh": 0, "procedural": 0}
+    cache: dict = {}
+    for seed in range(3):
+        scene = sample_scene(np.random.default_rng(seed), "train",
+                             SceneConfig(meshes=str(folder), mix="procedural:0.5", **base), cache)
+        for obj in scene.objects:
+            seen["mesh" if "-mesh-" in obj.shape.instance_id else "procedural"] += 1
+    assert seen["mesh"] > 0 and seen["procedural"] > 0
+    only = sample_scene(np.random.default_rng(0), "train", SceneConfig(meshes=str(folder), **base), cache)
+    assert only.objects and all("-mesh-" in o.shape.instance_id for o in only.objects)
+    with pytest.raises(ValueError, match="mix"):
+        SceneConfig(mix="procedural:0.5")
+    with pytest.raises(ValueError, match="no meshes of the categories"):
+        sample_scene(np.random.default_rng(0), "train", SceneConfig(meshes=str(folder), categories=("bowl",)))
