@@ -11,13 +11,16 @@ Public API::
                    center_xy=(0, 0)) -> body
         .add_shape(shape, rotation, position, friction=0.6, mass=None, ...) -> body
         .object_pose(body) -> (4, 4)   world pose of the body's metric NOCS frame
-        .set_object_pose(body, T)
+        .set_object_pose(body, T); .translate(body, delta_m)
+        .base_state(body) / .restore_base_state(body, state)   pybullet's raw COM pose, to undo moves
+        .com_frame(body) -> (4, 4)    inertial frame in the link (NOCS) frame
         .remove(body)
         .step(n=1); .settle(min_s, max_s, bodies=None) -> simulated s
         .speeds(body) -> (|v| m/s, |w| rad/s); .at_rest(body)
         .min_distance(a, b, distance=0.0) -> m; .in_contact(a, b, margin_m=0.0) -> bool
         .world_vertices(body) -> (V, 3) render-mesh vertices in the world
         .shapes                       {body: ShapeInstance} of the bodies added by add_shape
+        .tables                       bodies added by add_table
         .close()                      (also a context manager)
     mass_properties(shape, density=None) -> (mass kg, com (3,), inertia (3, 3))
     write_piece_files(shape, folder, prefix) -> [OBJ path per convex piece]
