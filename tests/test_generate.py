@@ -204,6 +204,11 @@ def _main():
     ("yaml_value", "num_objects"),
     ("yaml_syntax", "not valid YAML"),
     ("yaml_top", "unknown top-level"),
+    ("yaml_intrinsics", "intrinsics"),
+    ("yaml_nan", "camera_distance_m"),
+    ("yaml_noise", "hole_fraction"),
+    ("yaml_missing", "No such file"),
+    ("workers", "--workers"),
     ("meshes_missing", "--meshes"),
     ("meshes_category", "unknown category folder"),
     ("meshes_file", "bad sidecar JSON"),
@@ -226,9 +231,15 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, case,
         out = tmp_path / "file" / "sub"  # a folder cannot be made under a file (root ignores chmod)
         args[1] = str(out)
     elif case.startswith("yaml"):
-        cfg.write_text({"yaml_key": "scene:\n  num_objectz: 3\n", "yaml_value": "scene:\n  num_objects: [1, 9]\n",
-                        "yaml_syntax": "scene: [1,\n", "yaml_top": "scenes: {}\n"}[case])
+        if case != "yaml_missing":
+            cfg.write_text({"yaml_key": "scene:\n  num_objectz: 3\n", "yaml_value": "scene:\n  num_objects: [1, 9]\n",
+                            "yaml_syntax": "scene: [1,\n", "yaml_top": "scenes: {}\n",
+                            "yaml_intrinsics": "scene:\n  intrinsics: [1, 2]\n",
+                            "yaml_nan": "scene:\n  camera_distance_m: [.nan, 1]\n",
+                            "yaml_noise": "noise:\n  hole_fraction: 7\n"}[case])
         args += ["--config", str(cfg)]
+    elif case == "workers":
+        args += ["--workers", "0"]
     elif case == "meshes_missing":
         args += ["--meshes", str(meshes)]
     elif case == "meshes_category":
