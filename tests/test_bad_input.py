@@ -8,7 +8,6 @@ checkpoints that would run code - is answered by a one-line error naming the fil
 warning and a result without a pose where the issue allows skipping the item."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import pickle
@@ -28,16 +27,14 @@ from ssp_pose.config import Config
 from ssp_pose.evaluate import load_results
 from ssp_pose.infer import SHIPPED_CHECKPOINT, Predictor
 from ssp_pose.model import SSPPose
+from _scripts import load_script  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAME = ROOT / "tests" / "data" / "rgbd_frame"
 
 
 def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"{name}_script_bad", ROOT / "scripts" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(name, f"{name}_script_bad")
 
 
 predict_script = _load("predict")

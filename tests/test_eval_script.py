@@ -4,7 +4,6 @@ perturbed and external (SPD Mask R-CNN format) masks; scoring existing pickles (
 predictor scores 100); errors that name the file."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import pickle
 import shutil
@@ -19,6 +18,7 @@ from simdata.generate import GenerateConfig, run
 from ssp_pose.config import Config
 from ssp_pose.evaluate import evaluate, load_results
 from ssp_pose.model import SSPPose
+from _scripts import load_script  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"scene": {"image_width": 320, "image_height": 240, "intrinsics": [288.75, 288.75, 159.5, 119.5],
@@ -28,14 +28,7 @@ CLASSES = ("bottle", "bowl", "camera", "can", "laptop", "mug")
 FRAMES = ("0000", "0001")
 
 
-def _load_script():
-    spec = importlib.util.spec_from_file_location("eval_script", ROOT / "scripts" / "eval.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-eval_script = _load_script()
+eval_script = load_script("eval")
 
 
 @pytest.fixture(scope="module")
@@ -216,11 +209,7 @@ def test_errors_name_the_file(data, checkpoint, tmp_path, capsys):
 
 
 def test_ablation_table_prints_ours_beside_the_paper(tmp_path, capsys):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("ablation_table", ROOT / "scripts" / "ablation_table.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script("ablation_table")
     keys = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
     (tmp_path / "metrics.json").write_text(json.dumps({"mean": {k: 12.345 for k in keys}}))
     assert mod.main([f"A2={tmp_path}"]) == 0

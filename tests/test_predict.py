@@ -4,7 +4,6 @@ frame, the overlay, poses.pkl in the results interchange; the mask folder / .npy
 forms give the same poses; a one-pixel mask is kept without a pose; segment mode."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -15,6 +14,7 @@ import numpy as np
 import pytest
 
 from ssp_pose.evaluate import load_results
+from _scripts import load_script  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAME = ROOT / "tests" / "data" / "rgbd_frame"
@@ -22,14 +22,7 @@ CLASSES = ["can", "bowl", "camera"]
 TRUTH = json.loads((FRAME / "truth.json").read_text())
 
 
-def _load_script():
-    spec = importlib.util.spec_from_file_location("predict_script", ROOT / "scripts" / "predict.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-predict_script = _load_script()
+predict_script = load_script("predict")
 
 
 def run_predict(out: Path, **overrides) -> int:

@@ -4,12 +4,10 @@ self-contained report.html carry the same tables and figures, and report.html re
 Chromium with every image loaded (skipped, saying why, when Chromium is not installed)."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import re
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -18,6 +16,7 @@ import pytest
 
 from ssp_pose.evaluate import evaluate
 from ssp_pose.plots import draw_pose_overlay, plot_precision_curves
+from _scripts import load_script  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -27,11 +26,7 @@ NEEDS_CHROMIUM = pytest.mark.skipif(
 
 
 def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"{name}_script", ROOT / "scripts" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script(name)
 
 
 demo = _load("demo")

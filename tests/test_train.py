@@ -9,7 +9,6 @@ one torch thread (the CPU is shared; more threads only contend).
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import math
 import os
@@ -28,11 +27,10 @@ from simdata.dataset import MixedSampler, PoseDataset, collate
 from simdata.prior import load_prior
 from ssp_pose.model import SSPPose
 from ssp_pose.train import EpochBatchSampler, build_optimizer, load_config, subsample_prior
+from _scripts import load_script  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("scripts_train", REPO / "scripts" / "train.py")
-train_cli = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(train_cli)
+train_cli = load_script("train", "scripts_train")
 
 TINY = REPO / "configs" / "tiny.yaml"
 # Small enough for ~0.3 s a step on one core: 128 observed points, 256 prior points.
