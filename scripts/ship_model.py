@@ -31,10 +31,16 @@ from simdata.utils.atomic import atomic_save, atomic_write_text
 METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
 
 
-def training_data_stats(root: Path, split: str = "train") -> dict:
-    """Frames, labelled object observations and distinct shapes of a generated split."""
+def training_data_stats(root: Path, split: str = "train", instances: int | None = None) -> dict:
+    """Frames, labelled object observations and distinct shapes of a generated split.
+
+    ``instances``: the count the run recorded (``run.json``); a split that has grown since (a
+    generation still running when training started) is counted only up to the frames that
+    held them, its list being in generation order."""
     frames, observations, models = 0, 0, set()
     for entry in nocs_io.read_list(root / "CAMERA" / f"{split}_list.txt"):
+        if instances is not None and observations >= instances:
+            break
         label = nocs_io.read_label(root / "CAMERA" / f"{entry}_label.pkl")
         frames += 1
         observations += len(label["class_ids"])
@@ -115,7 +121,8 @@ def main(argv=None) -> None:
         atomic_save(out / "curves.png", lambda f: f.write(curves.read_bytes()))
 
     metrics = json.loads((ev / "metrics.json").read_text())
-    stats = training_data_stats(data)
+    recorded = json.loads((run / "run.json").read_text()).get("instances")
+    stats = training_data_stats(data, instances=recorded[0] if recorded else None)
     test_meta = Path(metrics["data"]) / "meta.json"  # the set eval.py scored
     test = json.loads(test_meta.read_text())["splits"].get(metrics["split"], {}) if test_meta.exists() else {}
     n_params = sum(v.numel() for v in ckpt["model"].values())
