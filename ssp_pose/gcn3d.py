@@ -101,8 +101,11 @@ class _NeighbourMax(torch.autograd.Function):
 
 def neighbour_max(dirs, support_dirs, support, neighbor_index):
     """(B, N, K, 3), (3, SC), (B, N_src, SC) or None, (B, N, K) -> (B, N, SC); see
-    :class:`_NeighbourMax`. Falls back to plain autograd when ``dirs`` needs a gradient."""
-    if dirs.requires_grad:
+    :class:`_NeighbourMax`. The plain expression when ``dirs`` needs a gradient or when no
+    gradient is needed at all (inference)."""
+    needs_grad = torch.is_grad_enabled() and (support_dirs.requires_grad or
+                                              (support is not None and support.requires_grad))
+    if dirs.requires_grad or not needs_grad:  # plain autograd, or inference (nothing to save)
         theta = F.relu(dirs @ support_dirs)
         act = theta if support is None else theta * indexing_neighbor(support, neighbor_index)
         return act.max(dim=2).values
