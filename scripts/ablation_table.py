@@ -2,10 +2,13 @@
 the paper's REAL275 rows (different data: real images, Mask R-CNN masks, 150 GPU epochs).
 
     python scripts/ablation_table.py A1=out/eval_A1 A2=out/eval_A2 D=out/eval_D
+    python scripts/ablation_table.py A1=out/eval_A1_s1,out/eval_A1_s2 D=out/eval_D_s1,out/eval_D_s2
 
-Each ``ROW=DIR`` names a row of Table II and an evaluation folder holding ``metrics.json``; the
-switches (Direct, Prior, ...) are read from the row name's config, ``configs/<ROW>_cpu.yaml`` or
-``configs/<ROW>.yaml``.
+Each ``ROW=DIR[,DIR...]`` names a row of Table II and one evaluation folder (``metrics.json``) per
+training seed; with several seeds a cell is ``mean ± spread``, the spread being half the range over
+the seeds (for two seeds: half their difference), so a gap between two rows is worth a claim only
+where it exceeds both rows' spreads. The switches (Direct, Prior, ...) are read from the row name's
+config, ``configs/<ROW>_cpu.yaml`` or ``configs/<ROW>.yaml``.
 """
 from __future__ import annotations
 
@@ -43,9 +46,25 @@ def switches(row: str) -> str:
     raise SystemExit(f"error: no configs/{row}_cpu.yaml or configs/{row}.yaml for row {row!r}")
 
 
+def read_mean(folder: str) -> dict:
+    path = Path(folder) / "metrics.json"
+    try:
+        return json.loads(path.read_text())["mean"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"error: {path}: cannot read the mean metrics ({e})")
+
+
+def cell(values: list[float]) -> str:
+    """``12.3`` for one seed, ``12.3 ± 0.4`` (mean ± half the range) for several."""
+    mean = sum(values) / len(values)
+    if len(values) == 1:
+        return f"{mean:.1f}"
+    return f"{mean:.1f} ± {(max(values) - min(values)) / 2:.1f}"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("rows", nargs="+", metavar="ROW=DIR")
+    ap.add_argument("rows", nargs="+", metavar="ROW=DIR[,DIR...]")
     args = ap.parse_args(argv)
     lines = ["| row | Direct | Prior | Sym. L | Sym. recon | Removal | " + " | ".join(HEAD) + " |",
              "|---" * (6 + len(HEAD)) + "|"]
@@ -53,14 +72,17 @@ def main(argv=None) -> int:
         row, sep, folder = spec.partition("=")
         if not sep:
             raise SystemExit(f"error: {spec!r}: expected ROW=DIR")
-        path = Path(folder) / "metrics.json"
+        folders = [f for f in folder.split(",") if f]
+        if not folders:
+            raise SystemExit(f"error: {spec!r}: no evaluation folder after '='")
+        means = [read_mean(f) for f in folders]
         try:
-            mean = json.loads(path.read_text())["mean"]
-        except (OSError, ValueError, KeyError) as e:
-            raise SystemExit(f"error: {path}: cannot read the mean metrics ({e})")
-        ours = " | ".join(f"{mean[k]:.1f}" for k in KEYS)
+            ours = " | ".join(cell([float(m[k]) for m in means]) for k in KEYS)
+        except (KeyError, TypeError, ValueError) as e:
+            raise SystemExit(f"error: {spec}: a metrics.json lacks the metric {e}")
         flags = switches(row)
-        lines.append(f"| **{row}** ours | {flags} | {ours} |")
+        seeds = f" ({len(folders)} seeds)" if len(folders) > 1 else ""
+        lines.append(f"| **{row}** ours{seeds} | {flags} | {ours} |")
         if row in PAPER_TABLE_II:
             paper = " | ".join(f"{v:.1f}" for v in PAPER_TABLE_II[row])
             lines.append(f"| {row} paper (REAL275) | {flags} | {paper} |")

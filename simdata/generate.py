@@ -293,8 +293,8 @@ def write_dataset_meta(root: Path, split: str, run: dict[str, Any]) -> None:
 
 def finalize(root: Path, split: str, num_scenes: int, frames: int,
              config: GenerateConfig | None = None) -> dict[str, int]:
-    """Write the list file, model-point pickle and mug_meta from the complete frames of ``split``
-    (``config`` names the meshes folder whose models the frames may hold)."""
+    """Write the model-point pickle, mug_meta and, last, the list file from the complete frames of
+    ``split`` (``config`` names the meshes folder whose models the frames may hold)."""
     from simdata.prior import instance_points
 
     entries, model_ids = [], set()
@@ -305,7 +305,6 @@ def finalize(root: Path, split: str, num_scenes: int, frames: int,
                 raise RuntimeError(f"frame {d}/{f:04d} is incomplete: run again with --resume")
             entries.append(nocs_io.frame_entry(split, s, f))
             model_ids.update(m.model_id for m in nocs_io.read_meta(d / f"{f:04d}_meta.txt") if m.class_id)
-    nocs_io.write_list(root / "CAMERA" / f"{split}_list.txt", entries)
     points, mug_meta = {}, {}
     known = {s.instance_id: s for s in _SHAPE_CACHE.values()}  # this process's shapes (one worker)
     for items in (mesh_pool(config.scene, split) or {}).values() if config else ():
@@ -318,6 +317,9 @@ def finalize(root: Path, split: str, num_scenes: int, frames: int,
     nocs_io.write_model_points(root / "obj_models" / f"camera_{split}.pkl", points)
     if mug_meta:
         nocs_io.write_mug_meta(root / "obj_models" / "mug_meta.pkl", mug_meta)
+    # The list last: a reader of a set still being extended (--resume) never sees a frame whose
+    # models the pickle does not hold yet.
+    nocs_io.write_list(root / "CAMERA" / f"{split}_list.txt", entries)
     return {"frames": len(entries), "models": len(points)}
 
 

@@ -54,61 +54,106 @@ def get_neighbor_direction_norm(vertices: torch.Tensor, neighbor_index: torch.Te
     return F.normalize(neighbors - vertices.unsqueeze(2), dim=-1, eps=1e-12)
 
 
+#: Rows (points) per block of the neighbour max: a block's (rows, K, S*C) intermediates stay in
+#: cache (512 rows x 10 x 224 floats = 4.6 MB), 2.7x faster on CPU than whole-batch passes.
+_BLOCK_ROWS = 512
+
+
+def _blocked_neighbour_max(dirs, support_dirs, support, neighbor_index, keep: bool):
+    """``max_k relu(dirs @ support_dirs) * support[neighbour_k]`` over blocks of points.
+
+    Args: dirs (B, N, K, 3), support_dirs (3, SC), support (B, N_src, SC) or None (all ones),
+    neighbor_index (B, N, K) into the N_src points; ``keep``: also return what the backward
+    needs. Returns values (B, N, SC) and, with ``keep``, the arg-max neighbour (B*N, SC), the
+    ReLU factor there (B*N, SC) and, with a support, the flat source row (B*N, SC, into
+    B*N_src) and the support value there (B*N, SC). No gradient flows through this function.
+    """
+    b, n, k, _ = dirs.shape
+    sc = support_dirs.shape[1]
+    rows = b * n
+    d = dirs.reshape(rows, k, 3)
+    values = dirs.new_empty(rows, sc)
+    arg = torch.empty(rows, sc, dtype=torch.long, device=dirs.device) if keep else None
+    theta_sel = dirs.new_empty(rows, sc) if keep else None
+    if support is not None:
+        n_src = support.shape[1]
+        flat_idx = (neighbor_index + torch.arange(b, device=dirs.device).view(b, 1, 1) * n_src).reshape(rows, k)
+        sup = support.reshape(b * n_src, sc)
+    for i in range(0, rows, _BLOCK_ROWS):
+        j = min(rows, i + _BLOCK_ROWS)
+        theta = torch.relu_(d[i:j] @ support_dirs)  # (r, K, SC)
+        act = theta if support is None else theta * sup[flat_idx[i:j]]
+        if keep:
+            torch.max(act, dim=1, out=(values[i:j], arg[i:j]))
+            theta_sel[i:j] = theta.gather(1, arg[i:j].unsqueeze(1)).squeeze(1)
+        else:
+            values[i:j] = act.amax(dim=1)
+    values = values.view(b, n, sc)
+    if not keep:
+        return values, None, None, None, None
+    if support is None:
+        return values, arg, theta_sel, None, None
+    src = flat_idx.gather(1, arg)  # (B*N, SC) flat source rows
+    return values, arg, theta_sel, src, sup.gather(0, src)
+
+
 class _NeighbourMax(torch.autograd.Function):
     """``max_k relu(dirs @ support_dirs) * support[neighbour_k]`` with a sparse backward.
 
-    Forward as the plain expression (B, N, K, S*C) -> (B, N, S*C). Autograd's backward of that
-    expression fills, multiplies and thresholds full (B, N, K, S*C) tensors, though only the
-    arg-max neighbour of each output receives a gradient; this backward works at the arg-max
-    only (gathered (B, N, S*C) values), the same gradients. ``dirs`` (unit neighbour directions
-    of fixed points) takes no gradient; ``support`` None means all ones (the surface layer).
+    (B, N, K, 3), (3, SC), (B, N_src, SC) or None, (B, N, K) -> (B, N, SC). Autograd's backward of
+    the plain expression fills, multiplies and thresholds full (B, N, K, S*C) tensors, though only
+    the arg-max neighbour of each output receives a gradient; this backward works at the arg-max
+    only (gathered (B, N, S*C) values), the same gradients; the forward runs over blocks of points
+    (:func:`_blocked_neighbour_max`). ``dirs`` (unit neighbour directions of fixed points) takes
+    no gradient; ``support`` None means all ones (the surface layer).
     """
 
     @staticmethod
     def forward(ctx, dirs, support_dirs, support, neighbor_index):
-        theta = F.relu(dirs @ support_dirs)  # (B, N, K, SC)
-        act = theta if support is None else theta * indexing_neighbor(support, neighbor_index)
-        values, arg = act.max(dim=2)  # (B, N, SC)
-        theta_sel = theta.gather(2, arg.unsqueeze(2)).squeeze(2)
+        values, arg, theta_sel, src, sup_sel = _blocked_neighbour_max(
+            dirs, support_dirs, support, neighbor_index, keep=True)
         ctx.has_support = support is not None
         if support is not None:
-            # neighbour point of each arg-max entry: (B, N, SC) indices into the N_src points
-            src_index = neighbor_index.unsqueeze(-1).expand(*neighbor_index.shape, arg.shape[-1]) \
-                .gather(2, arg.unsqueeze(2)).squeeze(2)
-            sup_sel = support.gather(1, src_index)
-            ctx.n_src = support.shape[1]
-            ctx.save_for_backward(dirs, arg, theta_sel, sup_sel, src_index)
+            ctx.src_shape = support.shape
+            ctx.save_for_backward(dirs, arg, theta_sel, sup_sel, src)
         else:
             ctx.save_for_backward(dirs, arg, theta_sel)
         return values
 
     @staticmethod
     def backward(ctx, grad):
+        b, n, k, _ = ctx.saved_tensors[0].shape
+        grad = grad.reshape(b * n, -1)
         if ctx.has_support:
-            dirs, arg, theta_sel, sup_sel, src_index = ctx.saved_tensors
+            dirs, arg, theta_sel, sup_sel, src = ctx.saved_tensors
             g_theta = grad * sup_sel * (theta_sel > 0)
-            g_support = torch.zeros(grad.shape[0], ctx.n_src, grad.shape[2], dtype=grad.dtype,
-                                    device=grad.device).scatter_add_(1, src_index, grad * theta_sel)
+            bs, n_src, sc = ctx.src_shape
+            g_support = torch.zeros(bs * n_src, sc, dtype=grad.dtype, device=grad.device) \
+                .scatter_add_(0, src, grad * theta_sel).view(bs, n_src, sc)
         else:
             dirs, arg, theta_sel = ctx.saved_tensors
             g_theta = grad * (theta_sel > 0)
             g_support = None
-        b, n, k, _ = dirs.shape
-        dirs_sel = dirs.transpose(2, 3).gather(3, arg.unsqueeze(2).expand(b, n, 3, arg.shape[-1]))
-        g_dirs = torch.einsum("bnds,bns->ds", dirs_sel, g_theta)
+        dirs_sel = dirs.reshape(b * n, k, 3).transpose(1, 2).gather(2, arg.unsqueeze(1).expand(-1, 3, -1))
+        # sum over rows of dirs_sel[r, d, s] * g_theta[r, s]: an elementwise product and a
+        # reduction (einsum makes it a bmm batched over the S*C columns, with a copy per column:
+        # 10x slower on CPU)
+        g_dirs = (dirs_sel * g_theta.unsqueeze(1)).sum(dim=0)
         return None, g_dirs, g_support, None
 
 
 def neighbour_max(dirs, support_dirs, support, neighbor_index):
     """(B, N, K, 3), (3, SC), (B, N_src, SC) or None, (B, N, K) -> (B, N, SC); see
-    :class:`_NeighbourMax`. The plain expression when ``dirs`` needs a gradient or when no
-    gradient is needed at all (inference)."""
-    needs_grad = torch.is_grad_enabled() and (support_dirs.requires_grad or
-                                              (support is not None and support.requires_grad))
-    if dirs.requires_grad or not needs_grad:  # plain autograd, or inference (nothing to save)
+    :class:`_NeighbourMax`. Plain autograd when ``dirs`` needs a gradient; without any gradient
+    (inference) the blocked forward alone."""
+    if dirs.requires_grad:
         theta = F.relu(dirs @ support_dirs)
         act = theta if support is None else theta * indexing_neighbor(support, neighbor_index)
         return act.max(dim=2).values
+    needs_grad = torch.is_grad_enabled() and (support_dirs.requires_grad or
+                                              (support is not None and support.requires_grad))
+    if not needs_grad:
+        return _blocked_neighbour_max(dirs, support_dirs, support, neighbor_index, keep=False)[0]
     return _NeighbourMax.apply(dirs, support_dirs, support, neighbor_index)
 
 
@@ -179,14 +224,19 @@ class PoolLayer(nn.Module):
 
     def forward(self, vertices: torch.Tensor, features: torch.Tensor):
         n = vertices.shape[1]
-        idx = get_neighbor_index(vertices, self.neighbor_num)
-        pooled = indexing_neighbor(features, idx).max(dim=2).values
+        if self.neighbor_num >= n:
+            raise ValueError(f"neighbor_num={self.neighbor_num} needs more than {n} points")
         keep = n // self.pooling_rate
         if self.training:
             sample = torch.randperm(n, device=vertices.device)[:keep]
         else:
             sample = torch.arange(0, keep * self.pooling_rate, self.pooling_rate, device=vertices.device)
-        return vertices[:, sample], pooled[:, sample]
+        kept = vertices[:, sample]
+        # Neighbours of the kept points only (the others' maxima would be thrown away); each kept
+        # point comes first among its own neighbours at distance 0 and is left out, as in
+        # get_neighbor_index.
+        idx = torch.cdist(kept, vertices).topk(self.neighbor_num + 1, dim=-1, largest=False).indices[:, :, 1:]
+        return kept, indexing_neighbor(features, idx).max(dim=2).values
 
 
 class GCN3DEncoder(nn.Module):

@@ -218,3 +218,17 @@ def test_ablation_table_prints_ours_beside_the_paper(tmp_path, capsys):
     assert out[3].startswith("| A2 paper (REAL275) |") and "81.1 | 48.3 | 10.6 | 19.8 | 55.9 | 59.3" in out[3]
     with pytest.raises(SystemExit, match="metrics.json"):
         mod.main([f"A1={tmp_path / 'none'}"])
+
+
+def test_ablation_table_gives_mean_and_spread_over_seeds(tmp_path, capsys):
+    mod = load_script("ablation_table")
+    keys = ("IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg5cm", "10deg10cm")
+    for seed, value in ((1, 10.0), (2, 13.0)):
+        (tmp_path / f"s{seed}").mkdir()
+        (tmp_path / f"s{seed}" / "metrics.json").write_text(json.dumps({"mean": {k: value for k in keys}}))
+    assert mod.main([f"D={tmp_path / 's1'},{tmp_path / 's2'}"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[2] == "| **D** ours (2 seeds) | ✓ | ✓ | ✓ | ✓ | ✓ | " + " | ".join(["11.5 ± 1.5"] * 6) + " |"
+    with pytest.raises(SystemExit, match="lacks the metric"):
+        (tmp_path / "s2" / "metrics.json").write_text(json.dumps({"mean": {"IoU50": 1.0}}))
+        mod.main([f"D={tmp_path / 's1'},{tmp_path / 's2'}"])

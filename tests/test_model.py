@@ -124,11 +124,17 @@ def test_neighbor_index_matches_brute_force():
             assert set(idx[b, i].tolist()) == ref
 
 
-def test_neighbour_max_backward_matches_autograd():
-    """The 3D-GCN's neighbour max with its arg-max-only backward: the same values and gradients
-    as autograd through the plain expression (with and without a support feature)."""
+@pytest.mark.parametrize("block_rows", [512, 7])
+def test_neighbour_max_backward_matches_autograd(block_rows, monkeypatch):
+    """The 3D-GCN's neighbour max with its blocked forward and arg-max-only backward: the same
+    values and gradients as autograd through the plain expression (with and without a support
+    feature; one block and several blocks, the last one short), and the same values without
+    gradients (inference)."""
     import torch.nn.functional as F
+    from ssp_pose import gcn3d
     from ssp_pose.gcn3d import get_neighbor_direction_norm, indexing_neighbor, neighbour_max
+
+    monkeypatch.setattr(gcn3d, "_BLOCK_ROWS", block_rows)
 
     g = torch.Generator().manual_seed(3)
     v = torch.randn(2, 40, 3, generator=g, dtype=torch.float64)
@@ -141,6 +147,8 @@ def test_neighbour_max_backward_matches_autograd():
         theta = F.relu(dirs @ D)
         ref = (theta if support is None else theta * indexing_neighbor(support, idx)).max(dim=2).values
         torch.testing.assert_close(out, ref, rtol=0, atol=0)
+        with torch.no_grad():
+            torch.testing.assert_close(neighbour_max(dirs, D, support, idx), ref, rtol=0, atol=0)
         wrt = [D] + ([sup] if support is not None else [])
         w = torch.randn(out.shape, generator=g, dtype=torch.float64)
         for a, r in zip(torch.autograd.grad(out, wrt, w), torch.autograd.grad(ref, wrt, w)):
@@ -380,3 +388,27 @@ def test_config_yaml_round_trip_and_validation(tmp_path):
     assert dataclasses.replace(tr, warmup_steps=0).lr_factor(0) == 1.0
     mid = int(0.72 * total + 0.5 * (0.28 * total))
     assert abs(tr.lr_factor(mid) - 0.5) < 1e-3 and tr.lr_factor(total) == 0.0
+
+
+def test_pool_layer_matches_pooling_every_point_then_sampling():
+    """PoolLayer searches neighbours for the kept points only: the same output as max-pooling
+    every point over its neighbours and then keeping 1/rate of them (train: the same random
+    draw; eval: strided), and the same gradients."""
+    from ssp_pose.gcn3d import PoolLayer, indexing_neighbor
+
+    g = torch.Generator().manual_seed(5)
+    v = torch.rand(3, 64, 3, generator=g, dtype=torch.float64)
+    f = torch.randn(3, 64, 9, generator=g, dtype=torch.float64, requires_grad=True)
+    pool = PoolLayer(4, 4)
+    for training in (True, False):
+        pool.train(training)
+        torch.manual_seed(7)
+        kept, pooled = pool(v, f)
+        torch.manual_seed(7)
+        full = indexing_neighbor(f, get_neighbor_index(v, 4)).max(dim=2).values
+        sample = torch.randperm(64)[:16] if training else torch.arange(0, 64, 4)
+        torch.testing.assert_close(kept, v[:, sample], rtol=0, atol=0)
+        torch.testing.assert_close(pooled, full[:, sample], rtol=0, atol=0)
+        w = torch.randn(pooled.shape, generator=g, dtype=torch.float64)
+        torch.testing.assert_close(torch.autograd.grad(pooled, f, w)[0],
+                                   torch.autograd.grad(full[:, sample], f, w)[0])
