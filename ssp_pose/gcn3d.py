@@ -54,8 +54,9 @@ def get_neighbor_direction_norm(vertices: torch.Tensor, neighbor_index: torch.Te
     return F.normalize(neighbors - vertices.unsqueeze(2), dim=-1, eps=1e-12)
 
 
-#: Rows (points) per block of the neighbour max: a block's (rows, K, S*C) intermediates stay in
-#: cache (512 rows x 10 x 224 floats = 4.6 MB), 2.7x faster on CPU than whole-batch passes.
+#: Rows (points) per block of the neighbour max on CPU: a block's (rows, K, S*C) intermediates stay
+#: in cache (512 rows x 10 x 224 floats = 4.6 MB), 2.7x faster than whole-batch passes. On a GPU
+#: the whole batch is one block (one kernel per op).
 _BLOCK_ROWS = 512
 
 
@@ -79,8 +80,9 @@ def _blocked_neighbour_max(dirs, support_dirs, support, neighbor_index, keep: bo
         n_src = support.shape[1]
         flat_idx = (neighbor_index + torch.arange(b, device=dirs.device).view(b, 1, 1) * n_src).reshape(rows, k)
         sup = support.reshape(b * n_src, sc)
-    for i in range(0, rows, _BLOCK_ROWS):
-        j = min(rows, i + _BLOCK_ROWS)
+    block = _BLOCK_ROWS if dirs.device.type == "cpu" else rows
+    for i in range(0, rows, block):
+        j = min(rows, i + block)
         theta = torch.relu_(d[i:j] @ support_dirs)  # (r, K, SC)
         act = theta if support is None else theta * sup[flat_idx[i:j]]
         if keep:
