@@ -21,14 +21,16 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 
-def get_neighbor_index(vertices: torch.Tensor, neighbor_num: int) -> torch.Tensor:
+def get_neighbor_index(vertices: torch.Tensor, neighbor_num: int,
+                       query: torch.Tensor | None = None) -> torch.Tensor:
     """Indices of each point's ``neighbor_num`` nearest neighbours, itself excluded.
 
-    Args: vertices (B, N, 3). Returns: (B, N, K) int64.
+    Args: vertices (B, N, 3); query (B, M, 3), points taken from ``vertices`` whose neighbours
+    are wanted (default: all of them). Returns: (B, M, K) int64 into the N vertices.
     """
     if neighbor_num >= vertices.shape[1]:
         raise ValueError(f"neighbor_num={neighbor_num} needs more than {vertices.shape[1]} points")
-    dist = torch.cdist(vertices, vertices)  # (B, N, N)
+    dist = torch.cdist(vertices if query is None else query, vertices)  # (B, M, N)
     # The point itself is at distance 0 and comes first; duplicates may swap with it, harmlessly.
     return dist.topk(neighbor_num + 1, dim=-1, largest=False).indices[:, :, 1:]
 
@@ -124,16 +126,17 @@ class _NeighbourMax(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
-        b, n, k, _ = ctx.saved_tensors[0].shape
+        saved = ctx.saved_tensors
+        dirs, arg, theta_sel = saved[:3]
+        b, n, k, _ = dirs.shape
         grad = grad.reshape(b * n, -1)
         if ctx.has_support:
-            dirs, arg, theta_sel, sup_sel, src = ctx.saved_tensors
+            sup_sel, src = saved[3:]
             g_theta = grad * sup_sel * (theta_sel > 0)
             bs, n_src, sc = ctx.src_shape
             g_support = torch.zeros(bs * n_src, sc, dtype=grad.dtype, device=grad.device) \
                 .scatter_add_(0, src, grad * theta_sel).view(bs, n_src, sc)
         else:
-            dirs, arg, theta_sel = ctx.saved_tensors
             g_theta = grad * (theta_sel > 0)
             g_support = None
         dirs_sel = dirs.reshape(b * n, k, 3).transpose(1, 2).gather(2, arg.unsqueeze(1).expand(-1, 3, -1))
@@ -226,18 +229,14 @@ class PoolLayer(nn.Module):
 
     def forward(self, vertices: torch.Tensor, features: torch.Tensor):
         n = vertices.shape[1]
-        if self.neighbor_num >= n:
-            raise ValueError(f"neighbor_num={self.neighbor_num} needs more than {n} points")
         keep = n // self.pooling_rate
         if self.training:
             sample = torch.randperm(n, device=vertices.device)[:keep]
         else:
             sample = torch.arange(0, keep * self.pooling_rate, self.pooling_rate, device=vertices.device)
         kept = vertices[:, sample]
-        # Neighbours of the kept points only (the others' maxima would be thrown away); each kept
-        # point comes first among its own neighbours at distance 0 and is left out, as in
-        # get_neighbor_index.
-        idx = torch.cdist(kept, vertices).topk(self.neighbor_num + 1, dim=-1, largest=False).indices[:, :, 1:]
+        # Neighbours of the kept points only (the others' maxima would be thrown away).
+        idx = get_neighbor_index(vertices, self.neighbor_num, query=kept)
         return kept, indexing_neighbor(features, idx).max(dim=2).values
 
 
