@@ -56,10 +56,22 @@ def get_neighbor_direction_norm(vertices: torch.Tensor, neighbor_index: torch.Te
     return F.normalize(neighbors - vertices.unsqueeze(2), dim=-1, eps=1e-12)
 
 
-#: Rows (points) per block of the neighbour max on CPU: a block's (rows, K, S*C) intermediates stay
+#: Rows (points) per block of the neighbour max on CPU: a block's (K, rows, S*C) intermediates stay
 #: in cache (512 rows x 10 x 224 floats = 4.6 MB), 2.7x faster than whole-batch passes. On a GPU
 #: the whole batch is one block (one kernel per op).
 _BLOCK_ROWS = 512
+
+
+def _first_argmax0(act: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """Index of the first maximum along dim 0 of ``act`` (K, R, SC), given ``values`` = its max.
+
+    ``torch.max(dim=...)`` with indices runs 12-18x slower than ``amax`` on this CPU; an equality
+    mask weighted K, K-1, ..., 1 (uint8) and a second ``amax`` find the same first index in a
+    third of its time. Returns (R, SC) int64.
+    """
+    k = act.shape[0]
+    weights = torch.arange(k, 0, -1, dtype=torch.uint8, device=act.device).view(k, 1, 1)
+    return k - (act == values).to(torch.uint8).mul_(weights).amax(0).long()
 
 
 def _blocked_neighbour_max(dirs, support_dirs, support, neighbor_index, keep: bool):
@@ -67,31 +79,35 @@ def _blocked_neighbour_max(dirs, support_dirs, support, neighbor_index, keep: bo
 
     Args: dirs (B, N, K, 3), support_dirs (3, SC), support (B, N_src, SC) or None (all ones),
     neighbor_index (B, N, K) into the N_src points; ``keep``: also return what the backward
-    needs. Returns values (B, N, SC) and, with ``keep``, the arg-max neighbour (B*N, SC), the
-    ReLU factor there (B*N, SC) and, with a support, the flat source row (B*N, SC, into
-    B*N_src) and the support value there (B*N, SC). No gradient flows through this function.
+    needs. Returns values (B, N, SC) and, with ``keep``, the arg-max neighbour (B*N, SC; the
+    first one on ties, as ``torch.max``), the ReLU factor there (B*N, SC) and, with a support,
+    the flat source row (B*N, SC, into B*N_src) and the support value there (B*N, SC). Blocks
+    are laid out neighbour-major, (K, rows, SC), so that the reductions over the neighbours run
+    over the outermost dimension (vectorised along the rows). No gradient flows through here.
     """
     b, n, k, _ = dirs.shape
+    if k > 255:
+        raise ValueError(f"neighbour max over {k} neighbours: at most 255 supported")
     sc = support_dirs.shape[1]
     rows = b * n
-    d = dirs.reshape(rows, k, 3)
+    d = dirs.reshape(rows, k, 3).transpose(0, 1)  # (K, rows, 3), a view
     values = dirs.new_empty(rows, sc)
     arg = torch.empty(rows, sc, dtype=torch.long, device=dirs.device) if keep else None
     theta_sel = dirs.new_empty(rows, sc) if keep else None
     if support is not None:
         n_src = support.shape[1]
         flat_idx = (neighbor_index + torch.arange(b, device=dirs.device).view(b, 1, 1) * n_src).reshape(rows, k)
+        flat_idx_t = flat_idx.t()  # (K, rows)
         sup = support.reshape(b * n_src, sc)
     block = _BLOCK_ROWS if dirs.device.type == "cpu" else rows
     for i in range(0, rows, block):
         j = min(rows, i + block)
-        theta = torch.relu_(d[i:j] @ support_dirs)  # (r, K, SC)
-        act = theta if support is None else theta * sup[flat_idx[i:j]]
+        theta = torch.relu_(d[:, i:j] @ support_dirs)  # (K, r, SC)
+        act = theta if support is None else theta * sup[flat_idx_t[:, i:j]]
+        torch.amax(act, dim=0, out=values[i:j])
         if keep:
-            torch.max(act, dim=1, out=(values[i:j], arg[i:j]))
-            theta_sel[i:j] = theta.gather(1, arg[i:j].unsqueeze(1)).squeeze(1)
-        else:
-            values[i:j] = act.amax(dim=1)
+            arg[i:j] = _first_argmax0(act, values[i:j])
+            theta_sel[i:j] = theta.gather(0, arg[i:j].unsqueeze(0)).squeeze(0)
     values = values.view(b, n, sc)
     if not keep:
         return values, None, None, None, None
