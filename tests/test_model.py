@@ -156,6 +156,17 @@ def test_neighbour_max_backward_matches_autograd(block_rows, monkeypatch):
     assert torch.autograd.gradcheck(lambda d, s: neighbour_max(dirs, d, s, idx), (D, sup))
 
 
+def test_first_argmax_matches_torch_max_on_ties():
+    """The neighbour max's arg-max (equality mask, no torch.max with indices) picks the first of
+    tied neighbours, as torch.max does, so gradients go to the same source rows."""
+    from ssp_pose.gcn3d import _first_argmax0
+
+    g = torch.Generator().manual_seed(5)
+    act = torch.randint(0, 3, (10, 64, 24), generator=g).float()  # many ties
+    values, ref = act.max(dim=0)
+    assert torch.equal(_first_argmax0(act, values), ref)
+
+
 def test_encoder_is_shift_and_scale_insensitive():
     torch.manual_seed(0)
     enc = GCN3DEncoder((8, 8, 16, 16, 32)).double().eval()
