@@ -58,6 +58,8 @@ class RolloutConfig:
     #: sweep points (degrees, cm)
     sweep_rot_deg: tuple[float, ...] = SWEEP_ROT_DEG
     sweep_trans_cm: tuple[float, ...] = SWEEP_TRANS_CM
+    #: the camera's depth as a sensor measures it (the env's ``depth_noise``); False: exact depth
+    depth_noise: bool = True
 
 
 # ---- pose errors and intervals ------------------------------------------------------------------
@@ -120,7 +122,8 @@ def make_env(cfg: RolloutConfig, category: str):
 
     # pybullet's view of failures needs visual meshes (never freed by pybullet): only when asked
     return gym.make(ENV_ID, categories=(category,), num_objects=cfg.num_objects, image_width=cfg.image_width,
-                    image_height=cfg.image_height, render_mode="rgb_array" if cfg.failure_images > 0 else None)
+                    image_height=cfg.image_height, render_mode="rgb_array" if cfg.failure_images > 0 else None,
+                    depth_noise=cfg.depth_noise)
 
 
 def build_policy(cfg: RolloutConfig, policy_kwargs: dict):

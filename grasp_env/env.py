@@ -23,7 +23,9 @@ Control modes:
   to ``ee_step_m`` and rotation (world axis-angle) of up to ``ee_rot_step_rad`` per step, and the
   gripper gap (-1 closed, +1 open 8 cm). The episode succeeds once the target has been held.
 
-Observation (a dict): ``rgb`` (H, W, 3) uint8, ``depth_mm`` (H, W) uint16 (0 = no depth), ``mask``
+Observation (a dict): ``rgb`` (H, W, 3) uint8, ``depth_mm`` (H, W) uint16 (0 = no depth; as an
+RGB-D sensor measures it, :func:`simdata.noise.add_depth_noise`, the noise of the generated training
+data, unless ``depth_noise=False``), ``mask``
 (H, W) uint8 instance ids (0 = table/background; privileged: a robot has none), ``K`` (3, 3),
 ``camera_pose`` (4, 4) OpenCV camera -> world, ``target_id``, ``target_class_id`` (1..6),
 ``target_pixel`` (2,) int64 (u, v) inside the target (the pixel farthest from its mask's border:
@@ -52,6 +54,7 @@ from grasp_env import robot as robot_mod
 from grasp_env.robot import FINGER_JOINTS, MAX_OPENING_M, ExecutionParams, Panda
 from simdata import categories as categories_mod
 from simdata.camera import CAMERA25_K, scale_intrinsics
+from simdata.noise import add_depth_noise
 from simdata.physics import PhysicsWorld, sample_hemisphere_pose
 from simdata.scene import MAX_INSTANCES, Scene, SceneConfig, SceneObject, sample_scene
 
@@ -97,6 +100,12 @@ class CategoryGraspEnv(gym.Env):
             :mod:`simdata.meshes`): targets and objects are drawn from it instead of simdata's
             procedural shapes. ``mix="procedural:P"`` draws each object procedurally with
             probability P.
+        depth_noise: the depth image as a structured-light RGB-D sensor measures it (axial and
+            lateral noise, quantisation, dropouts at grazing angles, holes, flying pixels:
+            :func:`simdata.noise.add_depth_noise` with its defaults, the model of the generated
+            training data), drawn from a stream of the episode's seed; False: the exact rendered
+            depth. A pose estimator trained on sensor-like depth misjudges exact depth (silhouettes
+            a real sensor loses at grazing angles are all there), so the default is the sensor.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -131,6 +140,7 @@ class CategoryGraspEnv(gym.Env):
         graspable_targets: bool = True,
         meshes: str | None = None,
         mix: str | None = None,
+        depth_noise: bool = True,
     ):
         super().__init__()
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -146,6 +156,10 @@ class CategoryGraspEnv(gym.Env):
                                          ik_tolerance_m=ik_tolerance_m, ik_tolerance_rad=ik_tolerance_rad)
         if not 0.0 <= min_target_fraction < 1.0:
             raise ValueError(f"min_target_fraction must be in [0, 1), got {min_target_fraction!r}")
+        if not isinstance(depth_noise, (bool, np.bool_)):
+            raise ValueError(f"depth_noise must be True or False, got {depth_noise!r}")
+        self.depth_noise = bool(depth_noise)
+        self._noise_rng = np.random.default_rng(0)
         self.render_mode = render_mode
         self.min_target_pixels = int(np.ceil(min_target_fraction * image_width * image_height))
         self.control_mode = control_mode
@@ -214,6 +228,9 @@ class CategoryGraspEnv(gym.Env):
         """
         super().reset(seed=seed)
         rng = np.random.default_rng(int(self.np_random.integers(2**63 - 1)))
+        # the sensor's noise draws from its own stream (drawn after the scene's, so that switching
+        # depth_noise leaves every scene, camera and target as it was)
+        self._noise_rng = np.random.default_rng(int(self.np_random.integers(2**63 - 1)))
         # simdata places objects that do not fit within placement_radius_m farther out (large
         # laptops, crowded scenes): the target must lie within reach, the others are obstacles.
         radius = self.scene_config.placement_radius_m + 0.08
@@ -427,7 +444,8 @@ class CategoryGraspEnv(gym.Env):
         """The observation; ``frame``: an already rendered frame of the current state."""
         if frame is None:
             frame = self._render(self._camera_pose)
-        depth_mm = np.clip(np.round(frame.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+        depth_m = add_depth_noise(frame.depth_m, self.K, self._noise_rng) if self.depth_noise else frame.depth_m
+        depth_mm = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
         pos, quat = self.robot.grasp_pose()
         return {
             "rgb": frame.color,

@@ -16,7 +16,8 @@ Wilson 95 % intervals, failure reasons, the failure table category x reason x te
 verdicts, median pose errors, the median episode time, the config), ``OUT/episodes.jsonl``,
 ``OUT/failures.md``, up to ``--failure-images`` pictures a category of failed grasps in
 ``OUT/failures/``, and a plot (``OUT/success.png``, or ``OUT/sweep.png`` with ``--sweep``). Nothing
-is written until every episode has run. The logic lives in :mod:`grasp_env.benchmark`.
+is written until every episode has run. ``--depth exact`` gives the policies the exact rendered depth
+instead of the sensor-like depth (the default). The logic lives in :mod:`grasp_env.benchmark`.
 """
 from __future__ import annotations
 
@@ -107,6 +108,9 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
     ap.add_argument("--refine", default="none", choices=REFINE_MODES,
                     help="ssp policy: refine the estimate on the depth image before planning "
                          "(icp: fit the category prior to the target's points, grasp_env.refine)")
+    ap.add_argument("--depth", default="sensor", choices=("sensor", "exact"),
+                    help="the camera's depth: as an RGB-D sensor measures it (simdata.noise, the noise "
+                         "of the training data; default) or the exact rendered depth")
     a = ap.parse_args(argv)
     cats = tuple(c for c in a.categories.split(",") if c)
     if not cats:
@@ -156,7 +160,7 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
     return benchmark.RolloutConfig(
         a.policy, a.episodes, a.seed, a.out, cats, a.checkpoint, a.noise_rot, a.noise_trans, a.noise_size, a.sweep,
         (lo, hi), w, h, a.device, a.refine, a.masks, a.workers, a.failure_images,
-        a.noise_axis if a.policy == "noisy" else "random", sweep_pts[0], sweep_pts[1])
+        a.noise_axis if a.policy == "noisy" else "random", sweep_pts[0], sweep_pts[1], a.depth == "sensor")
 
 
 def _check_policy(cfg: benchmark.RolloutConfig) -> None:

@@ -23,7 +23,8 @@ def _link_frame_of_base(body, client):
 
 @pytest.mark.parametrize("category", ["camera", "mug"])
 def test_perfect_estimate_lands_on_the_object(category):
-    e = gym.make(grasp_env.ENV_ID, categories=(category,), image_width=160, image_height=120, shadows=False)
+    e = gym.make(grasp_env.ENV_ID, categories=(category,), image_width=160, image_height=120, shadows=False,
+                 depth_noise=False)  # exact depth: the points lie on the mesh
     try:
         obs, info = e.reset(seed=3)
         u = e.unwrapped

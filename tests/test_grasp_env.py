@@ -39,8 +39,10 @@ def test_render_and_spaces(env):
     assert img.shape == (120, 160, 3) and img.dtype == np.uint8 and img.std() > 0
 
 
-def test_camera_sees_the_target_where_its_pose_says(env):
-    obs, info = env.reset(seed=2)
+def test_camera_sees_the_target_where_its_pose_says():
+    e = gym.make(grasp_env.ENV_ID, categories=("can",), depth_noise=False, **SMALL)
+    obs, info = e.reset(seed=2)
+    e.close()
     tgt = _target(info)
     mask = obs["mask"] == obs["target_id"]
     assert mask.sum() > 20
@@ -51,6 +53,26 @@ def test_camera_sees_the_target_where_its_pose_says(env):
     local = (world - P[:3, 3]) @ P[:3, :3]  # object box frame
     # every target pixel lies inside its (metric) box, to the depth quantisation (1 mm)
     assert np.all(np.abs(local) <= tgt["size_m"] / 2 + 0.003)
+
+
+def test_sensor_depth_is_the_exact_depth_with_sensor_noise():
+    """The default depth is the rendered depth as a sensor reads it (simdata.noise): the same
+    scene, camera and target as with exact depth, the depth within a few cm where both have
+    one, some pixels lost (grazing angles, holes), and a seeded, repeatable draw."""
+    obs = {}
+    for noise in (True, False):
+        e = gym.make(grasp_env.ENV_ID, categories=("can",), depth_noise=noise, **SMALL)
+        obs[noise], _ = e.reset(seed=3)
+        e.close()
+    for k in ("rgb", "mask", "camera_pose", "target_id"):
+        assert np.array_equal(obs[True][k], obs[False][k]), k
+    noisy, exact = obs[True]["depth_mm"].astype(float), obs[False]["depth_mm"].astype(float)
+    both = (noisy > 0) & (exact > 0)
+    assert not np.array_equal(noisy, exact)
+    assert both.sum() > 0.8 * (exact > 0).sum() and ((exact > 0) & (noisy == 0)).any()
+    assert np.median(np.abs(noisy - exact)[both]) < 10.0  # mm
+    with pytest.raises(ValueError, match="depth_noise"):
+        gym.make(grasp_env.ENV_ID, categories=("can",), depth_noise="yes", **SMALL)
 
 
 def test_same_seed_same_episode():

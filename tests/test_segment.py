@@ -50,10 +50,12 @@ def test_plane_fit_recovers_a_tilted_plane():
 
 
 def test_segmentation_matches_the_simulator_masks():
-    """On rendered frames, the segment under each visible object's interior pixel overlaps the
-    simulator's mask of that object (IoU > 0.7; the bottom few millimetres are the table's)."""
+    """On rendered frames (exact depth), the segment under each visible object's interior pixel
+    overlaps the simulator's mask of that object (IoU > 0.7; the bottom few millimetres are the
+    table's). Sensor-like depth (the env's default) loses pixels and costs IoU, most at this tiny
+    image size."""
     e = gym.make(grasp_env.ENV_ID, categories=("can", "mug", "bowl"), num_objects=(2, 3), image_width=160,
-                 image_height=120, shadows=False)
+                 image_height=120, shadows=False, depth_noise=False)
     try:
         ious = []
         for seed in range(2):
