@@ -42,6 +42,7 @@ import cv2
 import numpy as np
 
 from simdata import categories, nocs_io
+from simdata.utils.cli import OneLineParser, fail
 from simdata.utils.outputs import prepare_output_dir, write_files
 
 METRIC_KEYS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
@@ -280,13 +281,8 @@ def run_results(args) -> dict:
                   {"results": [str(p) for p in args.results]})
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # a usage mistake is one line too: exit 2, no usage block
-        self.exit(2, f"error: {message} (see --help)\n")
-
-
 def main(argv=None) -> int:
-    ap = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", help="checkpoint {'config', 'model'} (RUN_DIR/final.pt)")
     src.add_argument("--results", nargs="+", help="result pickles or folders of results_*.pkl to score")
@@ -321,8 +317,7 @@ def main(argv=None) -> int:
         else:
             run_results(args)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     print(f"wrote {Path(args.out) / 'metrics.json'}")
     return 0
 

@@ -23,16 +23,11 @@ import json
 import sys
 
 from simdata.generate import MAX_FRAMES_PER_SCENE, GenerateConfig, run
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, not usage + message
-        sys.stderr.write(f"error: {message} (see --help)\n")
-        sys.exit(2)
+from simdata.utils.cli import OneLineParser, fail
 
 
 def main(argv=None) -> int:
-    ap = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="dataset root folder")
     ap.add_argument("--num-scenes", type=int, required=True)
     ap.add_argument("--frames-per-scene", type=int, required=True, help=f"1..{MAX_FRAMES_PER_SCENE}")
@@ -61,8 +56,7 @@ def main(argv=None) -> int:
                      workers=args.workers, resume=args.resume, ray_address=args.ray, config=config,
                      progress=not args.quiet)
     except ValueError as e:
-        print("error: " + " ".join(str(e).split()), file=sys.stderr)  # one line, even for YAML errors
-        return 2
+        return fail(e)  # one line, even for YAML errors
     print(json.dumps(result, indent=1))
     print(f"wrote {result['frames']} frames ({result['models']} models) to {args.out}")
     return 0

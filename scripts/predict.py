@@ -65,6 +65,7 @@ import numpy as np
 from simdata import categories, nocs_io
 from simdata.camera import check_intrinsics
 from simdata.utils.outputs import prepare_output_dir, write_files
+from simdata.utils.cli import OneLineParser, fail
 
 #: The camera frame every pose of poses.json is in.
 CAMERA_FRAME = ("camera_opencv: x right, y down, z forward (OpenCV), metres; R and T_cam_obj map "
@@ -364,13 +365,8 @@ def predict(args) -> Path:
     return out
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # a usage mistake is one line too: exit 2, no usage block
-        self.exit(2, f"error: {message} (see --help)\n")
-
-
 def main(argv=None) -> int:
-    ap = _Parser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rgb", required=True, help="8-bit colour image")
     ap.add_argument("--depth", required=True, help="uint16 PNG (mm) or float .npy (m)")
     ap.add_argument("--intrinsics", required=True, help="fx,fy,cx,cy or a JSON file")
@@ -386,8 +382,7 @@ def main(argv=None) -> int:
     try:
         out = predict(args)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     print(f"wrote {out / 'poses.json'}, {out / 'overlay.png'}, {out / 'poses.pkl'}")
     return 0
 

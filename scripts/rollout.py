@@ -35,11 +35,7 @@ from grasp_env import benchmark  # noqa: E402
 from grasp_env.policies import MASK_SOURCES, NOISE_AXES, POLICIES, REFINE_MODES  # noqa: E402
 from simdata import categories  # noqa: E402
 from simdata.utils.atomic import atomic_write_json, atomic_write_text  # noqa: E402
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2, no usage block
-        self.exit(2, f"rollout.py: error: {message}\n")
+from simdata.utils.cli import OneLineParser, fail  # noqa: E402
 
 
 def _positive_int(name):
@@ -81,7 +77,7 @@ def _check_out(ap, out: str) -> None:
 
 
 def parse_args(argv=None) -> benchmark.RolloutConfig:
-    ap = _Parser(description=__doc__.split("\n\n")[0])
+    ap = OneLineParser(description=__doc__.split("\n\n")[0], error_prefix="rollout.py: ", hint="")
     ap.add_argument("--policy", required=True, choices=POLICIES)
     ap.add_argument("--episodes", type=_positive_int("--episodes"), default=10, help="episodes per category")
     ap.add_argument("--seed", type=int, default=0)
@@ -170,8 +166,7 @@ def _check_policy(cfg: benchmark.RolloutConfig) -> None:
     except Exception as e:  # whatever a broken checkpoint raises, the user gets one line
         what = f"--checkpoint {cfg.checkpoint}" if cfg.checkpoint else f"--policy {cfg.policy}"
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        print(f"rollout.py: error: {what}: cannot load ({type(e).__name__}: {first})", file=sys.stderr)
-        sys.exit(2)
+        sys.exit(fail(f"{what}: cannot load ({type(e).__name__}: {first})", prefix="rollout.py: "))
 
 
 def main(argv=None) -> dict:

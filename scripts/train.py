@@ -23,11 +23,12 @@ from __future__ import annotations
 import argparse
 import sys
 
+from simdata.utils.cli import OneLineParser, fail
 from ssp_pose.train import TrainOptions, load_config, parse_ratio, train
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", required=True, help="config YAML (configs/*.yaml)")
     ap.add_argument("--data", action="append", required=True, metavar="DIR",
                     help="dataset root; give twice for synthetic + public (mixed at --ratio)")
@@ -86,8 +87,7 @@ def main(argv=None) -> int:
             val_frames=args.val_frames, val_every=args.val_every)
         train(cfg, options)
     except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        return fail(e)
     except KeyboardInterrupt:
         return 130
     return 0

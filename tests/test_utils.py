@@ -417,3 +417,19 @@ def test_data_flows_one_way_simdata_ssp_pose_grasp_env():
                     for node in ast.walk(ast.parse(p.read_text())) if isinstance(node, ast.ImportFrom)
                     and node.module)]
     assert not utils, f"simdata.utils must not import the rest of the project: {utils}"
+
+
+def test_one_line_cli_errors(capsys):
+    """The scripts' shared CLI conventions: a usage mistake is one line and exit status 2; a
+    caught error is one line even when its message spans several."""
+    from simdata.utils.cli import OneLineParser, fail
+
+    ap = OneLineParser(prog="tool", error_prefix="tool: ")
+    ap.add_argument("--n", type=int, required=True)
+    with pytest.raises(SystemExit) as exc:
+        ap.parse_args(["--n", "x"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err == "tool: error: argument --n: invalid int value: 'x' (see --help)\n"
+    assert fail(ValueError("data/x.yaml: line 3:\n  bad   value")) == 2
+    assert capsys.readouterr().err == "error: data/x.yaml: line 3: bad value\n"

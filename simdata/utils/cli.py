@@ -1,0 +1,33 @@
+"""Command-line conventions the scripts share: a usage mistake or bad input is one line on stderr
+and exit status 2 (no usage block, no traceback), naming the argument or file.
+
+>>> ap = OneLineParser(prog="tool")
+>>> _ = ap.add_argument("--n", type=int)
+>>> ap.parse_args(["--n", "x"])  # doctest: +SKIP
+error: argument --n: invalid int value: 'x' (see --help)          (on stderr, exit status 2)
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+__all__ = ["OneLineParser", "fail"]
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """``argparse.ArgumentParser`` whose errors are one line, ``{error_prefix}error: {message}{hint}``,
+    and exit status 2."""
+
+    def __init__(self, *args, error_prefix: str = "", hint: str = " (see --help)", **kwargs):
+        super().__init__(*args, **kwargs)
+        self.error_prefix, self.hint = error_prefix, hint
+
+    def error(self, message):
+        self.exit(2, f"{self.error_prefix}error: {message}{self.hint}\n")
+
+
+def fail(error: object, prefix: str = "") -> int:
+    """Print ``{prefix}error: {error}`` on one line of stderr (whitespace runs, newlines included,
+    folded to one space) and return the exit status 2, for ``return fail(e)`` in a ``main``."""
+    print(f"{prefix}error: " + " ".join(str(error).split()), file=sys.stderr)
+    return 2
