@@ -67,11 +67,14 @@ def _first_argmax0(act: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
 
     ``torch.max(dim=...)`` with indices runs 12-18x slower than ``amax`` on this CPU; an equality
     mask weighted K, K-1, ..., 1 (uint8) and a second ``amax`` find the same first index in a
-    third of its time. Returns (R, SC) int64.
+    third of its time. A NaN maximum (diverged weights) matches nothing: index K - 1 then, in range.
+    Returns (R, SC) int64.
     """
     k = act.shape[0]
+    if k > 255:
+        raise ValueError(f"neighbour arg-max over {k} neighbours: at most 255 supported")
     weights = torch.arange(k, 0, -1, dtype=torch.uint8, device=act.device).view(k, 1, 1)
-    return k - (act == values).to(torch.uint8).mul_(weights).amax(0).long()
+    return (k - (act == values).to(torch.uint8).mul_(weights).amax(0).long()).clamp_(max=k - 1)
 
 
 def _blocked_neighbour_max(dirs, support_dirs, support, neighbor_index, keep: bool):
@@ -86,8 +89,6 @@ def _blocked_neighbour_max(dirs, support_dirs, support, neighbor_index, keep: bo
     over the outermost dimension (vectorised along the rows). No gradient flows through here.
     """
     b, n, k, _ = dirs.shape
-    if k > 255:
-        raise ValueError(f"neighbour max over {k} neighbours: at most 255 supported")
     sc = support_dirs.shape[1]
     rows = b * n
     d = dirs.reshape(rows, k, 3).transpose(0, 1)  # (K, rows, 3), a view

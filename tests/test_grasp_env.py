@@ -233,8 +233,9 @@ def test_ssp_policy_maps_camera_estimates_to_the_world(category):
 @pytest.mark.parametrize("category", ["can", "mug"])
 def test_ssp_policy_icp_refinement_keeps_a_true_estimate_and_fixes_an_offset(category):
     """With --refine icp a true estimate stays within a centimetre, and an estimate 2 cm off and
-    25 % too wide comes back nearer the truth (the prior fitted to the target's depth points)."""
-    e = gym.make(grasp_env.ENV_ID, categories=(category,), **SMALL)
+    25 % too wide comes back nearer the truth (the prior fitted to the target's depth points; exact
+    depth, so that the bounds test the fit, not the sensor model)."""
+    e = gym.make(grasp_env.ENV_ID, categories=(category,), depth_noise=False, **SMALL)
     try:
         obs, info = e.reset(seed=0)
         tgt = _target(info)
@@ -312,10 +313,11 @@ def test_env_draws_objects_from_a_mesh_folder(tmp_path):
 
 def test_vision_policies_with_segment_masks_use_no_simulator_mask():
     """masks="segment": the mask handed to the estimator comes from the depth image and the target
-    pixel (the simulator's mask is blanked out), and it covers the target."""
+    pixel (the simulator's mask is blanked out), and it covers the target (exact depth: at this
+    tiny image size the sensor's dropouts cost the segment IoU, see test_segment)."""
     from grasp_env.policies import HeuristicPolicy
 
-    e = gym.make(grasp_env.ENV_ID, categories=("can", "bowl"), num_objects=(2, 2), **SMALL)
+    e = gym.make(grasp_env.ENV_ID, categories=("can", "bowl"), num_objects=(2, 2), depth_noise=False, **SMALL)
     try:
         obs, info = e.reset(seed=4)
         truth = obs["mask"] == obs["target_id"]

@@ -165,6 +165,9 @@ def test_first_argmax_matches_torch_max_on_ties():
     act = torch.randint(0, 3, (10, 64, 24), generator=g).float()  # many ties
     values, ref = act.max(dim=0)
     assert torch.equal(_first_argmax0(act, values), ref)
+    act[3, 0, 0] = float("nan")  # diverged weights: an index in range, not past the end
+    idx = _first_argmax0(act, act.amax(dim=0))
+    assert 0 <= int(idx[0, 0]) < 10
 
 
 def test_encoder_is_shift_and_scale_insensitive():

@@ -431,5 +431,5 @@ def test_one_line_cli_errors(capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert err == "tool: error: argument --n: invalid int value: 'x' (see --help)\n"
-    assert fail(ValueError("data/x.yaml: line 3:\n  bad   value")) == 2
-    assert capsys.readouterr().err == "error: data/x.yaml: line 3: bad value\n"
+    assert fail(ValueError("my  data/x.yaml: line 3:\n  bad value")) == 2
+    assert capsys.readouterr().err == "error: my  data/x.yaml: line 3: bad value\n"  # the path's spaces kept

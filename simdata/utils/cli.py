@@ -9,6 +9,7 @@ error: argument --n: invalid int value: 'x' (see --help)          (on stderr, ex
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 
 __all__ = ["OneLineParser", "fail"]
@@ -27,7 +28,8 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def fail(error: object, prefix: str = "") -> int:
-    """Print ``{prefix}error: {error}`` on one line of stderr (whitespace runs, newlines included,
-    folded to one space) and return the exit status 2, for ``return fail(e)`` in a ``main``."""
-    print(f"{prefix}error: " + " ".join(str(error).split()), file=sys.stderr)
+    """Print ``{prefix}error: {error}`` on one line of stderr (each line break and the spaces
+    around it folded to one space; other spacing, as in a path, kept) and return the exit status
+    2, for ``return fail(e)`` in a ``main``."""
+    print(f"{prefix}error: " + re.sub(r"\s*\n\s*", " ", str(error).strip()), file=sys.stderr)
     return 2
