@@ -7,6 +7,7 @@
     python scripts/rollout.py --policy heuristic --masks segment --episodes 24 --out out/grasp_heur_seg
     python scripts/rollout.py --policy noisy --noise-rot 10 --noise-trans 1 --episodes 10 --out out/n
     python scripts/rollout.py --policy noisy --sweep --noise-axis z --episodes 20 --out out/sweep
+    python scripts/rollout.py --policy ssp --depth exact --episodes 24 --out out/grasp_ssp_exact    # exact depth
 
 ``--episodes`` episodes per category (episode i of a category uses seed S + i, so every policy sees
 the same scenes; results are identical for any ``--workers``). ``--masks segment`` takes the
