@@ -57,6 +57,7 @@ from simdata.camera import CAMERA25_K, scale_intrinsics
 from simdata.noise import add_depth_noise
 from simdata.physics import PhysicsWorld, sample_hemisphere_pose
 from simdata.scene import MAX_INSTANCES, Scene, SceneConfig, SceneObject, sample_scene
+from simdata.utils.checks import check_bool
 
 CONTROL_MODES = ("grasp", "ee_delta")
 FAILURE_REASONS = ("missed", "slipped", "collision", "unreachable", "physics")
@@ -156,10 +157,7 @@ class CategoryGraspEnv(gym.Env):
                                          ik_tolerance_m=ik_tolerance_m, ik_tolerance_rad=ik_tolerance_rad)
         if not 0.0 <= min_target_fraction < 1.0:
             raise ValueError(f"min_target_fraction must be in [0, 1), got {min_target_fraction!r}")
-        if not isinstance(depth_noise, (bool, np.bool_)):
-            raise ValueError(f"depth_noise must be True or False, got {depth_noise!r}")
-        self.depth_noise = bool(depth_noise)
-        self._noise_rng = np.random.default_rng(0)
+        self.depth_noise = check_bool(depth_noise, "depth_noise")
         self.render_mode = render_mode
         self.min_target_pixels = int(np.ceil(min_target_fraction * image_width * image_height))
         self.control_mode = control_mode

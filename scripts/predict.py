@@ -64,8 +64,8 @@ import numpy as np
 
 from simdata import categories, nocs_io
 from simdata.camera import check_intrinsics
-from simdata.utils.outputs import prepare_output_dir, write_files
 from simdata.utils.cli import OneLineParser, fail
+from simdata.utils.outputs import prepare_output_dir, write_files
 
 #: The camera frame every pose of poses.json is in.
 CAMERA_FRAME = ("camera_opencv: x right, y down, z forward (OpenCV), metres; R and T_cam_obj map "

@@ -58,7 +58,7 @@ def test_camera_sees_the_target_where_its_pose_says():
 def test_sensor_depth_is_the_exact_depth_with_sensor_noise():
     """The default depth is the rendered depth as a sensor reads it (simdata.noise): the same
     scene, camera and target as with exact depth, the depth within a few cm where both have
-    one, some pixels lost (grazing angles, holes), and a seeded, repeatable draw."""
+    one, some pixels lost (grazing angles, holes); its repeatability is test_same_seed_same_episode's."""
     obs = {}
     for noise in (True, False):
         e = gym.make(grasp_env.ENV_ID, categories=("can",), depth_noise=noise, **SMALL)
