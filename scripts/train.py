@@ -52,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--no-augment", action="store_true", help="no geometric augmentation")
     ap.add_argument("--mask-mode", default="gt", choices=["gt", "perturbed"],
                     help="observed masks: ground truth or detector-like perturbed")
-    ap.add_argument("--depth", default="noisy", choices=["noisy", "clean"])
+    ap.add_argument("--depth", default="noisy", choices=["noisy", "clean", "mixed"],
+                    help="depth images: sensor, noise-free, or half of each (our data only)")
     ap.add_argument("--prior", default=None, help="category prior .npy (default simdata/data/shape_prior.npy)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")

@@ -40,6 +40,8 @@ from simdata.camera import CAMERA25_K, REAL275_K, check_intrinsics, observed_pix
 
 SOURCES = ("CAMERA", "Real")
 SPLITS = ("train", "val", "test")
+#: Which depth image a sample reads (see :class:`PoseDataset`).
+DEPTH_MODES = ("noisy", "clean", "mixed")
 #: Pixels around an instance's box that the mask perturbation / morphology may reach.
 _MIN_CROP_MARGIN_PX = 8
 
@@ -195,8 +197,12 @@ class PoseDataset(Dataset):
         intrinsics: (3, 3) K; default ROOT/meta.json, else CAMERA25 / REAL275 by source.
         prior: (6, 1024, 3) category priors; default ``simdata.prior.load_prior()``.
         seed: base seed; sample ``i`` of epoch ``e`` draws from ``default_rng([seed, e, i])``.
-        depth: ``"noisy"`` (``_depth.png``, the sensor image; public data has only this) or
-            ``"clean"`` (``_depth_clean.png``, our generator's noise-free depth).
+        depth: ``"noisy"`` (``_depth.png``, the sensor image; public data has only this),
+            ``"clean"`` (``_depth_clean.png``, our generator's noise-free depth) or ``"mixed"``
+            (each draw reads the clean image with probability ``clean_depth_prob``, the sensor
+            image otherwise: an estimator that works on both; the choice has its own random
+            stream, so the other draws of a sample are those of ``"noisy"``).
+        clean_depth_prob: the clean share of ``"mixed"`` (ignored otherwise).
 
     Call :meth:`set_epoch` each epoch for new random draws (with DataLoader workers, use
     ``persistent_workers=False`` so the workers see it).
@@ -206,7 +212,7 @@ class PoseDataset(Dataset):
                  lambda_pt: float = 0.1, min_points: int = nocs_io.MIN_LABEL_PIXELS,
                  augment: AugmentConfig | None = None, mask_mode: str = "gt", mask_config=None,
                  intrinsics=None, prior: np.ndarray | None = None, seed: int = 0,
-                 depth: str = "noisy"):
+                 depth: str = "noisy", clean_depth_prob: float = 0.5):
         self.root = Path(root)
         if source not in SOURCES:
             raise ValueError(f"source must be one of {SOURCES}, got {source!r}")
@@ -214,8 +220,10 @@ class PoseDataset(Dataset):
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
         if mask_mode not in ("gt", "perturbed"):
             raise ValueError(f"mask_mode must be 'gt' or 'perturbed', got {mask_mode!r}")
-        if depth not in ("noisy", "clean"):
-            raise ValueError(f"depth must be 'noisy' or 'clean', got {depth!r}")
+        if depth not in DEPTH_MODES:
+            raise ValueError(f"depth must be one of {DEPTH_MODES}, got {depth!r}")
+        if isinstance(clean_depth_prob, bool) or not 0.0 <= float(clean_depth_prob) <= 1.0:
+            raise ValueError(f"clean_depth_prob must be in [0, 1], got {clean_depth_prob!r}")
         if not n_points >= 1 or not lambda_pt > 0 or not min_points >= 1:
             raise ValueError(f"need n_points >= 1, lambda_pt > 0, min_points >= 1, got "
                              f"{n_points}, {lambda_pt}, {min_points}")
@@ -224,7 +232,9 @@ class PoseDataset(Dataset):
         self.source, self.split = source, split
         self.n_points, self.lambda_pt, self.min_points = int(n_points), float(lambda_pt), int(min_points)
         self.augment, self.mask_mode, self.seed, self.epoch = augment, mask_mode, int(seed), 0
-        self._depth_suffix = "_depth.png" if depth == "noisy" else "_depth_clean.png"
+        self.depth, self.clean_depth_prob = depth, float(clean_depth_prob)
+        # The index counts pixels on the image every draw may read (the sensor's, for "mixed").
+        self._depth_suffix = "_depth_clean.png" if depth == "clean" else "_depth.png"
         self.K = load_intrinsics(self.root, source, intrinsics)
 
         if mask_mode == "perturbed":
@@ -315,6 +325,12 @@ class PoseDataset(Dataset):
         depth = nocs_io.read_depth(f"{prefix}{self._depth_suffix}")
         return [int(np.count_nonzero((mask == int(i)) & (depth > 0))) for i in instance_ids]
 
+    def _sample_depth_suffix(self, index: int) -> str:
+        if self.depth != "mixed":
+            return self._depth_suffix
+        clean = np.random.default_rng([self.seed, self.epoch, index, 1]).random() < self.clean_depth_prob
+        return "_depth_clean.png" if clean else "_depth.png"
+
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
 
@@ -331,7 +347,7 @@ class PoseDataset(Dataset):
         inst_id, class_id = int(gt["instance_id"]), int(gt["class_id"])
         model_id = self.model_ids[int(gt["model"])]
 
-        depth_mm = nocs_io.read_depth(f"{prefix}{self._depth_suffix}")
+        depth_mm = nocs_io.read_depth(f"{prefix}{self._sample_depth_suffix(index)}")
         mask_img = nocs_io.read_mask(f"{prefix}_mask.png")
         h, w = mask_img.shape
         if depth_mm.shape != (h, w):
@@ -487,6 +503,12 @@ class MixedSampler(Sampler[int]):
             raise ValueError(f"num_samples must be >= 1, got {num_samples}")
         self.seed, self.epoch = int(seed), 0
         self.offsets = np.concatenate([[0], np.cumsum(self.lengths)[:-1]])
+
+    def _sample_depth_suffix(self, index: int) -> str:
+        if self.depth != "mixed":
+            return self._depth_suffix
+        clean = np.random.default_rng([self.seed, self.epoch, index, 1]).random() < self.clean_depth_prob
+        return "_depth_clean.png" if clean else "_depth.png"
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)

@@ -59,7 +59,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from simdata.dataset import SOURCES, AugmentConfig, MixedSampler, PoseDataset
+from simdata.dataset import DEPTH_MODES, SOURCES, AugmentConfig, MixedSampler, PoseDataset
 from simdata.prior import load_prior, subsample_prior
 from simdata.utils.atomic import atomic_write_text
 from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_diff, init_weights,
@@ -104,7 +104,9 @@ class TrainOptions:
             CAMERA25-layout root).
         augment: FS-Net-style augmentation (:class:`simdata.dataset.AugmentConfig` defaults).
         mask_mode: ``"gt"`` or ``"perturbed"`` (detector-like masks) observed masks.
-        depth: ``"noisy"`` (sensor depth) or ``"clean"`` (our generator's noise-free depth).
+        depth: ``"noisy"`` (sensor depth), ``"clean"`` (our generator's noise-free depth) or
+            ``"mixed"`` (half the draws clean, half sensor: robust to both). A ``"Real"`` second
+            root always reads its sensor depth (public REAL275 has no other).
         prior: ``.npy`` (6, 1024, 3) category priors; None = ``simdata.prior.load_prior()``.
         progress: tqdm progress bar (rank 0).
         sync_bn: SyncBatchNorm across processes (CUDA only).
@@ -169,8 +171,8 @@ class TrainOptions:
             raise ValueError(f"--real-source: expected one of {SOURCES}, got {self.real_source!r}")
         if self.mask_mode not in ("gt", "perturbed"):
             raise ValueError(f"--mask-mode: expected 'gt' or 'perturbed', got {self.mask_mode!r}")
-        if self.depth not in ("noisy", "clean"):
-            raise ValueError(f"--depth: expected 'noisy' or 'clean', got {self.depth!r}")
+        if self.depth not in DEPTH_MODES:
+            raise ValueError(f"--depth: expected one of {DEPTH_MODES}, got {self.depth!r}")
         if self.prior is not None:
             self.prior = str(self.prior)
             if not Path(self.prior).is_file():
@@ -218,7 +220,8 @@ def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset]:
                              f"root with a {source} train split)")
         ds = PoseDataset(root, source=source, split="train", n_points=cfg.model.n_points,
                          augment=augment, mask_mode=options.mask_mode, prior=prior,
-                         seed=cfg.train.seed + 7919 * k, depth=options.depth)
+                         seed=cfg.train.seed + 7919 * k,
+                         depth="noisy" if source == "Real" else options.depth)
         if len(ds) == 0:
             raise ValueError(f"--data {root}: the {source} train split has no object instances")
         datasets.append(ds)

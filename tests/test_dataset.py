@@ -156,6 +156,33 @@ def test_deterministic_given_seed_index_epoch(tree):
     assert not np.array_equal(a[1]["points"], b[1]["points"])
 
 
+def test_mixed_depth_reads_clean_or_sensor_image_per_draw(tree, tmp_path):
+    root = _copy(tree, tmp_path / "mixed")
+    for path in (root / "CAMERA" / "train" / "00000").glob("*_depth_clean.png"):
+        d = nocs_io.read_depth(path)
+        nocs_io.write_depth(path, np.where(d > 0, d + 5, 0).astype(np.uint16))  # clean 5 mm deeper
+    noisy, clean, mixed = (PoseDataset(root, n_points=64, prior=PRIOR, seed=2, depth=m)
+                           for m in ("noisy", "clean", "mixed"))
+    picks = []
+    for epoch in range(6):
+        for ds in (noisy, clean, mixed):
+            ds.set_epoch(epoch)
+        for i in range(len(mixed)):
+            m, n, c = mixed[i]["points"], noisy[i]["points"], clean[i]["points"]
+            assert np.abs(c[:, 2] - n[:, 2]).min() > 0.004  # the two images differ at every point
+            # The clean/sensor choice has its own stream: every other draw is that of "noisy".
+            assert np.array_equal(m, n) or np.array_equal(m, c)
+            picks.append(np.array_equal(m, c))
+    assert 0 < sum(picks) < len(picks)  # both images are read
+    always = PoseDataset(root, n_points=64, prior=PRIOR, seed=2, depth="mixed", clean_depth_prob=1.0)
+    np.testing.assert_array_equal(always[0]["points"], PoseDataset(
+        root, n_points=64, prior=PRIOR, seed=2, depth="clean")[0]["points"])
+    with pytest.raises(ValueError, match="depth must be one of"):
+        PoseDataset(root, prior=PRIOR, depth="sensor")
+    with pytest.raises(ValueError, match="clean_depth_prob"):
+        PoseDataset(root, prior=PRIOR, depth="mixed", clean_depth_prob=1.5)
+
+
 def test_few_pixels_sampled_with_replacement_and_min_points(tree):
     ds = PoseDataset(tree, n_points=4096, prior=PRIOR)
     s = ds[0]

@@ -334,6 +334,7 @@ def test_bad_input(data_root, tmp_path, capsys, straight_run):
     assert "holds a checkpoint" in err(*args, "--out", run)
     msg = err(*args, "--out", run, "--resume", "--set", "train.lr=0.5")
     assert "config differs" in msg and "train.lr" in msg
+    assert "depth" in err(*args, "--out", run, "--resume", "--depth", "mixed")  # a data option
     assert not (tmp_path / "run").exists()  # nothing written on bad input
 
 
