@@ -257,16 +257,66 @@ class PoolLayer(nn.Module):
         return kept, indexing_neighbor(features, idx).max(dim=2).values
 
 
+class StreamBatchNorm1d(nn.BatchNorm1d):
+    """``BatchNorm1d`` with a second set of running statistics, for the category priors.
+
+    The encoder is shared by the observed points and the priors (the paper's Fig. 2), and in
+    training each call normalises with its own batch's statistics. One set of running statistics
+    would average the two streams - mean-centred, noisy partial views and complete canonical
+    shapes - so at inference the observed points were normalised with a blend that no training
+    batch had (on the s7 model, median predicted sizes 3-16 % too large per class and axis; with
+    the statistics re-estimated per stream, ``scripts/calibrate_bn.py``, test IoU75 rose from
+    45.8 to 49.8 and 5deg5cm from 35.2 to 41.8). The affine parameters stay shared; ``forward(x, prior=True)`` reads and updates
+    ``prior_running_mean / _var / _num_batches_tracked``, the default the usual buffers, so
+    train-mode outputs are unchanged. A checkpoint without the prior buffers (written before)
+    loads with them copied from the shared ones: the function it had.
+    """
+
+    _PRIOR = ("prior_running_mean", "prior_running_var", "prior_num_batches_tracked")
+
+    def __init__(self, num_features: int, **kwargs):
+        super().__init__(num_features, **kwargs)
+        self.register_buffer("prior_running_mean", torch.zeros(num_features))
+        self.register_buffer("prior_running_var", torch.ones(num_features))
+        self.register_buffer("prior_num_batches_tracked", torch.tensor(0, dtype=torch.long))
+
+    def reset_running_stats(self) -> None:
+        super().reset_running_stats()
+        if hasattr(self, "prior_running_mean"):  # not yet during BatchNorm1d.__init__
+            self.prior_running_mean.zero_()
+            self.prior_running_var.fill_(1.0)
+            self.prior_num_batches_tracked.zero_()
+
+    def forward(self, x: torch.Tensor, prior: bool = False) -> torch.Tensor:
+        if not prior:
+            return super().forward(x)
+        self._check_input_dim(x)
+        momentum = 0.0 if self.momentum is None else self.momentum
+        if self.training:
+            self.prior_num_batches_tracked.add_(1)
+            if self.momentum is None:  # cumulative average, as BatchNorm1d
+                momentum = 1.0 / float(self.prior_num_batches_tracked)
+        return F.batch_norm(x, self.prior_running_mean, self.prior_running_var, self.weight, self.bias,
+                            self.training, momentum, self.eps)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        for name, shared in zip(self._PRIOR, ("running_mean", "running_var", "num_batches_tracked")):
+            if prefix + name not in state_dict and prefix + shared in state_dict:
+                state_dict[prefix + name] = state_dict[prefix + shared].clone()
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
 class GCN3DEncoder(nn.Module):
     """Shared point-cloud encoder of SSP-Pose (FS-Net / GPV-Pose's 3D-GCN backbone).
 
     Five layers (surface conv, conv1, pool, conv2, conv3, pool, conv4) with batch norm after
-    conv1-3. Pooled layers' features are brought back to every input point by nearest pooled
+    conv1-3 (:class:`StreamBatchNorm1d`: the priors keep their own running statistics). Pooled layers' features are brought back to every input point by nearest pooled
     point; the per-point feature is the concatenation of all five layers' features and the
     category one-hot; the global feature is the max over points of conv4.
 
-    forward(vertices (B, N, 3), category (B,) int in 0..n_categories-1) ->
-        (per_point (B, N, sum(widths) + n_categories), global (B, widths[4])).
+    forward(vertices (B, N, 3), category (B,) int in 0..n_categories-1, prior=False) ->
+        (per_point (B, N, sum(widths) + n_categories), global (B, widths[4])); ``prior``: the
+        clouds are category priors (their batch-norm statistics are kept apart).
     """
 
     def __init__(self, widths=(128, 128, 256, 256, 512), neighbor_num: int = 10,
@@ -282,25 +332,24 @@ class GCN3DEncoder(nn.Module):
         self.conv_3 = ConvLayer(w2, w3, support_num)
         self.pool_2 = PoolLayer(pool_rate, 4)
         self.conv_4 = ConvLayer(w3, w4, support_num)
-        self.bn1, self.bn2, self.bn3 = nn.BatchNorm1d(w1), nn.BatchNorm1d(w2), nn.BatchNorm1d(w3)
+        self.bn1, self.bn2, self.bn3 = StreamBatchNorm1d(w1), StreamBatchNorm1d(w2), StreamBatchNorm1d(w3)
         self.point_dim = sum(widths) + n_categories
         self.global_dim = w4
 
-    @staticmethod
-    def _bn(bn: nn.BatchNorm1d, x: torch.Tensor) -> torch.Tensor:
-        return bn(x.transpose(1, 2)).transpose(1, 2)
+    def forward(self, vertices: torch.Tensor, category: torch.Tensor, prior: bool = False):
+        def bn(norm: StreamBatchNorm1d, x: torch.Tensor) -> torch.Tensor:
+            return norm(x.transpose(1, 2), prior=prior).transpose(1, 2)
 
-    def forward(self, vertices: torch.Tensor, category: torch.Tensor):
         b, n, _ = vertices.shape
         one_hot = F.one_hot(category.long(), self.n_categories).to(vertices.dtype)
         idx = get_neighbor_index(vertices, self.neighbor_num)
         fm_0 = F.relu(self.conv_0(idx, vertices))
-        fm_1 = F.relu(self._bn(self.bn1, self.conv_1(idx, vertices, fm_0)))
+        fm_1 = F.relu(bn(self.bn1, self.conv_1(idx, vertices, fm_0)))
         v1, fp1 = self.pool_1(vertices, fm_1)
         # FS-Net: fewer neighbours on the pooled graphs when they are small.
         idx = get_neighbor_index(v1, max(1, min(self.neighbor_num, v1.shape[1] // 8)))
-        fm_2 = F.relu(self._bn(self.bn2, self.conv_2(idx, v1, fp1)))
-        fm_3 = F.relu(self._bn(self.bn3, self.conv_3(idx, v1, fm_2)))
+        fm_2 = F.relu(bn(self.bn2, self.conv_2(idx, v1, fp1)))
+        fm_3 = F.relu(bn(self.bn3, self.conv_3(idx, v1, fm_2)))
         v2, fp2 = self.pool_2(v1, fm_3)
         idx = get_neighbor_index(v2, max(1, min(self.neighbor_num, v2.shape[1] // 8)))
         fm_4 = self.conv_4(idx, v2, fp2)

@@ -149,8 +149,8 @@ class SSPPose(nn.Module):
                                      reduce="amin")
         unique_prior = prior[first]
         if cats.shape[0] == category.shape[0] or not torch.equal(unique_prior[inverse], prior):
-            return self.encoder(prior, category)
-        feat_u, glob_u = self.encoder(unique_prior, cats)
+            return self.encoder(prior, category, prior=True)
+        feat_u, glob_u = self.encoder(unique_prior, cats, prior=True)
         return feat_u[inverse], glob_u[inverse]
 
     def _nocs(self, feat_obs, glob_obs, prior, category):

@@ -109,7 +109,8 @@ class TrainOptions:
             root always reads its sensor depth (public REAL275 has no other).
         prior: ``.npy`` (6, 1024, 3) category priors; None = ``simdata.prior.load_prior()``.
         progress: tqdm progress bar (rank 0).
-        sync_bn: SyncBatchNorm across processes (CUDA only).
+        sync_bn: SyncBatchNorm across processes (CUDA only) in the heads; the encoder's
+            :class:`~ssp_pose.gcn3d.StreamBatchNorm1d` keep per-process statistics.
         val_data: root of the validation subset (its ``val_split``), None = no validation.
         val_split, val_frames: the split and how many of its first frames to use.
         val_every: steps between validations (and at the last step); None = every checkpoint.
@@ -461,7 +462,10 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
     model, optimizer = _build_model(cfg, options, dd, device)
     step = _restore(cfg, options, last_path, model, optimizer, dd, device) if options.resume else 0
     if options.sync_bn and use_cuda and dd.enabled:
-        model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        # The heads' norms; the encoder's two-stream norms (observed / prior) stay per process.
+        for name, child in list(model.named_children()):
+            if name != "encoder":
+                setattr(model, name, torch.nn.SyncBatchNorm.convert_sync_batchnorm(child))
     net = torch.nn.parallel.DistributedDataParallel(
         model, device_ids=[dd.local_rank] if use_cuda else None) if dd.enabled else model
 

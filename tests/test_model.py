@@ -146,9 +146,11 @@ def test_neighbour_max_backward_matches_autograd(block_rows, monkeypatch):
         out = neighbour_max(dirs, D, support, idx)
         theta = F.relu(dirs @ D)
         ref = (theta if support is None else theta * indexing_neighbor(support, idx)).max(dim=2).values
-        torch.testing.assert_close(out, ref, rtol=0, atol=0)
+        # Equal up to float64 rounding: the blocked products may round an ulp apart (FMA or not,
+        # by the BLAS kernel the block shape selects; seen on AMD EPYC).
+        torch.testing.assert_close(out, ref, rtol=1e-14, atol=1e-14)
         with torch.no_grad():
-            torch.testing.assert_close(neighbour_max(dirs, D, support, idx), ref, rtol=0, atol=0)
+            torch.testing.assert_close(neighbour_max(dirs, D, support, idx), ref, rtol=1e-14, atol=1e-14)
         wrt = [D] + ([sup] if support is not None else [])
         w = torch.randn(out.shape, generator=g, dtype=torch.float64)
         for a, r in zip(torch.autograd.grad(out, wrt, w), torch.autograd.grad(ref, wrt, w)):
@@ -262,7 +264,7 @@ def test_prior_encoded_once_per_category_is_the_same_function():
             net.zero_grad()
             torch.manual_seed(1)
             if not dedup:
-                net._encode_prior = lambda prior, category: net.encoder(prior, category)
+                net._encode_prior = lambda prior, category: net.encoder(prior, category, prior=True)
             out = net(batch)
             ssp_pose_loss(out, batch, cfg)["total"].backward()
             results.append(({k: v.detach() for k, v in out.items()}, _grads(net)))
@@ -271,6 +273,50 @@ def test_prior_encoded_once_per_category_is_the_same_function():
             torch.testing.assert_close(o1[k], o2[k], atol=2e-5, rtol=1e-4, msg=f"{mode} output {k}")
         for k in g1:
             torch.testing.assert_close(g1[k], g2[k], atol=2e-5, rtol=1e-3, msg=f"{mode} gradient {k}")
+
+
+def test_encoder_keeps_the_priors_batch_norm_statistics_apart():
+    """The shared encoder normalises observed points and priors with their own batch statistics
+    in training; its running statistics must be the observed points' alone, or inference (which
+    encodes no prior) normalises with a blend no training batch had. So: the observed stream's
+    running statistics and the eval-mode pose do not depend on the priors trained beside them;
+    the prior stream's do; train-mode outputs are those of one shared BatchNorm1d; and a
+    checkpoint written before (no prior buffers) loads with the function it had."""
+    from ssp_pose.gcn3d import StreamBatchNorm1d
+
+    cfg = tiny(Config.from_yaml(CONFIGS / "D.yaml"))
+    batch = make_batch(b=12)
+    nets, outs = [], []
+    g = torch.Generator().manual_seed(4)
+    for noise in (0.0, 0.05):  # other prior shapes (a scale would not do: the 3D-GCN ignores it)
+        torch.manual_seed(0)
+        net = SSPPose(cfg).train()
+        b = dict(batch, prior=batch["prior"] + noise * torch.randn(batch["prior"].shape, generator=g))
+        with torch.no_grad():
+            for _ in range(3):
+                outs.append(net(b))
+        nets.append(net.eval())
+    norms = [[m for m in n.encoder.modules() if isinstance(m, StreamBatchNorm1d)] for n in nets]
+    assert len(norms[0]) == 3
+    for a, b in zip(*norms):
+        assert torch.equal(a.running_mean, b.running_mean) and torch.equal(a.running_var, b.running_var)
+        assert not torch.allclose(a.prior_running_mean, b.prior_running_mean)
+        assert int(a.num_batches_tracked) == int(a.prior_num_batches_tracked) == 3
+    with torch.no_grad():
+        poses = [n.forward_pose(batch["points"], batch["category"]) for n in nets]
+    for k in ("R", "t", "size"):
+        assert torch.equal(poses[0][k], poses[1][k]), k
+    # in training, one BatchNorm1d per call: the stream only picks the buffers
+    bn, ref = StreamBatchNorm1d(5), torch.nn.BatchNorm1d(5)
+    x = torch.randn(4, 5, 9)
+    torch.testing.assert_close(bn(x, prior=True), ref(x))
+    torch.testing.assert_close(bn.prior_running_mean, ref.running_mean)
+    assert torch.equal(bn.running_mean, torch.zeros(5))
+    # a state dict without the prior buffers: they start as the shared ones
+    old = {k: v for k, v in nets[0].state_dict().items() if "prior_" not in k}
+    fresh = SSPPose(cfg).eval()
+    fresh.load_state_dict(old)
+    torch.testing.assert_close(fresh.encoder.bn2.prior_running_var, nets[0].encoder.bn2.running_var)
 
 
 def test_linear_heads_equal_the_conv1d_heads_and_load_their_weights():
