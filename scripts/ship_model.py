@@ -14,6 +14,18 @@ the same split when ``--previous-eval`` is given.
 
 A chain is followed through ``run.json``'s ``init``: a run folder, or a shipped checkpoint whose
 ``history`` (written here) lists the stages before it.
+
+``--checkpoint FILE`` ships FILE's weights instead of ``RUN/final.pt`` - typically
+``scripts/calibrate_bn.py``'s output, whose batch-norm statistics were re-estimated after training
+(the card says so). Without ``--run``, FILE must carry a ``history`` (a shipped checkpoint, or
+one calibrated from it): the card's stages are that history and its training data the
+``training_data`` record written here, or, for a file shipped before that record existed,
+counted from ``--data`` over the first ``--instances`` observations of the train split (the
+last stage's ``run.json`` "instances").
+
+    python scripts/calibrate_bn.py --checkpoint ssp_pose/checkpoints/ssp_pose_d_cpu.pt --data DATA --out CAL.pt
+    python scripts/eval.py --checkpoint CAL.pt --data DATA --split test --out EVAL
+    python scripts/ship_model.py --checkpoint CAL.pt --data DATA --eval EVAL --previous-eval EVAL_BEFORE
 """
 from __future__ import annotations
 
@@ -91,38 +103,67 @@ def _fmt(v) -> str:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run", required=True, help="training run folder (final.pt, run.json, log.csv)")
+    ap.add_argument("--run", default=None, help="training run folder (final.pt, run.json, log.csv)")
+    ap.add_argument("--checkpoint", default=None,
+                    help="the weights to ship (default RUN/final.pt); without --run, a checkpoint with a history")
     ap.add_argument("--data", required=True, help="the generated dataset root it was trained on")
+    ap.add_argument("--instances", type=int, default=None,
+                    help="without --run, for a checkpoint with no training_data record: the observations "
+                         "the last stage trained on (its run.json 'instances')")
     ap.add_argument("--eval", required=True, help="scripts/eval.py output folder on the test split")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "ssp_pose" / "checkpoints"))
     ap.add_argument("--name", default="ssp_pose_d_cpu")
     ap.add_argument("--previous-eval", default=None,
                     help="scripts/eval.py output of the previous shipped model on the same test split")
     args = ap.parse_args(argv)
-    run, data, ev, out = Path(args.run), Path(args.data), Path(args.eval), Path(args.out)
-    for path in (run / "final.pt", run / "run.json", ev / "metrics.json", data / "meta.json"):
+    if args.run is None and args.checkpoint is None:
+        raise SystemExit("error: give --run (a training run folder) or --checkpoint (a shipped checkpoint)")
+    run = Path(args.run) if args.run else None
+    source = Path(args.checkpoint) if args.checkpoint else run / "final.pt"
+    data, ev, out = Path(args.data), Path(args.eval), Path(args.out)
+    needed = [source, ev / "metrics.json", data / "meta.json"] + ([run / "run.json"] if run else [])
+    for path in needed:
         if not path.exists():
             raise SystemExit(f"error: {path} is missing")
-    ckpt = torch.load(run / "final.pt", map_location="cpu", weights_only=True)
+    ckpt = torch.load(source, map_location="cpu", weights_only=True)
     ckpt["model"] = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
-    chain, history = run_chain(run)
     cfg = ckpt["config"]
-    for r in chain:
-        fin = ckpt if r == run else torch.load(r / "final.pt", map_location="cpu", weights_only=True)
-        history.append({"run": r.name, "steps": int(fin["step"]), "seed": fin["config"]["train"]["seed"],
-                        "batch_size": fin["config"]["train"]["batch_size"],
-                        "n_points": fin["config"]["model"]["n_points"],
-                        "hours": training_wall_s(r / "log.csv", fin["config"]["train"]["batch_size"]) / 3600,
-                        "data": json.loads((r / "run.json").read_text()).get("data")})
+    if run is not None:
+        chain, history = run_chain(run)
+        for r in chain:
+            fin = ckpt if r == run and args.checkpoint is None else \
+                torch.load(r / "final.pt", map_location="cpu", weights_only=True)
+            history.append({"run": r.name, "steps": int(fin["step"]), "seed": fin["config"]["train"]["seed"],
+                            "batch_size": fin["config"]["train"]["batch_size"],
+                            "n_points": fin["config"]["model"]["n_points"],
+                            "hours": training_wall_s(r / "log.csv", fin["config"]["train"]["batch_size"]) / 3600,
+                            "data": json.loads((r / "run.json").read_text()).get("data")})
+        recorded = json.loads((run / "run.json").read_text()).get("instances")
+        stats = training_data_stats(data, instances=recorded[0] if recorded else None)
+    else:
+        history = list(ckpt.get("history") or [])
+        if not history:
+            raise SystemExit(f"error: --checkpoint {source}: no history (not a shipped checkpoint); give --run")
+        stats = ckpt.get("training_data")
+        if stats is None:
+            if args.instances is None or args.instances < 1:
+                raise SystemExit(f"error: --checkpoint {source} has no training_data record: give --instances, "
+                                 f"the observations its last stage trained on")
+            stats = training_data_stats(data, instances=args.instances)
+            if stats["observations"] < args.instances:
+                raise SystemExit(f"error: --data {data}: its train split holds {stats['observations']} "
+                                 f"observations, fewer than --instances {args.instances}")
     ckpt["history"] = history
+    ckpt["training_data"] = stats
     atomic_save(out / f"{args.name}.pt", lambda f: torch.save(ckpt, f), fsync=True)
-    curves = next((r / "curves.png" for r in reversed(chain) if (r / "curves.png").exists()), None)
+    chain_dirs = reversed(chain) if run is not None else []
+    curves = next((r / "curves.png" for r in chain_dirs if (r / "curves.png").exists()), None)
     if curves is not None:
         atomic_save(out / "curves.png", lambda f: f.write(curves.read_bytes()))
+    elif (out / "curves.png").exists():
+        curves = out / "curves.png"  # re-shipped: the last stage's curves, already there
 
     metrics = json.loads((ev / "metrics.json").read_text())
-    recorded = json.loads((run / "run.json").read_text()).get("instances")
-    stats = training_data_stats(data, instances=recorded[0] if recorded else None)
     test_meta = Path(metrics["data"]) / "meta.json"  # the set eval.py scored
     test = json.loads(test_meta.read_text())["splits"].get(metrics["split"], {}) if test_meta.exists() else {}
     n_params = sum(v.numel() for v in ckpt["model"].values())
@@ -151,7 +192,15 @@ def main(argv=None) -> None:
         f"- hardware: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, no GPU"
         f" (torch {torch.__version__})",
         f"- parameters: {n_params / 1e6:.2f} M, stored in fp16 ({(out / f'{args.name}.pt').stat().st_size / 1e6:.1f} MB)",
-        f"- config: {json.dumps(cfg['model'])}", "",
+        f"- config: {json.dumps(cfg['model'])}",
+    ]
+    bn = ckpt.get("bn_calibration")
+    if bn:
+        lines.append(f"- batch-norm statistics: re-estimated after training on {bn['samples']} unaugmented "
+                     f"training samples in {bn['batches']} batches (`scripts/calibrate_bn.py --seed {bn['seed']}`),"
+                     " the observed points' and the priors' apart")
+    lines += [
+        "",
         "## Held-out test metrics (NOCS protocol, GT masks)", "",
         f"Test set: `{metrics['data']}` split {metrics['split']}, {metrics['n_images']} images, {sum(metrics['n_gt'].values())}"
         f" objects ({test.get('num_scenes')} scenes x {test.get('frames_per_scene')} frames, seed {test.get('seed')}),"

@@ -119,3 +119,41 @@ def train_step(net: torch.nn.Module, model: torch.nn.Module, batch: dict, cfg: C
     grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
     optimizer.step()
     return terms, grad_norm
+
+
+@torch.no_grad()
+def recalibrate_batch_norm(model: torch.nn.Module, batches, device="cpu") -> int:
+    """Re-estimate every batch norm's running mean and variance on ``batches`` (PreciseBN).
+
+    The running statistics a training leaves behind are exponential averages over augmented
+    batches, taken on the optimiser's fast weights (Ranger's Lookahead), while inference runs on
+    plain samples. This resets them and averages them over ``batches`` (dicts of tensors as
+    ``collate`` makes; unaugmented training samples) in one cumulative pass (``momentum=None``),
+    with dropout off and no parameter touched; the encoder's
+    :class:`~ssp_pose.gcn3d.StreamBatchNorm1d` get the observed points' and the priors'
+    statistics each in their own buffers. It is also how a checkpoint written before those
+    streams were kept apart gets observed-only statistics (``scripts/calibrate_bn.py``).
+    Returns the samples seen.
+    """
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    if not norms:
+        return 0
+    was_training = model.training
+    momenta = [m.momentum for m in norms]
+    model.eval()
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None
+        m.train()
+    seen = 0
+    try:
+        for batch in batches:
+            model(to_device(batch, torch.device(device)))
+            seen += int(batch["points"].shape[0])
+    finally:
+        for m, mom in zip(norms, momenta):
+            m.momentum = mom
+        model.train(was_training)
+    if seen == 0:
+        raise ValueError("recalibrate_batch_norm: no batches")
+    return seen

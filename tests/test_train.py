@@ -8,6 +8,7 @@ one torch thread (the CPU is shared; more threads only contend).
 """
 from __future__ import annotations
 
+import copy
 import csv
 import json
 import math
@@ -369,3 +370,131 @@ def test_ship_model_card_covers_warm_restarts(straight_run, data_root, tmp_path)
                    check=True, capture_output=True)
     card = (out2 / "MODEL_CARD.md").read_text()
     assert "in 3 stages" in card and "- steps: 11 in all" in card and "previous shipped model" in card
+
+
+def _bn_reference(model: SSPPose, batches: list[dict]) -> dict[tuple[str, bool], tuple[torch.Tensor, torch.Tensor]]:
+    """Every batch norm's input statistics in a forward with batch statistics, per (module,
+    prior stream): per channel, the mean over calls of each call's mean and unbiased variance
+    (what ``momentum=None`` averages), dropout off."""
+    from ssp_pose.heads import PointBatchNorm
+
+    calls: dict[tuple[str, bool], list[torch.Tensor]] = {}
+    hooks = []
+    for name, m in model.named_modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            def hook(mod, args, kwargs, name=name):
+                x = args[0]
+                c = mod.num_features
+                rows = x.reshape(-1, c) if isinstance(mod, PointBatchNorm) or x.ndim == 2 \
+                    else x.transpose(1, 2).reshape(-1, c)
+                key = (name, bool(kwargs.get("prior", False)))
+                calls.setdefault(key, []).append(torch.stack([rows.mean(0), rows.var(0, unbiased=True)]))
+            hooks.append(m.register_forward_pre_hook(hook, with_kwargs=True))
+    model.eval()
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm1d):
+            m.train()
+    with torch.no_grad():
+        for b in batches:
+            model(b)
+    for h in hooks:
+        h.remove()
+    return {k: tuple(torch.stack(v).mean(0)) for k, v in calls.items()}
+
+
+def test_recalibrate_batch_norm_takes_the_statistics_of_the_data(data_root):
+    """PreciseBN: after the pass every running mean / variance is the average of the batch
+    statistics on the given samples (not an EMA of earlier ones), no parameter moved, and each
+    batch norm's momentum and the model's mode are as before."""
+    from ssp_pose.engine import recalibrate_batch_norm
+
+    cfg = load_config(TINY, SMALL + ["model.dropout=0.3"])
+    ds = PoseDataset(data_root, n_points=cfg.model.n_points,
+                     prior=subsample_prior(load_prior(), cfg.model.n_prior_points))
+    batches = [collate([ds[i] for i in range(k, k + 4)]) for k in (0, 4)]
+    torch.manual_seed(0)
+    model = SSPPose(cfg)
+    norms = {n: m for n, m in model.named_modules() if isinstance(m, torch.nn.BatchNorm1d)}
+    assert len(norms) >= 5
+    for m in model.buffers():  # stale statistics (both streams), as a training leaves them
+        if m.is_floating_point():
+            m.add_(3.0)
+    norms[next(iter(norms))].momentum = 0.01
+    params = {k: v.clone() for k, v in model.named_parameters()}
+    model.eval()
+    want = _bn_reference(copy.deepcopy(model), batches)
+    assert recalibrate_batch_norm(model, batches) == 8
+    assert not model.training
+    assert {name for name, prior in want if prior} == {"encoder.bn1", "encoder.bn2", "encoder.bn3"}
+    for (name, prior), (mean, var) in want.items():
+        m = norms[name]
+        got = (m.prior_running_mean, m.prior_running_var) if prior else (m.running_mean, m.running_var)
+        assert torch.allclose(got[0], mean, atol=1e-5, rtol=1e-4), (name, prior)
+        assert torch.allclose(got[1], var, atol=1e-5, rtol=1e-3), (name, prior)
+    assert norms[next(iter(norms))].momentum == 0.01 and all(
+        m.momentum == 0.1 for n, m in list(norms.items())[1:])
+    assert all(torch.equal(v, params[k]) for k, v in model.named_parameters())
+    with pytest.raises(ValueError, match="no batches"):
+        recalibrate_batch_norm(model, [])
+
+
+def test_calibrate_bn_then_reship_a_shipped_checkpoint(straight_run, data_root, tmp_path, capsys):
+    """scripts/calibrate_bn.py re-estimates a checkpoint's batch-norm statistics (parameters and
+    input file untouched, a record added) and ship_model.py --checkpoint re-ships it without the
+    run folders: the stages from its history, the training data from its record, the
+    calibration on the card; bad input is refused with the argument named."""
+    run_a, _ = straight_run
+    ev, ship, cal = tmp_path / "eval", tmp_path / "ship", tmp_path / "cal.pt"
+    subprocess.run([sys.executable, str(REPO / "scripts" / "eval.py"), "--checkpoint", str(run_a / "final.pt"),
+                    "--data", str(data_root), "--split", "train", "--out", str(ev), "--overlays", "0",
+                    "--threads", "1"], check=True, capture_output=True)
+    ship_cli = load_script("ship_model", "scripts_ship_model")
+    ship_cli.main(["--run", str(run_a), "--data", str(data_root), "--eval", str(ev), "--out", str(ship)])
+    shipped = ship / "ssp_pose_d_cpu.pt"
+    before = shipped.read_bytes()
+    calib = load_script("calibrate_bn", "scripts_calibrate_bn")
+    assert calib.main(["--checkpoint", str(shipped), "--data", str(data_root), "--out", str(cal),
+                       "--batches", "2", "--frames", "6", "--threads", "1"]) == 0
+    assert shipped.read_bytes() == before
+    a, b = torch.load(shipped, weights_only=True), torch.load(cal, weights_only=True)
+    assert b["bn_calibration"]["samples"] > 0 and b["bn_calibration"]["frames"] == 6
+    assert b["history"] == a["history"]
+    assert b["training_data"] == a["training_data"] and b["training_data"]["frames"] == 6
+    moved = [k for k in a["model"] if "running_mean" in k and not torch.equal(a["model"][k], b["model"][k])]
+    assert "encoder.bn1.running_mean" in moved and "encoder.bn1.prior_running_mean" in moved
+    params = dict(SSPPose(load_config(run_a / "config.yaml")).named_parameters())
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in params)
+    assert all(b["model"][k].dtype == torch.float16 for k in params)  # the shipped precision kept
+
+    ds = PoseDataset(data_root, n_points=128)
+    n_first = int((ds.instances["frame"] < 3).sum())
+    first = calib.calibrate(shipped, data_root, tmp_path / "first.pt", batches=50, frames=3)
+    assert first["samples"] == n_first < len(ds)  # the first 3 frames' alone
+
+    out = tmp_path / "reship"
+    ship_cli.main(["--checkpoint", str(cal), "--data", str(data_root), "--eval", str(ev), "--out", str(out)])
+    card = (out / "MODEL_CARD.md").read_text()
+    assert "- steps: 8 in all, 64 samples" in card and "batch-norm statistics: re-estimated" in card, card
+    assert "6 frames" in card
+    # a shipped file from before the training_data record needs --instances
+    old = tmp_path / "old.pt"
+    torch.save({k: v for k, v in b.items() if k != "training_data"}, old)
+    with pytest.raises(SystemExit, match="--instances"):
+        ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out)])
+    ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
+                   "--instances", "3"])
+    assert torch.load(out / "ssp_pose_d_cpu.pt", weights_only=True)["training_data"]["observations"] >= 3
+
+    capsys.readouterr()
+    for args, want in [(["--out", str(shipped)], "--out must differ from --checkpoint"),
+                       (["--out", str(tmp_path / "x.pt"), "--batches", "0"], "--batches must be at least 1"),
+                       (["--out", str(tmp_path / "x.pt"), "--data", str(tmp_path / "none")], "not a directory"),
+                       (["--out", str(tmp_path / "x.pt"), "--frames", "7"], "--frames 7: the train split")]:
+        base = {"--checkpoint": str(shipped), "--data": str(data_root)}
+        argv = [x for k, v in base.items() if k not in args for x in (k, v)] + args
+        assert calib.main(argv) == 2
+        assert want in capsys.readouterr().err
+    assert calib.main(["--checkpoint", str(tmp_path / "no.pt"), "--data", str(data_root),
+                       "--out", str(tmp_path / "x.pt")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert not (tmp_path / "x.pt").exists()

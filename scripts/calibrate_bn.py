@@ -1,0 +1,108 @@
+#!/usr/bin/env python
+"""Re-estimate a trained model's batch-norm statistics on plain training samples (PreciseBN).
+
+    python scripts/calibrate_bn.py --checkpoint RUN/final.pt --data DATA --out RUN/final_bn.pt \
+        [--batches 64] [--frames N] [--seed 0] [--threads N]
+
+A training leaves exponential averages of augmented batches, taken on the optimiser's fast
+weights (Ranger's Lookahead), as the running statistics; inference runs on plain samples. This
+pass resets them and averages them over ``--batches`` batches of unaugmented samples of DATA's
+train split (``ssp_pose.engine.recalibrate_batch_norm``), drawn from its first ``--frames``
+frames (list order: generation order, so a split that grows does not change the draw); no
+parameter changes. The shared
+encoder's batch norms get the observed points' and the priors' statistics apart
+(``ssp_pose.gcn3d.StreamBatchNorm1d``): for a checkpoint written before the two were kept apart,
+whose single set blended them, this is the fix (the shipped s7 model: test IoU75 45.8 -> 49.8,
+5deg5cm 35.2 -> 41.8, 10deg5cm 57.6 -> 60.8). The output is the input checkpoint with the new
+statistics (in its own dtypes) and a ``bn_calibration`` record (data, batches, samples, seed),
+written atomically; the input file is left as it was.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Subset
+
+from simdata.utils.cli import OneLineParser, fail
+
+
+def calibrate(checkpoint: Path, data: Path, out: Path, batches: int = 64, seed: int = 0,
+              frames: int | None = None) -> dict:
+    """Load ``checkpoint``, recalibrate on ``data``'s train split, write ``out``; the record."""
+    from simdata.dataset import PoseDataset, collate
+    from simdata.prior import load_prior, subsample_prior
+    from ssp_pose.checkpoint import atomic_torch_save
+    from ssp_pose.config import Config
+    from ssp_pose.engine import recalibrate_batch_norm
+    from ssp_pose.model import SSPPose
+
+    if not checkpoint.is_file():
+        raise ValueError(f"--checkpoint {checkpoint}: no such file")
+    try:
+        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+        config = Config.from_dict(ckpt["config"])
+        state = ckpt["model"]
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise ValueError(f"--checkpoint {checkpoint}: not a training checkpoint ({e})") from None
+    model = SSPPose(config)
+    dtypes = {k: v.dtype for k, v in state.items()}
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    prior = subsample_prior(load_prior(), config.model.n_prior_points)
+    ds = PoseDataset(data, split="train", n_points=config.model.n_points, prior=prior, seed=seed)
+    if frames is not None and frames > len(ds.frames):
+        raise ValueError(f"--frames {frames}: the train split of {data} has {len(ds.frames)} frames")
+    pool = np.flatnonzero(ds.instances["frame"] < (len(ds.frames) if frames is None else frames))
+    bs = config.train.batch_size
+    n = min(len(pool), batches * bs)
+    if n < 2:
+        raise ValueError(f"--data {data}: the train split has {len(pool)} samples there, need at least 2")
+    idx = np.random.default_rng(seed).choice(pool, n, replace=False)
+    loader = DataLoader(Subset(ds, idx.tolist()), batch_size=bs, collate_fn=collate, drop_last=n >= bs)
+    seen = recalibrate_batch_norm(model, loader)
+    record = {"data": str(Path(data).resolve()), "split": "train", "frames": int(frames or len(ds.frames)),
+              "batches": len(loader),
+              "samples": seen, "seed": int(seed), "source_checkpoint": str(checkpoint.resolve())}
+    # the stored dtypes (fp16 for a shipped file); a buffer the file lacked (the priors' batch-norm
+    # statistics, before they were kept apart) takes its shared counterpart's
+    new_state = {k: v.to(dtypes.get(k, dtypes.get(k.replace("prior_", ""), v.dtype)))
+                 for k, v in model.state_dict().items()}
+    atomic_torch_save({**ckpt, "model": new_state, "bn_calibration": record}, out)
+    return record
+
+
+def main(argv=None) -> int:
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True, help="training checkpoint {'config', 'model', ...}")
+    ap.add_argument("--data", required=True, help="dataset root with a CAMERA train split")
+    ap.add_argument("--out", required=True, help="the calibrated checkpoint to write")
+    ap.add_argument("--batches", type=int, default=64, help="batches of train.batch_size samples")
+    ap.add_argument("--frames", type=int, default=None, help="draw from the first N frames (default: all)")
+    ap.add_argument("--seed", type=int, default=0, help="which samples, and their point draws")
+    ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    args = ap.parse_args(argv)
+    try:
+        if args.batches < 1:
+            raise ValueError(f"--batches must be at least 1, got {args.batches}")
+        if args.frames is not None and args.frames < 1:
+            raise ValueError(f"--frames must be at least 1, got {args.frames}")
+        if args.threads is not None:
+            if args.threads < 1:
+                raise ValueError(f"--threads must be at least 1, got {args.threads}")
+            torch.set_num_threads(args.threads)
+        if Path(args.out).resolve() == Path(args.checkpoint).resolve():
+            raise ValueError("--out must differ from --checkpoint (the input is kept as it was)")
+        if not Path(args.data).is_dir():
+            raise ValueError(f"--data {args.data}: not a directory")
+        record = calibrate(Path(args.checkpoint), Path(args.data), Path(args.out), args.batches, args.seed,
+                           args.frames)
+    except ValueError as e:
+        return fail(e)
+    print(f"wrote {args.out} (batch norm statistics over {record['samples']} samples)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
