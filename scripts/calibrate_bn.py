@@ -12,8 +12,9 @@ frames (list order: generation order, so a split that grows does not change the 
 parameter changes. The shared
 encoder's batch norms get the observed points' and the priors' statistics apart
 (``ssp_pose.gcn3d.StreamBatchNorm1d``): for a checkpoint written before the two were kept apart,
-whose single set blended them, this is the fix (the shipped s7 model: test IoU75 45.8 -> 49.8,
-5deg5cm 35.2 -> 41.8, 10deg5cm 57.6 -> 60.8). The output is the input checkpoint with the new
+whose single set blended them, this is the fix (the shipped s7 model: test IoU75 45.8 -> 49.5,
+5deg5cm 35.2 -> 41.6, 10deg5cm 57.6 -> 60.8); after a training that kept them apart it changed
+nothing measurable (README, training section). The output is the input checkpoint with the new
 statistics (in its own dtypes) and a ``bn_calibration`` record (data, batches, samples, seed),
 written atomically; the input file is left as it was.
 """

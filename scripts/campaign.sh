@@ -9,7 +9,7 @@
 #    (40 x 5, seed 2026, unseen instances) the model card reports;
 # 2. training: configs/D_cpu.yaml warm-started from the shipped checkpoint (--init), validation every
 #    50 steps (log.csv, curves.png), checkpoints every 50 steps;
-# 3. batch-norm recalibration (scripts/calibrate_bn.py), evaluation on the test split and packaging (scripts/ship_model.py) with the previous model's
+# 3. evaluation on the test split and packaging (scripts/ship_model.py) with the previous model's
 #    figures beside the new ones.
 # Environment: WORKERS (generation processes, default 2), THREADS (torch threads, default 1: on a machine shared with other jobs two OpenMP threads spin-wait on each other and run up to 10x slower),
 # STEPS (training steps of this stage, default 800), STAGE (run folder name, default D_cpu_s1).
@@ -33,11 +33,8 @@ RESUME=(); [ -f "$OUT/last.pt" ] && RESUME=(--resume)
     --init ssp_pose/checkpoints/ssp_pose_d_cpu.pt --val-data "$DATA" --val-every 50 --val-frames 60 \
     --set train.epochs=4 --set "train.steps_per_epoch=$((STEPS / 4))" --seed 2 --threads "${THREADS:-1}" \
     --ckpt-every 50 --no-progress "${RESUME[@]}"
-# batch-norm statistics re-estimated on plain training samples (PreciseBN), then both scored
-"$PY" scripts/calibrate_bn.py --checkpoint "$OUT/final.pt" --data "$DATA" --out "$OUT/final_bn.pt" \
-    --threads "${THREADS:-1}"
 "$PY" scripts/eval.py --checkpoint ssp_pose/checkpoints/ssp_pose_d_cpu.pt --data "$DATA" --split test \
     --out "$RUNS/eval_previous"
-"$PY" scripts/eval.py --checkpoint "$OUT/final_bn.pt" --data "$DATA" --split test --out "$RUNS/eval_$STAGE"
+"$PY" scripts/eval.py --checkpoint "$OUT/final.pt" --data "$DATA" --split test --out "$RUNS/eval_$STAGE"
 echo "compare $RUNS/eval_$STAGE/metrics.json with $RUNS/eval_previous/metrics.json; if better, ship with:"
-echo "  $PY scripts/ship_model.py --run $OUT --checkpoint $OUT/final_bn.pt --data $DATA --eval $RUNS/eval_$STAGE --previous-eval $RUNS/eval_previous"
+echo "  $PY scripts/ship_model.py --run $OUT --data $DATA --eval $RUNS/eval_$STAGE --previous-eval $RUNS/eval_previous"

@@ -21,7 +21,7 @@ A chain is followed through ``run.json``'s ``init``: a run folder, or a shipped 
 one calibrated from it): the card's stages are that history and its training data the
 ``training_data`` record written here, or, for a file shipped before that record existed,
 counted from ``--data`` over the first ``--instances`` observations of the train split (the
-last stage's ``run.json`` "instances").
+last stage's ``run.json`` "instances") or its first ``--frames`` frames.
 
     python scripts/calibrate_bn.py --checkpoint ssp_pose/checkpoints/ssp_pose_d_cpu.pt --data DATA --out CAL.pt
     python scripts/eval.py --checkpoint CAL.pt --data DATA --split test --out EVAL
@@ -43,15 +43,16 @@ from simdata.utils.atomic import atomic_save, atomic_write_text
 METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
 
 
-def training_data_stats(root: Path, split: str = "train", instances: int | None = None) -> dict:
+def training_data_stats(root: Path, split: str = "train", instances: int | None = None,
+                        max_frames: int | None = None) -> dict:
     """Frames, labelled object observations and distinct shapes of a generated split.
 
     ``instances``: the count the run recorded (``run.json``); a split that has grown since (a
     generation still running when training started) is counted only up to the frames that
-    held them, its list being in generation order."""
+    held them, its list being in generation order. ``max_frames``: count the first N frames."""
     frames, observations, models = 0, 0, set()
     for entry in nocs_io.read_list(root / "CAMERA" / f"{split}_list.txt"):
-        if instances is not None and observations >= instances:
+        if (instances is not None and observations >= instances) or (max_frames is not None and frames >= max_frames):
             break
         label = nocs_io.read_label(root / "CAMERA" / f"{entry}_label.pkl")
         frames += 1
@@ -110,6 +111,9 @@ def main(argv=None) -> None:
     ap.add_argument("--instances", type=int, default=None,
                     help="without --run, for a checkpoint with no training_data record: the observations "
                          "the last stage trained on (its run.json 'instances')")
+    ap.add_argument("--frames", type=int, default=None,
+                    help="without --run, for a checkpoint with no training_data record: the last stage's "
+                         "training frames, the first N of --data's train split")
     ap.add_argument("--eval", required=True, help="scripts/eval.py output folder on the test split")
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "ssp_pose" / "checkpoints"))
     ap.add_argument("--name", default="ssp_pose_d_cpu")
@@ -146,13 +150,16 @@ def main(argv=None) -> None:
             raise SystemExit(f"error: --checkpoint {source}: no history (not a shipped checkpoint); give --run")
         stats = ckpt.get("training_data")
         if stats is None:
-            if args.instances is None or args.instances < 1:
-                raise SystemExit(f"error: --checkpoint {source} has no training_data record: give --instances, "
-                                 f"the observations its last stage trained on")
-            stats = training_data_stats(data, instances=args.instances)
-            if stats["observations"] < args.instances:
+            if (args.instances is None) == (args.frames is None) or min(args.instances or 1, args.frames or 1) < 1:
+                raise SystemExit(f"error: --checkpoint {source} has no training_data record: give --instances "
+                                 f"(the observations its last stage trained on) or --frames (its training frames)")
+            stats = training_data_stats(data, instances=args.instances, max_frames=args.frames)
+            if args.instances is not None and stats["observations"] < args.instances:
                 raise SystemExit(f"error: --data {data}: its train split holds {stats['observations']} "
                                  f"observations, fewer than --instances {args.instances}")
+            if args.frames is not None and stats["frames"] < args.frames:
+                raise SystemExit(f"error: --data {data}: its train split holds {stats['frames']} frames, "
+                                 f"fewer than --frames {args.frames}")
     ckpt["history"] = history
     ckpt["training_data"] = stats
     atomic_save(out / f"{args.name}.pt", lambda f: torch.save(ckpt, f), fsync=True)
@@ -197,7 +204,8 @@ def main(argv=None) -> None:
     bn = ckpt.get("bn_calibration")
     if bn:
         lines.append(f"- batch-norm statistics: re-estimated after training on {bn['samples']} unaugmented "
-                     f"training samples in {bn['batches']} batches (`scripts/calibrate_bn.py --seed {bn['seed']}`),"
+                     f"training samples in {bn['batches']} batches (`scripts/calibrate_bn.py"
+                     + (f" --frames {bn['frames']}" if bn.get("frames") else "") + f" --seed {bn['seed']}`),"
                      " the observed points' and the priors' apart")
     lines += [
         "",
