@@ -36,21 +36,16 @@ def calibrate(checkpoint: Path, data: Path, out: Path, batches: int = 64, seed: 
     from simdata.dataset import PoseDataset, collate
     from simdata.prior import load_prior, subsample_prior
     from ssp_pose.checkpoint import atomic_torch_save
-    from ssp_pose.config import Config
     from ssp_pose.engine import recalibrate_batch_norm
-    from ssp_pose.model import SSPPose
+    from ssp_pose.infer import load_model
 
     if not checkpoint.is_file():
         raise ValueError(f"--checkpoint {checkpoint}: no such file")
     try:
-        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
-        config = Config.from_dict(ckpt["config"])
-        state = ckpt["model"]
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise ValueError(f"--checkpoint {checkpoint}: not a training checkpoint ({e})") from None
-    model = SSPPose(config)
-    dtypes = {k: v.dtype for k, v in state.items()}
-    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+        ckpt, config, model = load_model(checkpoint)
+    except ValueError as e:
+        raise ValueError(f"--checkpoint {e}") from None
+    dtypes = {k: v.dtype for k, v in ckpt["model"].items()}
     prior = subsample_prior(load_prior(), config.model.n_prior_points)
     ds = PoseDataset(data, split="train", n_points=config.model.n_points, prior=prior, seed=seed)
     if frames is not None and frames > len(ds.frames):

@@ -52,7 +52,9 @@ def training_data_stats(root: Path, split: str = "train", instances: int | None 
     held them, its list being in generation order. ``max_frames``: count the first N frames."""
     frames, observations, models = 0, 0, set()
     for entry in nocs_io.read_list(root / "CAMERA" / f"{split}_list.txt"):
-        if (instances is not None and observations >= instances) or (max_frames is not None and frames >= max_frames):
+        if instances is not None and observations >= instances:
+            break
+        if max_frames is not None and frames >= max_frames:
             break
         label = nocs_io.read_label(root / "CAMERA" / f"{entry}_label.pkl")
         frames += 1
@@ -150,7 +152,10 @@ def main(argv=None) -> None:
             raise SystemExit(f"error: --checkpoint {source}: no history (not a shipped checkpoint); give --run")
         stats = ckpt.get("training_data")
         if stats is None:
-            if (args.instances is None) == (args.frames is None) or min(args.instances or 1, args.frames or 1) < 1:
+            for name in ("instances", "frames"):
+                if getattr(args, name) is not None and getattr(args, name) < 1:
+                    raise SystemExit(f"error: --{name} must be at least 1, got {getattr(args, name)}")
+            if (args.instances is None) == (args.frames is None):
                 raise SystemExit(f"error: --checkpoint {source} has no training_data record: give --instances "
                                  f"(the observations its last stage trained on) or --frames (its training frames)")
             stats = training_data_stats(data, instances=args.instances, max_frames=args.frames)

@@ -311,8 +311,9 @@ class GCN3DEncoder(nn.Module):
     """Shared point-cloud encoder of SSP-Pose (FS-Net / GPV-Pose's 3D-GCN backbone).
 
     Five layers (surface conv, conv1, pool, conv2, conv3, pool, conv4) with batch norm after
-    conv1-3 (:class:`StreamBatchNorm1d`: the priors keep their own running statistics). Pooled layers' features are brought back to every input point by nearest pooled
-    point; the per-point feature is the concatenation of all five layers' features and the
+    conv1-3 (:class:`StreamBatchNorm1d`: the priors keep their own running statistics). Pooled
+    layers' features are brought back to every input point by nearest pooled point; the
+    per-point feature is the concatenation of all five layers' features and the
     category one-hot; the global feature is the max over points of conv4.
 
     forward(vertices (B, N, 3), category (B,) int in 0..n_categories-1, prior=False) ->

@@ -157,6 +157,28 @@ def _float32_state(state: dict, where: str) -> dict:
     return {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()}
 
 
+def load_model(path: str | os.PathLike, trusted: bool = False) -> tuple[dict, Config, SSPPose]:
+    """The checkpoint dict, its :class:`Config` and an :class:`SSPPose` with its weights in
+    float32 (CPU, train mode). Read with ``torch.load(weights_only=not trusted)``; a missing or
+    corrupt file, a bad config or a state dict that does not fit the config raise ValueError
+    naming the file."""
+    path = Path(path)
+    ckpt = _load_checkpoint(path, trusted)
+    cfg = ckpt["config"]
+    try:
+        config = cfg if isinstance(cfg, Config) else Config.from_dict(cfg)
+    except ValueError as e:
+        raise ValueError(f"{path}: bad 'config': {e}") from None
+    model = SSPPose(config)
+    state = _float32_state(ckpt["model"], str(path))
+    result = model.load_state_dict(state, strict=False)
+    if result.missing_keys or result.unexpected_keys:
+        raise ValueError(f"{path}: state dict does not fit config {config.name!r}: missing "
+                         f"{result.missing_keys[:5]}, unexpected {result.unexpected_keys[:5]}"
+                         f"{' ...' if len(result.missing_keys) > 5 or len(result.unexpected_keys) > 5 else ''}")
+    return ckpt, config, model
+
+
 # --------------------------------------------------------------------------------------------
 # The predictor
 # --------------------------------------------------------------------------------------------
@@ -239,20 +261,7 @@ class Predictor:
         unpickling for checkpoints holding other objects. A missing or corrupt file, a bad
         config or a state dict that does not fit the config raise ValueError naming the file.
         """
-        path = Path(path)
-        ckpt = _load_checkpoint(path, trusted)
-        cfg = ckpt["config"]
-        try:
-            config = cfg if isinstance(cfg, Config) else Config.from_dict(cfg)
-        except ValueError as e:
-            raise ValueError(f"{path}: bad 'config': {e}") from None
-        model = SSPPose(config)
-        state = _float32_state(ckpt["model"], str(path))
-        result = model.load_state_dict(state, strict=False)
-        if result.missing_keys or result.unexpected_keys:
-            raise ValueError(f"{path}: state dict does not fit config {config.name!r}: missing "
-                             f"{result.missing_keys[:5]}, unexpected {result.unexpected_keys[:5]}"
-                             f"{' ...' if len(result.missing_keys) > 5 or len(result.unexpected_keys) > 5 else ''}")
+        _, config, model = load_model(path, trusted)
         return cls(model, config, device=device, **kwargs)
 
     # ------------------------------------------------------------------------------ network

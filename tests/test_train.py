@@ -481,6 +481,9 @@ def test_calibrate_bn_then_reship_a_shipped_checkpoint(straight_run, data_root, 
     torch.save({k: v for k, v in b.items() if k != "training_data"}, old)
     with pytest.raises(SystemExit, match="--instances"):
         ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out)])
+    with pytest.raises(SystemExit, match="--instances must be at least 1"):
+        ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
+                       "--instances", "0"])
     with pytest.raises(SystemExit, match="fewer than --frames 7"):
         ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
                        "--frames", "7"])
