@@ -94,7 +94,11 @@ def run_chain(run: Path) -> tuple[list[Path], list[dict]]:
             if not history:
                 raise SystemExit(f"error: {chain[-1] / 'run.json'}: its --init {init} is neither in a run folder "
                                  f"with run.json and log.csv nor a shipped checkpoint with a history")
-            return chain[::-1], list(history)
+            # Shipping into the file the chain started from overwrites it with this chain's stages:
+            # a second shipping of the same chain reads them back; they are counted once.
+            names = {r.name for r in chain}
+            cut = next((k for k, h in enumerate(history) if h.get("run") in names), len(history))
+            return chain[::-1], list(history[:cut])
         if parent in chain:
             raise SystemExit(f"error: {chain[-1] / 'run.json'}: --init chain loops at {parent}")
         chain.append(parent)
@@ -139,11 +143,12 @@ def main(argv=None) -> None:
         for r in chain:
             fin = ckpt if r == run and args.checkpoint is None else \
                 torch.load(r / "final.pt", map_location="cpu", weights_only=True)
+            run_json = json.loads((r / "run.json").read_text())
             history.append({"run": r.name, "steps": int(fin["step"]), "seed": fin["config"]["train"]["seed"],
                             "batch_size": fin["config"]["train"]["batch_size"],
                             "n_points": fin["config"]["model"]["n_points"],
                             "hours": training_wall_s(r / "log.csv", fin["config"]["train"]["batch_size"]) / 3600,
-                            "data": json.loads((r / "run.json").read_text()).get("data")})
+                            "data": run_json.get("data"), "roll_deg": float(run_json.get("roll_deg", 0.0))})
         recorded = json.loads((run / "run.json").read_text()).get("instances")
         stats = training_data_stats(data, instances=recorded[0] if recorded else None)
     else:
@@ -183,7 +188,8 @@ def main(argv=None) -> None:
     samples = sum(h["steps"] * h["batch_size"] for h in history)
     wall = 3600 * sum(h["hours"] for h in history)
     stages = "; ".join(f"`{h['run']}` {h['steps']} steps at {h.get('n_points', '?')} points, seed {h['seed']}, "
-                       f"{h['hours']:.2f} h" for h in history)
+                       + (f"roll augmentation up to {h['roll_deg']:g} deg, " if h.get("roll_deg") else "")
+                       + f"{h['hours']:.2f} h" for h in history)
     previous = None
     if args.previous_eval:
         previous = json.loads((Path(args.previous_eval) / "metrics.json").read_text())

@@ -61,6 +61,11 @@ class AugmentConfig:
     rotation: a random rotation of up to ``rotation_deg`` (random axis) about the *camera origin*
         (GPV's ``defor_3D_rt``): points, R and t all turn (R <- dR R, t <- dR t), so the side of
         the object the points show stays the side that faces the camera.
+    roll: a turn about the camera's optical axis (z) by up to ``roll_deg`` either way, with
+        probability ``prob``: the frame as a rolled camera would take it (the same rays, so the
+        visible side stays right; R <- Rz R, t <- Rz t). Not in GPV/RBP (our choice): scenes show
+        most objects upright, and without it the network learns "y = the table normal" and fails
+        on toppled objects. ``roll_deg`` 0 switches it off and leaves every other draw as it was.
     jitter: Gaussian point noise (std ``jitter_std_m``, clipped at ``jitter_clip_m``).
     mask_morph: with probability ``mask_morph_prob`` erode or dilate the observed mask by
         1..``mask_morph_max_px`` pixels before sampling.
@@ -79,6 +84,7 @@ class AugmentConfig:
     translation_m: float = 0.02
     rotation: bool = True
     rotation_deg: float = 15.0
+    roll_deg: float = 0.0
     jitter: bool = True
     jitter_std_m: float = 0.001
     jitter_clip_m: float = 0.005
@@ -91,7 +97,7 @@ class AugmentConfig:
             lo, hi = getattr(self, name)
             if not (0 < lo <= hi):
                 raise ValueError(f"AugmentConfig.{name} must satisfy 0 < lo <= hi, got {getattr(self, name)}")
-        for name in ("rotation_deg", "translation_m", "jitter_std_m", "jitter_clip_m"):
+        for name in ("rotation_deg", "roll_deg", "translation_m", "jitter_std_m", "jitter_clip_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"AugmentConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("prob", "mask_morph_prob"):
@@ -438,6 +444,12 @@ class PoseDataset(Dataset):
         dR = _rotation_matrix(rng, aug.rotation_deg)
         noise = np.clip(rng.normal(0.0, aug.jitter_std_m, size=points.shape),
                         -aug.jitter_clip_m, aug.jitter_clip_m)
+        if aug.roll_deg > 0:  # drawn after the others: with roll off, the draws are as before
+            roll = rng.random() < aug.prob
+            angle = np.deg2rad(rng.uniform(-aug.roll_deg, aug.roll_deg))
+            dRz = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
+        else:
+            roll, dRz = False, None
         if tie_xz:
             k[0] = k[2] = 0.5 * (k[0] + k[2])
 
@@ -470,6 +482,10 @@ class PoseDataset(Dataset):
             points = points @ dR.T
             R = dR @ R
             t = dR @ t
+        if roll:
+            points = points @ dRz.T
+            R = dRz @ R
+            t = dRz @ t
         if aug.jitter and apply[4]:
             points = points + noise
         return points, nocs, model, R, t, scale, nocs_size

@@ -103,6 +103,8 @@ class TrainOptions:
         real_source: source name of the second root (``"Real"``, or ``"CAMERA"`` for a second
             CAMERA25-layout root).
         augment: FS-Net-style augmentation (:class:`simdata.dataset.AugmentConfig` defaults).
+        roll_deg: the augmentation's roll about the optical axis, up to this many degrees
+            (``AugmentConfig.roll_deg``; 0 = off).
         mask_mode: ``"gt"`` or ``"perturbed"`` (detector-like masks) observed masks.
         depth: ``"noisy"`` (sensor depth), ``"clean"`` (our generator's noise-free depth) or
             ``"mixed"`` (half the draws clean, half sensor: robust to both). A ``"Real"`` second
@@ -128,6 +130,7 @@ class TrainOptions:
     ckpt_every: int | None = None
     real_source: str = "Real"
     augment: bool = True
+    roll_deg: float = 0.0
     mask_mode: str = "gt"
     depth: str = "noisy"
     prior: str | os.PathLike | None = None
@@ -170,6 +173,9 @@ class TrainOptions:
             raise ValueError("--device cuda: no CUDA device is available")
         if self.real_source not in SOURCES:
             raise ValueError(f"--real-source: expected one of {SOURCES}, got {self.real_source!r}")
+        if isinstance(self.roll_deg, bool) or not isinstance(self.roll_deg, (int, float)) \
+                or not 0 <= self.roll_deg <= 180:
+            raise ValueError(f"--roll-deg: expected degrees in [0, 180], got {self.roll_deg!r}")
         if self.mask_mode not in ("gt", "perturbed"):
             raise ValueError(f"--mask-mode: expected 'gt' or 'perturbed', got {self.mask_mode!r}")
         if self.depth not in DEPTH_MODES:
@@ -200,6 +206,8 @@ class TrainOptions:
         d["prior"] = None if self.prior is None else str(Path(self.prior).resolve())
         if self.init is not None:  # absent without --init: older runs resume as before
             d["init"] = str(Path(self.init).resolve())
+        if self.roll_deg:  # absent when off: older runs resume as before
+            d["roll_deg"] = float(self.roll_deg)
         return d
 
 
@@ -212,7 +220,7 @@ def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset]:
     except FileNotFoundError as e:
         raise ValueError(str(e)) from None
     prior = subsample_prior(prior, cfg.model.n_prior_points)
-    augment = AugmentConfig() if options.augment else None
+    augment = AugmentConfig(roll_deg=options.roll_deg) if options.augment else None
     datasets = []
     for k, (root, source) in enumerate(zip(options.data, options.sources)):
         list_file = Path(root) / source / "train_list.txt"

@@ -336,6 +336,9 @@ def test_bad_input(data_root, tmp_path, capsys, straight_run):
     msg = err(*args, "--out", run, "--resume", "--set", "train.lr=0.5")
     assert "config differs" in msg and "train.lr" in msg
     assert "depth" in err(*args, "--out", run, "--resume", "--depth", "mixed")  # a data option
+    assert "roll_deg" in err(*args, "--out", run, "--resume", "--roll-deg", "90")  # so is the roll
+    assert "--roll-deg: expected degrees in [0, 180], got 200.0" in err(*base, "--data", data_root,
+                                                                         "--roll-deg", "200")
     assert not (tmp_path / "run").exists()  # nothing written on bad input
 
 
@@ -370,6 +373,13 @@ def test_ship_model_card_covers_warm_restarts(straight_run, data_root, tmp_path)
                    check=True, capture_output=True)
     card = (out2 / "MODEL_CARD.md").read_text()
     assert "in 3 stages" in card and "- steps: 11 in all" in card and "previous shipped model" in card
+    # shipped into the very file it started from, then shipped again: its stage is counted once
+    for _ in range(2):
+        subprocess.run([sys.executable, str(REPO / "scripts" / "ship_model.py"), "--run", str(run_c), "--data",
+                        str(data_root), "--eval", str(ev), "--out", str(out)], check=True, capture_output=True)
+    assert [h["run"] for h in torch.load(out / "ssp_pose_d_cpu.pt", weights_only=True)["history"]] == \
+        [run_a.name, "warm", "from_shipped"]
+    assert "in 3 stages" in (out / "MODEL_CARD.md").read_text()
 
 
 def _bn_reference(model: SSPPose, batches: list[dict]) -> dict[tuple[str, bool], tuple[torch.Tensor, torch.Tensor]]:
