@@ -71,7 +71,8 @@ def init_weights(path, cfg: Config, model: torch.nn.Module, device) -> dict:
 
     Loaded with ``weights_only=True`` (a file from elsewhere cannot run code); fp16 weights of a
     shipped checkpoint are cast back to the model's dtypes. The model configs must agree except
-    in the keys that shape no parameter (the observed point count, dropout, RANSAC settings).
+    in the keys that shape no parameter (the observed point count, dropout, RANSAC settings) and
+    in ``axis_sign`` switched on from a checkpoint without it (its logit starts at zero).
     """
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
@@ -83,6 +84,10 @@ def init_weights(path, cfg: Config, model: torch.nn.Module, device) -> dict:
         raise ValueError(f"--init {path}: not an ssp_pose checkpoint (no 'model' and 'config')")
     mine = {k: v for k, v in cfg.to_dict()["model"].items() if k not in _FREE_MODEL_KEYS}
     theirs = {k: v for k, v in ckpt["config"].get("model", {}).items() if k not in _FREE_MODEL_KEYS}
+    # A key the checkpoint's code did not have yet takes its default (the function it had).
+    theirs = {**{k: v for k, v in Config().to_dict()["model"].items() if k not in _FREE_MODEL_KEYS}, **theirs}
+    if mine.get("axis_sign") and not theirs.get("axis_sign", False):
+        theirs["axis_sign"] = True  # the direction logit is added, at zero (PoseHead's load hook)
     diff = config_diff(mine, theirs)
     if diff:
         raise ValueError(f"--init {path}: its model config differs ({'; '.join(diff)})")

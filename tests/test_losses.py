@@ -295,3 +295,63 @@ def test_bad_inputs_raise_clear_value_errors():
         ssp_pose_loss(out, dict(batch, category=torch.tensor([0, 2, 6])), cfg)
     with pytest.raises(ValueError, match="inlier"):
         ssp_pose_loss(out, {k: v for k, v in batch.items() if k != "inlier"}, cfg)
+
+
+def test_axis_sign_loss_learns_the_line_apart_from_its_direction():
+    """With a direction logit, r_y's vector is scored against the nearer of +-r_y_gt and the logit
+    by cross-entropy against "the vector points to +r_y_gt"; without it, r_y = -r_y_gt costs the most."""
+    rng = np.random.default_rng(3)
+    R = torch.tensor(random_rotations(2, rng))
+    gy = R[:, :, 1]
+    base = {"r_x": R[:, :, 0].clone(), "conf_x": torch.ones(2, dtype=torch.float64),
+            "conf_y": torch.ones(2, dtype=torch.float64), "t": torch.zeros(2, 3, dtype=torch.float64),
+            "size_residual": torch.zeros(2, 3, dtype=torch.float64)}
+    args = (R, torch.zeros(2, 3, dtype=torch.float64), torch.ones(2, 3, dtype=torch.float64),
+            torch.ones(2, 3, dtype=torch.float64), torch.tensor([SYM["rotational"], SYM["none"]]))
+    line = torch.stack([-gy[0], gy[1]])  # the first vector points to the wrong end
+    old = pose_loss(dict(base, r_y=line), *args)
+    np.testing.assert_allclose(old["pose_rot_y"].item(), (2 * gy[0].abs()).mean().item() / 2, rtol=1e-9)
+    logit = torch.tensor([-3.0, 2.0], dtype=torch.float64)  # flips the first, keeps the second
+    sign = torch.where(logit < 0, -1.0, 1.0).to(torch.float64)
+    new = pose_loss(dict(base, r_y_line=line, axis_logit=logit, r_y=line * sign[:, None]), *args,
+                    axis_sign_wt=0.5)
+    assert new["pose_rot_y"].item() < 1e-12 and new["pose_conf_y"].item() < 1e-12
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logit, torch.tensor([0.0, 1.0], dtype=torch.float64))
+    np.testing.assert_allclose(new["pose_axis_sign"].item(), 0.5 * bce.item(), rtol=1e-9)
+    # a logit that keeps the wrong end: the line costs nothing, the direction does
+    wrong = pose_loss(dict(base, r_y_line=line, axis_logit=-logit, r_y=line * -sign[:, None]), *args)
+    assert wrong["pose_rot_y"].item() < 1e-12 and wrong["pose_axis_sign"].item() > new["pose_axis_sign"].item()
+    assert wrong["pose_conf_y"].item() > 0.4  # the confidence scores the signed r_y
+
+
+def test_axis_regression_sits_on_a_plateau_near_perpendicular_and_the_sign_split_does_not():
+    """One input, GT r_y = +y or -y half the time (a toppled can). From 5 deg off perpendicular,
+    the plain L1 pulls of the two ends cancel in the axis component (only a second-order pull
+    is left): 50 SGD steps leave it over 70 deg from the axis. The line loss pulls to the nearer
+    end at first order: under 20 deg in the same steps."""
+    gy = torch.tensor([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
+    R = torch.eye(3, dtype=torch.float64).repeat(2, 1, 1)
+    R[1] = torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
+    assert torch.allclose(R[:, :, 1], gy)
+    z = torch.zeros(2, 3, dtype=torch.float64)
+    args = (R, z, z, z, torch.full((2,), SYM["rotational"]))
+    th = math.radians(5.0)
+    angles = {}
+    for split in (False, True):
+        v = torch.tensor([0.6 * math.cos(th), math.sin(th), 0.8 * math.cos(th)], dtype=torch.float64,
+                         requires_grad=True)
+        opt = torch.optim.SGD([v], lr=0.05)
+        for _ in range(50):
+            unit = torch.nn.functional.normalize(v, dim=0).expand(2, 3)
+            out = {"r_x": R[:, :, 0], "conf_x": torch.ones(2), "conf_y": torch.ones(2), "t": z,
+                   "size_residual": z, "r_y": unit}
+            if split:
+                out.update(r_y_line=unit, axis_logit=torch.zeros(2, dtype=torch.float64))
+            loss = pose_loss(out, *args)["pose_rot_y"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        unit = torch.nn.functional.normalize(v.detach(), dim=0)
+        angles[split] = math.degrees(math.acos(min(1.0, abs(float(unit[1])))))
+    assert angles[False] > 70.0, angles
+    assert angles[True] < 20.0, angles

@@ -472,3 +472,30 @@ def test_pool_layer_matches_pooling_every_point_then_sampling():
         w = torch.randn(pooled.shape, generator=g, dtype=torch.float64)
         torch.testing.assert_close(torch.autograd.grad(pooled, f, w)[0],
                                    torch.autograd.grad(full[:, sample], f, w)[0])
+
+
+def test_axis_sign_head_flips_r_y_by_its_logit_and_loads_checkpoints_without_it():
+    cfg = tiny(Config.from_yaml(CONFIGS / "D.yaml"))
+    torch.manual_seed(0)
+    old = SSPPose(cfg).eval()
+    signed_cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, axis_sign=True))
+    new = SSPPose(signed_cfg).eval()
+    new.load_state_dict(old.state_dict())  # the logit's row is added at zero
+    batch = make_batch()
+    with torch.no_grad():
+        a = old.forward_pose(batch["points"], batch["category"])
+        b = new.forward_pose(batch["points"], batch["category"])
+        for k in ("R", "t", "size", "r_y", "conf_y"):
+            torch.testing.assert_close(b[k], a[k], rtol=0, atol=0)
+        assert torch.equal(b["axis_logit"], torch.zeros(len(batch["points"])))
+        layer = new.pose_head.rot_y["global"][-1]
+        layer.bias[4] = -1.0  # every logit negative: r_y flips, its line does not
+        c = new.forward_pose(batch["points"], batch["category"])
+    torch.testing.assert_close(c["r_y"], -a["r_y"])
+    torch.testing.assert_close(c["r_y_line"], a["r_y"])
+    torch.testing.assert_close(c["R"][:, :, 1], -a["R"][:, :, 1], atol=1e-5, rtol=0)
+    new.train()
+    terms = ssp_pose_loss(new(batch), batch, signed_cfg)
+    assert "pose_axis_sign" in terms and torch.isfinite(terms["total"])
+    terms["total"].backward()
+    assert layer.weight.grad[4].abs().sum() > 0  # the logit learns

@@ -306,6 +306,18 @@ def test_init_warm_starts_from_a_checkpoint(straight_run, tmp_path, capsys):
                "--set", "model.n_points=256", "--set", "model.dropout=0.3") == 0
     assert cli(*args, "--out", tmp_path / "y", "--init", tmp_path / "none.pt") == 2
     assert "no such checkpoint file" in capsys.readouterr().err
+    # a checkpoint written before model.axis_sign existed (its config lacks the key) warm-starts a
+    # run without it and one with it (the direction logit added at zero)
+    old = torch.load(run_a / "final.pt", weights_only=False)
+    old["config"]["model"].pop("axis_sign")
+    torch.save(old, tmp_path / "older.pt")
+    assert cli(*args, "--out", tmp_path / "plain", "--init", tmp_path / "older.pt", "--max-steps", 1) == 0
+    assert cli(*args, "--out", tmp_path / "signed", "--init", tmp_path / "older.pt", "--max-steps", 1,
+               "--set", "model.axis_sign=true") == 0
+    signed = torch.load(tmp_path / "signed" / "final.pt", weights_only=False)["model"]
+    key = next(k for k in signed if k.startswith("pose_head.rot_y.global") and k.endswith("bias")
+               and signed[k].shape == (5,))
+    torch.testing.assert_close(signed[key][:4], b["model"][key][:4], atol=0.05, rtol=0)
 
 
 def test_bad_input(data_root, tmp_path, capsys, straight_run):
