@@ -218,6 +218,11 @@ def main(argv=None) -> None:
                      f"training samples in {bn['batches']} batches (`scripts/calibrate_bn.py"
                      + (f" --frames {bn['frames']}" if bn.get("frames") else "") + f" --seed {bn['seed']}`),"
                      " the observed points' and the priors' apart")
+    refit = ckpt.get("axis_refit")
+    if refit:
+        lines.append(f"- r_y head: its global layers re-fitted with a direction logit (`scripts/refit_axis_head.py"
+                     f" --samples {refit['samples']} --epochs {refit['epochs']} --seed {refit['seed']}`) on cached "
+                     "features of augmented training samples; the rest of the network as trained")
     lines += [
         "",
         "## Held-out test metrics (NOCS protocol, GT masks)", "",

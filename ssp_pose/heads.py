@@ -149,12 +149,18 @@ class PoseHead(nn.Module):
         ry = self._run(self.rot_y, feat)
         rx = self._run(self.rot_x, feat)
         ts = self._run(self.ts, torch.cat([feat, centred.to(feat.dtype)], dim=2))
-        out = {
-            "r_y": F.normalize(ry[:, 1:4], dim=-1, eps=1e-6), "conf_y": torch.sigmoid(ry[:, 0]),
+        return {
+            **self.r_y_outputs(ry, self.axis_sign),
             "r_x": F.normalize(rx[:, 1:], dim=-1, eps=1e-6), "conf_x": torch.sigmoid(rx[:, 0]),
             "t_residual": ts[:, :3], "size_residual": ts[:, 3:],
         }
-        if self.axis_sign:
+
+    @staticmethod
+    def r_y_outputs(ry: torch.Tensor, axis_sign: bool) -> dict[str, torch.Tensor]:
+        """The r_y branch's raw (B, 4) or (B, 5) output as ``r_y, conf_y`` (and, with
+        ``axis_sign``, ``r_y_line, axis_logit``; r_y then signed by the logit)."""
+        out = {"r_y": F.normalize(ry[:, 1:4], dim=-1, eps=1e-6), "conf_y": torch.sigmoid(ry[:, 0])}
+        if axis_sign:
             logit = AXIS_LOGIT_GAIN * ry[:, 4]
             sign = torch.where(logit < 0, -1.0, 1.0).to(logit.dtype).detach()
             out.update(r_y_line=out["r_y"], axis_logit=logit, r_y=out["r_y"] * sign[:, None])

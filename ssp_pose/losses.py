@@ -206,8 +206,26 @@ def pose_loss(out: dict, R_gt: torch.Tensor, t_gt: torch.Tensor, size_gt: torch.
     cross-entropy (weight ``axis_sign_wt``) of the logit against "the line points to +r_y_gt";
     the confidence's target uses the signed r_y. Returns a dict of scalars.
     """
-    gy, gx = R_gt[:, :, 1], R_gt[:, :, 0]
+    gx = R_gt[:, :, 0]
     not_rot = sym_type != SYM_ROTATIONAL
+    err_x = (out["r_x"] - gx).abs().mean(-1)
+    cx = torch.exp(-conf_k * (out["r_x"] - gx).pow(2).sum(-1)).detach()
+    y = r_y_terms(out, R_gt[:, :, 1], conf_k, axis_sign_wt)
+    sign = {"pose_axis_sign": y.pop("pose_axis_sign")} if "pose_axis_sign" in y else {}
+    return {  # the log's column order of the runs before r_y_terms
+        "pose_rot_y": y["pose_rot_y"],
+        "pose_rot_x": _batch_mean(err_x, not_rot),
+        "pose_conf_y": y["pose_conf_y"],
+        "pose_conf_x": _batch_mean((out["conf_x"] - cx).abs(), not_rot),
+        "pose_t": (out["t"] - t_gt).abs().mean(),
+        "pose_size": (out["size_residual"] - (size_gt - mean_size)).abs().mean(),
+        **sign,
+    }
+
+
+def r_y_terms(out: dict, gy: torch.Tensor, conf_k: float = 13.7, axis_sign_wt: float = 0.5) -> dict:
+    """The r_y part of :func:`pose_loss` (``pose_rot_y``, ``pose_conf_y`` and, with a direction
+    logit, ``pose_axis_sign``) from ``out``'s r_y entries and the GT axis ``gy`` (B, 3)."""
     terms = {}
     if "axis_logit" in out:
         line = out["r_y_line"]
@@ -216,18 +234,8 @@ def pose_loss(out: dict, R_gt: torch.Tensor, t_gt: torch.Tensor, size_gt: torch.
         terms["pose_axis_sign"] = axis_sign_wt * F.binary_cross_entropy_with_logits(out["axis_logit"], up)
     else:
         err_y = (out["r_y"] - gy).abs().mean(-1)
-    err_x = (out["r_x"] - gx).abs().mean(-1)
     cy = torch.exp(-conf_k * (out["r_y"] - gy).pow(2).sum(-1)).detach()
-    cx = torch.exp(-conf_k * (out["r_x"] - gx).pow(2).sum(-1)).detach()
-    return {
-        "pose_rot_y": err_y.mean(),
-        "pose_rot_x": _batch_mean(err_x, not_rot),
-        "pose_conf_y": (out["conf_y"] - cy).abs().mean(),
-        "pose_conf_x": _batch_mean((out["conf_x"] - cx).abs(), not_rot),
-        "pose_t": (out["t"] - t_gt).abs().mean(),
-        "pose_size": (out["size_residual"] - (size_gt - mean_size)).abs().mean(),
-        **terms,
-    }
+    return {"pose_rot_y": err_y.mean(), "pose_conf_y": (out["conf_y"] - cy).abs().mean(), **terms}
 
 
 def recon_loss(mirrored: torch.Tensor, points: torch.Tensor, R: torch.Tensor, t: torch.Tensor,

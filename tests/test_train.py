@@ -529,3 +529,38 @@ def test_calibrate_bn_then_reship_a_shipped_checkpoint(straight_run, data_root, 
                        "--out", str(tmp_path / "x.pt")]) == 2
     assert "no such file" in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_refit_axis_head_changes_only_the_r_y_branchs_global_layers(straight_run, data_root, tmp_path, capsys):
+    """scripts/refit_axis_head.py turns axis_sign on and re-fits the r_y branch's last layers on
+    cached features: those change, every other tensor (and the dtype) stays, the record is written,
+    the result loads for inference and is reproducible from its seed; bad input names the argument."""
+    from ssp_pose.infer import load_model
+
+    run_a, _ = straight_run
+    refit = load_script("refit_axis_head", "scripts_refit_axis_head")
+    out, again = tmp_path / "refit.pt", tmp_path / "again.pt"
+    for path in (out, again):
+        assert refit.main(["--checkpoint", str(run_a / "final.pt"), "--data", str(data_root), "--out", str(path),
+                           "--samples", "40", "--epochs", "3", "--threads", "1"]) == 0
+    a, b = torch.load(run_a / "final.pt", weights_only=False), torch.load(out, weights_only=False)
+    assert b["config"]["model"]["axis_sign"] is True and b["axis_refit"]["epochs"] == 3
+    assert b["axis_refit"]["held_out"] >= 1 and "toppled" in b["axis_refit"]["held_out_within_10deg_after"]
+    changed = {k for k in b["model"] if k not in a["model"] or not torch.equal(a["model"][k], b["model"][k])}
+    assert changed and all(k.startswith("pose_head.rot_y.global.") for k in changed), sorted(changed)
+    assert any(k.endswith("weight") for k in changed)
+    last = max(k for k in b["model"] if k.startswith("pose_head.rot_y.global.") and k.endswith("bias"))
+    assert b["model"][last].shape == (5,)  # the direction logit's row
+    assert all(torch.equal(v, torch.load(again, weights_only=False)["model"][k]) for k, v in b["model"].items())
+    _, cfg, model = load_model(out)
+    assert cfg.model.axis_sign and model.pose_head.axis_sign
+    capsys.readouterr()
+    for extra, want in [(["--out", str(run_a / "final.pt")], "--out must differ"),
+                        (["--samples", "0"], "--samples must be at least 1"),
+                        (["--lr", "0"], "--lr must be positive"),
+                        (["--frames", "99"], "--frames 99: the train split")]:
+        argv = ["--checkpoint", str(run_a / "final.pt"), "--data", str(data_root), "--out", str(tmp_path / "x.pt")]
+        if extra[0] == "--out":
+            argv = argv[:-2]
+        assert refit.main(argv + extra) == 2
+        assert want in capsys.readouterr().err
