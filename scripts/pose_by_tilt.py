@@ -25,7 +25,7 @@ import numpy as np
 
 from simdata import categories
 from simdata.utils.atomic import atomic_write_json
-from ssp_pose.evaluate import load_results, rotation_translation_error
+from ssp_pose.evaluate import load_results, rotation_translation_error, support_tilts
 
 
 def _unit_rotation(rt: np.ndarray) -> np.ndarray:
@@ -42,9 +42,7 @@ def object_rows(results: list[dict], min_objects: int) -> tuple[list[dict], int]
         if n < min_objects:
             skipped += 1
             continue
-        ups = np.stack([_unit_rotation(rt)[:, 1] for rt in r["gt_RTs"]])
-        normal = np.median(ups, axis=0)
-        normal /= np.linalg.norm(normal)
+        tilts = support_tilts(np.stack([_unit_rotation(rt)[:, 1] for rt in r["gt_RTs"]]))
         for i, cid in enumerate(np.asarray(r["gt_class_ids"]).astype(int)):
             same = np.flatnonzero(np.asarray(r["pred_class_ids"]).astype(int) == cid)
             if same.size == 0:
@@ -54,8 +52,7 @@ def object_rows(results: list[dict], min_objects: int) -> tuple[list[dict], int]
             k = same[np.argmin([np.linalg.norm(r["pred_RTs"][j][:3, 3] - gt[:3, 3]) for j in same])]
             deg, cm = rotation_translation_error(r["pred_RTs"][k], gt, cid, r["gt_handle_visibility"][i],
                                                  clip=True)
-            tilt = np.degrees(np.arccos(np.clip(ups[i] @ normal, -1.0, 1.0)))
-            rows.append({"class_id": cid, "tilt": float(tilt), "deg": float(deg), "cm": float(cm)})
+            rows.append({"class_id": cid, "tilt": float(tilts[i]), "deg": float(deg), "cm": float(cm)})
     return rows, skipped
 
 

@@ -36,8 +36,11 @@ TOPPLED_DEG = 20.0
 
 
 def _tilts(ds) -> np.ndarray:
-    """Per sample: degrees between its GT y axis and its frame's support normal (the median GT y
-    of the frame's objects, as ``scripts/pose_by_tilt.py``); NaN for frames with under 3 objects."""
+    """Per sample: degrees between its GT y axis and its frame's support normal
+    (``ssp_pose.evaluate.support_tilts``, as ``scripts/pose_by_tilt.py``); NaN for frames with
+    under 3 objects."""
+    from ssp_pose.evaluate import support_tilts
+
     inst = ds.instances
     by_frame = defaultdict(list)
     for i, f in enumerate(inst["frame"]):
@@ -45,9 +48,7 @@ def _tilts(ds) -> np.ndarray:
     out = np.full(len(inst["frame"]), np.nan)
     for idx in by_frame.values():
         if len(idx) >= 3:
-            n = np.median(inst["R"][idx][:, :, 1], axis=0)
-            n /= np.linalg.norm(n)
-            out[idx] = np.degrees(np.arccos(np.clip(inst["R"][idx][:, :, 1] @ n, -1.0, 1.0)))
+            out[idx] = support_tilts(inst["R"][idx][:, :, 1])
     return out
 
 

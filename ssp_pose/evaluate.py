@@ -210,6 +210,16 @@ def _check_last_row(rt: np.ndarray, name: str) -> None:
         raise ValueError(f"{name}: last row must be [0, 0, 0, 1], got {rt[3].tolist()}")
 
 
+def support_tilts(ups: np.ndarray) -> np.ndarray:
+    """Degrees between each of one frame's (n, 3) unit object up axes (ground-truth NOCS y) and the
+    frame's support normal, estimated as their normalised median (most objects stand upright; use
+    it on frames with several objects). Returns (n,), the arccos clipped to [-1, 1]."""
+    ups = np.asarray(ups, dtype=np.float64)
+    normal = np.median(ups, axis=0)
+    normal /= np.linalg.norm(normal)
+    return np.degrees(np.arccos(np.clip(ups @ normal, -1.0, 1.0)))
+
+
 def rotation_translation_error(RT1, RT2, class_name, handle_visible=True,
                                clip: bool = False) -> tuple[float, float]:
     """Rotation error (degrees) and translation error (cm) between two scale-folded 4x4 poses.
