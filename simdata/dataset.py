@@ -503,10 +503,15 @@ class MixedSampler(Sampler[int]):
         ratio: positive integers, one per dataset.
         num_samples: indices per epoch (default: the sum of the lengths).
         seed: base seed; :meth:`set_epoch` gives each epoch its own order.
+        weights: None, or one entry per dataset: None (walked in random order as above) or
+            (length,) non-negative draw weights, not all zero: that dataset's samples are then
+            drawn with replacement, sample ``j`` with probability ``w[j] / sum(w)`` (e.g. to
+            draw rare poses more often).
     """
 
     def __init__(self, lengths: Sequence[int], ratio: Sequence[int] = (3, 1),
-                 num_samples: int | None = None, seed: int = 0):
+                 num_samples: int | None = None, seed: int = 0,
+                 weights: Sequence[np.ndarray | None] | None = None):
         self.lengths = [int(n) for n in lengths]
         self.ratio = [int(r) for r in ratio]
         if len(self.lengths) != len(self.ratio) or not self.lengths:
@@ -519,12 +524,20 @@ class MixedSampler(Sampler[int]):
             raise ValueError(f"num_samples must be >= 1, got {num_samples}")
         self.seed, self.epoch = int(seed), 0
         self.offsets = np.concatenate([[0], np.cumsum(self.lengths)[:-1]])
-
-    def _sample_depth_suffix(self, index: int) -> str:
-        if self.depth != "mixed":
-            return self._depth_suffix
-        clean = np.random.default_rng([self.seed, self.epoch, index, 1]).random() < self.clean_depth_prob
-        return "_depth_clean.png" if clean else "_depth.png"
+        if weights is None:
+            weights = [None] * len(self.lengths)
+        if len(weights) != len(self.lengths):
+            raise ValueError(f"weights: need one entry per dataset ({len(self.lengths)}), got {len(weights)}")
+        self.probs: list[np.ndarray | None] = []
+        for i, (n, w) in enumerate(zip(self.lengths, weights)):
+            if w is None:
+                self.probs.append(None)
+                continue
+            w = np.asarray(w, dtype=np.float64)
+            if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0) or not w.sum() > 0:
+                raise ValueError(f"weights[{i}]: expected ({n},) finite non-negative weights, not all "
+                                 f"zero, got shape {w.shape}")
+            self.probs.append(w / w.sum())
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -538,10 +551,13 @@ class MixedSampler(Sampler[int]):
         n_blocks = -(-self.num_samples // len(block))
         sources = np.concatenate([rng.permutation(block) for _ in range(n_blocks)])[:self.num_samples]
         out = np.empty(self.num_samples, dtype=np.int64)
-        for i, n in enumerate(self.lengths):
+        for i, (n, p) in enumerate(zip(self.lengths, self.probs)):
             where = np.flatnonzero(sources == i)
-            n_perms = -(-where.size // n)
-            order = np.concatenate([rng.permutation(n) for _ in range(n_perms)]) if n_perms else []
+            if p is not None:
+                order = rng.choice(n, size=where.size, p=p)
+            else:
+                n_perms = -(-where.size // n)
+                order = np.concatenate([rng.permutation(n) for _ in range(n_perms)]) if n_perms else []
             out[where] = self.offsets[i] + np.asarray(order[:where.size], dtype=np.int64)
         return iter(out.tolist())
 

@@ -105,6 +105,12 @@ class TrainOptions:
         augment: FS-Net-style augmentation (:class:`simdata.dataset.AugmentConfig` defaults).
         roll_deg: the augmentation's roll about the optical axis, up to this many degrees
             (``AugmentConfig.roll_deg``; 0 = off).
+        topple_weight: draw weight of a training instance tilted more than ``topple_deg`` from its
+            frame's support normal (:func:`topple_weights`), relative to 1 for the others; 1 = off
+            (each root walked in random order). Lying bottles, cans and mugs are ~17 % of the
+            objects and the hardest poses.
+        topple_deg: the tilt, in degrees, above which an instance counts as toppled (default 20,
+            as ``scripts/pose_by_tilt.py``).
         mask_mode: ``"gt"`` or ``"perturbed"`` (detector-like masks) observed masks.
         depth: ``"noisy"`` (sensor depth), ``"clean"`` (our generator's noise-free depth) or
             ``"mixed"`` (half the draws clean, half sensor: robust to both). A ``"Real"`` second
@@ -131,6 +137,8 @@ class TrainOptions:
     real_source: str = "Real"
     augment: bool = True
     roll_deg: float = 0.0
+    topple_weight: float = 1.0
+    topple_deg: float = 20.0
     mask_mode: str = "gt"
     depth: str = "noisy"
     prior: str | os.PathLike | None = None
@@ -176,6 +184,12 @@ class TrainOptions:
         if isinstance(self.roll_deg, bool) or not isinstance(self.roll_deg, (int, float)) \
                 or not 0 <= self.roll_deg <= 180:
             raise ValueError(f"--roll-deg: expected degrees in [0, 180], got {self.roll_deg!r}")
+        if isinstance(self.topple_weight, bool) or not isinstance(self.topple_weight, (int, float)) \
+                or not 1 <= self.topple_weight < float("inf"):
+            raise ValueError(f"--topple-weight: expected a finite number >= 1, got {self.topple_weight!r}")
+        if isinstance(self.topple_deg, bool) or not isinstance(self.topple_deg, (int, float)) \
+                or not 0 < self.topple_deg < 180:
+            raise ValueError(f"--topple-deg: expected degrees in (0, 180), got {self.topple_deg!r}")
         if self.mask_mode not in ("gt", "perturbed"):
             raise ValueError(f"--mask-mode: expected 'gt' or 'perturbed', got {self.mask_mode!r}")
         if self.depth not in DEPTH_MODES:
@@ -208,6 +222,8 @@ class TrainOptions:
             d["init"] = str(Path(self.init).resolve())
         if self.roll_deg:  # absent when off: older runs resume as before
             d["roll_deg"] = float(self.roll_deg)
+        if self.topple_weight != 1:  # absent when off: older runs resume as before
+            d["topple_weight"], d["topple_deg"] = float(self.topple_weight), float(self.topple_deg)
         return d
 
 
@@ -235,6 +251,23 @@ def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset]:
             raise ValueError(f"--data {root}: the {source} train split has no object instances")
         datasets.append(ds)
     return datasets
+
+
+def topple_weights(dataset: PoseDataset, weight: float, tilt_deg: float = 20.0,
+                   min_objects: int = 3) -> np.ndarray:
+    """(len(dataset),) draw weights: ``weight`` for an instance whose ground-truth up axis (NOCS y)
+    is tilted more than ``tilt_deg`` from its frame's support normal
+    (:func:`ssp_pose.evaluate.support_tilts`, the median of the frame's up axes), 1 otherwise and
+    for every instance of a frame with fewer than ``min_objects`` instances (no reliable normal)."""
+    from ssp_pose.evaluate import support_tilts
+    frames, ups = dataset.instances["frame"], dataset.instances["R"][:, :, 1]
+    w = np.ones(len(frames))
+    order = np.argsort(frames, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(frames[order]) != 0])
+    for members in np.split(order, starts[1:]):
+        if members.size >= min_objects:
+            w[members[support_tilts(ups[members]) > tilt_deg]] = weight
+    return w
 
 
 # --------------------------------------------------------------------------------------------
@@ -478,8 +511,14 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
         model, device_ids=[dd.local_rank] if use_cuda else None) if dd.enabled else model
 
     spe, total = tc.steps_per_epoch, tc.total_steps
+    weights = None
+    if options.topple_weight != 1:
+        weights = [topple_weights(d, options.topple_weight, options.topple_deg) for d in datasets]
+        if dd.rank == 0:
+            print("toppled instances (drawn x{:g}): {}".format(options.topple_weight, ", ".join(
+                f"{np.mean(w > 1):.1%}" for w in weights)), flush=True)
     sampler = MixedSampler([len(d) for d in datasets], options.ratio, num_samples=spe * tc.batch_size,
-                           seed=tc.seed)
+                           seed=tc.seed, weights=weights)
     stop = total if options.max_steps is None else min(int(options.max_steps), total)
     ckpt_every = spe if options.ckpt_every is None else options.ckpt_every
     num_workers = tc.num_workers if options.num_workers is None else options.num_workers

@@ -367,6 +367,25 @@ def test_mixed_sampler_ratio():
         MixedSampler([3, 4], ratio=(3,))
 
 
+def test_mixed_sampler_weights_draw_in_proportion_and_keep_the_ratio():
+    w = np.ones(30)
+    w[:5] = 4.0  # five samples 4x as likely: 20 / 45 of the synthetic draws
+    sampler = MixedSampler([30, 7], ratio=(3, 1), num_samples=4000, seed=3, weights=[w, None])
+    idx = np.array(list(sampler))
+    src = (idx >= 30).astype(int)
+    assert (src.reshape(-1, 4).sum(1) == 1).all()
+    share = np.mean(idx[src == 0] < 5)
+    assert abs(share - 20 / 45) < 0.03
+    assert len(set(idx[src == 1][:7])) == 7  # the unweighted source is still walked without repeats
+    assert list(MixedSampler([30, 7], (3, 1), num_samples=4000, seed=3, weights=[w, None])) == idx.tolist()
+    # all-ones weights draw with replacement, not the walk: they are not the unweighted order
+    assert list(MixedSampler([30, 7], (3, 1), num_samples=40, seed=3)) != \
+        list(MixedSampler([30, 7], (3, 1), num_samples=40, seed=3, weights=[np.ones(30), None]))
+    for bad in ([np.ones(29), None], [np.zeros(30), None], [-np.ones(30), None], [np.ones(30)]):
+        with pytest.raises(ValueError, match="weights"):
+            MixedSampler([30, 7], (3, 1), weights=bad)
+
+
 def test_mixed_dataset_over_pose_datasets(tree):
     syn = PoseDataset(tree, n_points=32, prior=PRIOR)
     real = PoseDataset(tree, n_points=32, prior=PRIOR, seed=9)

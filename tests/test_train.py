@@ -351,7 +351,39 @@ def test_bad_input(data_root, tmp_path, capsys, straight_run):
     assert "roll_deg" in err(*args, "--out", run, "--resume", "--roll-deg", "90")  # so is the roll
     assert "--roll-deg: expected degrees in [0, 180], got 200.0" in err(*base, "--data", data_root,
                                                                          "--roll-deg", "200")
+    assert "topple_weight" in err(*args, "--out", run, "--resume", "--topple-weight", "3")
+    assert "--topple-weight: expected a finite number >= 1, got 0.5" in err(*base, "--data", data_root,
+                                                                             "--topple-weight", "0.5")
+    assert "--topple-deg: expected degrees in (0, 180), got 0.0" in err(*base, "--data", data_root,
+                                                                         "--topple-deg", "0")
     assert not (tmp_path / "run").exists()  # nothing written on bad input
+
+
+def test_topple_weights_mark_the_instances_tilted_off_their_frames_support():
+    from types import SimpleNamespace
+
+    from ssp_pose.train import topple_weights
+
+    def rot_x(deg):
+        a = math.radians(deg)
+        return np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+
+    tilt = rot_x(-30.0)  # the camera looks down at the table: every up axis shares this tilt
+    # frame 0: four objects, the third lying on its side; frame 1: two objects (no reliable normal)
+    R = [tilt, tilt @ rot_x(5), tilt @ rot_x(90), tilt, tilt, tilt @ rot_x(90)]
+    ds = SimpleNamespace(instances={"frame": np.array([0, 0, 0, 0, 1, 1]), "R": np.stack(R)})
+    np.testing.assert_array_equal(topple_weights(ds, 4.0), [1, 1, 4, 1, 1, 1])
+    np.testing.assert_array_equal(topple_weights(ds, 4.0, tilt_deg=3.0), [1, 4, 4, 1, 1, 1])
+    np.testing.assert_array_equal(topple_weights(ds, 4.0, min_objects=2), [1, 1, 4, 1, 4, 4])
+
+
+def test_topple_weight_trains_and_records_the_option(data_root, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert cli("--config", TINY, "--data", data_root, "--out", run, "--no-progress", "--topple-weight", 3,
+               "--topple-deg", 15, *sets("train.epochs=1", "train.steps_per_epoch=2")) == 0
+    assert "toppled instances (drawn x3)" in capsys.readouterr().out
+    saved = json.loads((run / "run.json").read_text())
+    assert saved["topple_weight"] == 3.0 and saved["topple_deg"] == 15.0
 
 
 def test_ship_model_card_covers_warm_restarts(straight_run, data_root, tmp_path):
