@@ -35,37 +35,22 @@ def calibrate(checkpoint: Path, data: Path, out: Path, batches: int = 64, seed: 
     """Load ``checkpoint``, recalibrate on ``data``'s train split, write ``out``; the record."""
     from simdata.dataset import PoseDataset, collate
     from simdata.prior import load_prior, subsample_prior
-    from ssp_pose.checkpoint import atomic_torch_save
     from ssp_pose.engine import recalibrate_batch_norm
-    from ssp_pose.infer import load_model
+    from ssp_pose.rewrite import first_frames_pool, load_for_rewrite, save_rewritten
 
-    if not checkpoint.is_file():
-        raise ValueError(f"--checkpoint {checkpoint}: no such file")
-    try:
-        ckpt, config, model = load_model(checkpoint)
-    except ValueError as e:
-        raise ValueError(f"--checkpoint {e}") from None
-    dtypes = {k: v.dtype for k, v in ckpt["model"].items()}
+    ckpt, config, model, dtypes = load_for_rewrite(checkpoint)
     prior = subsample_prior(load_prior(), config.model.n_prior_points)
     ds = PoseDataset(data, split="train", n_points=config.model.n_points, prior=prior, seed=seed)
-    if frames is not None and frames > len(ds.frames):
-        raise ValueError(f"--frames {frames}: the train split of {data} has {len(ds.frames)} frames")
-    pool = np.flatnonzero(ds.instances["frame"] < (len(ds.frames) if frames is None else frames))
+    pool = first_frames_pool(ds, frames, data)
     bs = config.train.batch_size
     n = min(len(pool), batches * bs)
-    if n < 2:
-        raise ValueError(f"--data {data}: the train split has {len(pool)} samples there, need at least 2")
     idx = np.random.default_rng(seed).choice(pool, n, replace=False)
     loader = DataLoader(Subset(ds, idx.tolist()), batch_size=bs, collate_fn=collate, drop_last=n >= bs)
     seen = recalibrate_batch_norm(model, loader)
     record = {"data": str(Path(data).resolve()), "split": "train", "frames": int(frames or len(ds.frames)),
               "batches": len(loader),
               "samples": seen, "seed": int(seed), "source_checkpoint": str(checkpoint.resolve())}
-    # the stored dtypes (fp16 for a shipped file); a buffer the file lacked (the priors' batch-norm
-    # statistics, before they were kept apart) takes its shared counterpart's
-    new_state = {k: v.to(dtypes.get(k, dtypes.get(k.replace("prior_", ""), v.dtype)))
-                 for k, v in model.state_dict().items()}
-    atomic_torch_save({**ckpt, "model": new_state, "bn_calibration": record}, out)
+    save_rewritten(ckpt, model, dtypes, out, bn_calibration=record)
     return record
 
 
@@ -80,18 +65,12 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = ap.parse_args(argv)
     try:
-        if args.batches < 1:
-            raise ValueError(f"--batches must be at least 1, got {args.batches}")
-        if args.frames is not None and args.frames < 1:
-            raise ValueError(f"--frames must be at least 1, got {args.frames}")
+        from ssp_pose.rewrite import check_positive, check_rewrite_paths
+
+        check_positive(batches=args.batches, frames=args.frames, threads=args.threads)
         if args.threads is not None:
-            if args.threads < 1:
-                raise ValueError(f"--threads must be at least 1, got {args.threads}")
             torch.set_num_threads(args.threads)
-        if Path(args.out).resolve() == Path(args.checkpoint).resolve():
-            raise ValueError("--out must differ from --checkpoint (the input is kept as it was)")
-        if not Path(args.data).is_dir():
-            raise ValueError(f"--data {args.data}: not a directory")
+        check_rewrite_paths(args.checkpoint, args.data, args.out)
         record = calibrate(Path(args.checkpoint), Path(args.data), Path(args.out), args.batches, args.seed,
                            args.frames)
     except ValueError as e:

@@ -24,7 +24,6 @@ toppled apart. The output is the checkpoint with the new layers (its own dtypes)
 from __future__ import annotations
 
 import argparse
-from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
@@ -33,23 +32,6 @@ import torch
 from simdata.utils.cli import OneLineParser, fail
 
 TOPPLED_DEG = 20.0
-
-
-def _tilts(ds) -> np.ndarray:
-    """Per sample: degrees between its GT y axis and its frame's support normal
-    (``ssp_pose.evaluate.support_tilts``, as ``scripts/pose_by_tilt.py``); NaN for frames with
-    under 3 objects."""
-    from ssp_pose.evaluate import support_tilts
-
-    inst = ds.instances
-    by_frame = defaultdict(list)
-    for i, f in enumerate(inst["frame"]):
-        by_frame[int(f)].append(i)
-    out = np.full(len(inst["frame"]), np.nan)
-    for idx in by_frame.values():
-        if len(idx) >= 3:
-            out[idx] = support_tilts(inst["R"][idx][:, :, 1])
-    return out
 
 
 def _pooled_features(model, ds, idx, batch: int = 64):
@@ -82,38 +64,28 @@ def refit(checkpoint: Path, data: Path, out: Path, frames: int | None = None, sa
 
     from simdata.dataset import AugmentConfig, PoseDataset
     from simdata.prior import load_prior, subsample_prior
-    from ssp_pose.checkpoint import atomic_torch_save
+    from ssp_pose.evaluate import frame_tilts
     from ssp_pose.heads import PoseHead
-    from ssp_pose.infer import load_model
     from ssp_pose.losses import r_y_terms
     from ssp_pose.model import SSPPose
+    from ssp_pose.rewrite import first_frames_pool, load_for_rewrite, save_rewritten
 
-    if not checkpoint.is_file():
-        raise ValueError(f"--checkpoint {checkpoint}: no such file")
-    try:
-        ckpt, config, old = load_model(checkpoint)
-    except ValueError as e:
-        raise ValueError(f"--checkpoint {e}") from None
+    ckpt, config, old, dtypes = load_for_rewrite(checkpoint)
     if not config.model.direct:
         raise ValueError(f"--checkpoint {checkpoint}: config {config.name!r} has no pose head (direct: false)")
     config = dataclasses.replace(config, model=dataclasses.replace(config.model, axis_sign=True))
     model = SSPPose(config)
     model.load_state_dict(old.state_dict())  # a 4-output r_y layer gets its logit row at zero
     model.eval()
-    dtypes = {k: v.dtype for k, v in ckpt["model"].items()}
 
     torch.manual_seed(seed)
     prior = subsample_prior(load_prior(), config.model.n_prior_points)
     ds = PoseDataset(data, split="train", n_points=config.model.n_points, prior=prior, seed=seed,
                      augment=AugmentConfig())
-    if frames is not None and frames > len(ds.frames):
-        raise ValueError(f"--frames {frames}: the train split of {data} has {len(ds.frames)} frames")
-    pool = np.flatnonzero(ds.instances["frame"] < (len(ds.frames) if frames is None else frames))
-    if len(pool) < 2:
-        raise ValueError(f"--data {data}: {len(pool)} training samples there, need at least 2")
+    pool = first_frames_pool(ds, frames, data)
     rng = np.random.default_rng(seed)
     idx = rng.choice(pool, min(samples, len(pool)), replace=False)
-    tilt = _tilts(ds)[idx]
+    tilt = frame_tilts(ds.instances["frame"], ds.instances["R"][:, :, 1])[idx]
     log(f"features of {len(idx)} samples ({int(np.sum(tilt > TOPPLED_DEG))} toppled) ...")
     feats, gy = _pooled_features(model, ds, idx)
     held = torch.zeros(len(idx), dtype=torch.bool)
@@ -153,8 +125,7 @@ def refit(checkpoint: Path, data: Path, out: Path, frames: int | None = None, sa
               "samples": int(len(idx)), "held_out": int(held.sum()), "epochs": int(epochs), "lr": float(lr),
               "seed": int(seed), "held_out_within_10deg_before": before, "held_out_within_10deg_after": after,
               "source_checkpoint": str(checkpoint.resolve())}
-    state = {k: v.to(dtypes.get(k, v.dtype)) for k, v in model.state_dict().items()}
-    atomic_torch_save({**ckpt, "config": config.to_dict(), "model": state, "axis_refit": record}, out)
+    save_rewritten(ckpt, model, dtypes, out, config=config.to_dict(), axis_refit=record)
     return record
 
 
@@ -171,18 +142,14 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     args = ap.parse_args(argv)
     try:
-        for name in ("frames", "samples", "epochs", "threads"):
-            v = getattr(args, name)
-            if v is not None and v < 1:
-                raise ValueError(f"--{name} must be at least 1, got {v}")
+        from ssp_pose.rewrite import check_positive, check_rewrite_paths
+
+        check_positive(frames=args.frames, samples=args.samples, epochs=args.epochs, threads=args.threads)
         if not args.lr > 0:
             raise ValueError(f"--lr must be positive, got {args.lr}")
         if args.threads is not None:
             torch.set_num_threads(args.threads)
-        if Path(args.out).resolve() == Path(args.checkpoint).resolve():
-            raise ValueError("--out must differ from --checkpoint (the input is kept as it was)")
-        if not Path(args.data).is_dir():
-            raise ValueError(f"--data {args.data}: not a directory")
+        check_rewrite_paths(args.checkpoint, args.data, args.out)
         record = refit(Path(args.checkpoint), Path(args.data), Path(args.out), args.frames, args.samples,
                        args.epochs, args.lr, args.seed)
     except ValueError as e:

@@ -220,6 +220,20 @@ def support_tilts(ups: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(ups @ normal, -1.0, 1.0)))
 
 
+def frame_tilts(frames: np.ndarray, ups: np.ndarray, min_objects: int = 3) -> np.ndarray:
+    """:func:`support_tilts` of many frames' objects at once: (n,) degrees for the (n,) frame
+    indices and (n, 3) unit up axes; NaN for the objects of a frame with fewer than
+    ``min_objects`` objects (too few for the median to find the support)."""
+    frames, ups = np.asarray(frames), np.asarray(ups, dtype=np.float64)
+    out = np.full(len(frames), np.nan)
+    order = np.argsort(frames, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(frames[order]) != 0])
+    for members in np.split(order, starts[1:]) if len(frames) else []:
+        if members.size >= min_objects:
+            out[members] = support_tilts(ups[members])
+    return out
+
+
 def rotation_translation_error(RT1, RT2, class_name, handle_visible=True,
                                clip: bool = False) -> tuple[float, float]:
     """Rotation error (degrees) and translation error (cm) between two scale-folded 4x4 poses.

@@ -257,17 +257,11 @@ def topple_weights(dataset: PoseDataset, weight: float, tilt_deg: float = 20.0,
                    min_objects: int = 3) -> np.ndarray:
     """(len(dataset),) draw weights: ``weight`` for an instance whose ground-truth up axis (NOCS y)
     is tilted more than ``tilt_deg`` from its frame's support normal
-    (:func:`ssp_pose.evaluate.support_tilts`, the median of the frame's up axes), 1 otherwise and
+    (:func:`ssp_pose.evaluate.frame_tilts`, against the median of the frame's up axes), 1 otherwise and
     for every instance of a frame with fewer than ``min_objects`` instances (no reliable normal)."""
-    from ssp_pose.evaluate import support_tilts
-    frames, ups = dataset.instances["frame"], dataset.instances["R"][:, :, 1]
-    w = np.ones(len(frames))
-    order = np.argsort(frames, kind="stable")
-    starts = np.flatnonzero(np.r_[True, np.diff(frames[order]) != 0])
-    for members in np.split(order, starts[1:]):
-        if members.size >= min_objects:
-            w[members[support_tilts(ups[members]) > tilt_deg]] = weight
-    return w
+    from ssp_pose.evaluate import frame_tilts
+    tilts = frame_tilts(dataset.instances["frame"], dataset.instances["R"][:, :, 1], min_objects)
+    return np.where(np.nan_to_num(tilts, nan=0.0) > tilt_deg, float(weight), 1.0)
 
 
 # --------------------------------------------------------------------------------------------

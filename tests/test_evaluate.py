@@ -494,6 +494,18 @@ def test_zero_pred_bboxes_and_bad_rows_are_rejected():
         ev.evaluate([dict(r, pred_class_ids=np.array([9]))])
 
 
+def test_frame_tilts_measure_each_frame_against_its_own_support():
+    up = np.array([0.0, 1.0, 0.0])
+    side = np.array([1.0, 0.0, 0.0])
+    other = Rotation.from_euler("x", 40, degrees=True).apply(up)  # frame 1's camera looks down 40 deg
+    frames = np.array([1, 0, 0, 1, 0, 1, 2, 2])
+    ups = np.stack([other, up, up, other, side, side, up, side])
+    tilts = ev.frame_tilts(frames, ups)
+    np.testing.assert_allclose(tilts[:6], [0, 0, 0, 0, 90, 90], atol=1e-6)
+    assert np.isnan(tilts[6:]).all()  # two objects: no support estimate
+    assert ev.frame_tilts(np.zeros(0, int), np.zeros((0, 3))).shape == (0,)
+
+
 # ---------------------------------------------------------------- plots
 
 def test_plot_precision_curves_writes_a_png(tmp_path):
