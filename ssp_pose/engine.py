@@ -11,6 +11,7 @@ is a plain function of its arguments, so a notebook can drive a model with it di
 from __future__ import annotations
 
 import math
+import signal
 from collections.abc import Iterator
 
 import torch
@@ -90,7 +91,17 @@ def epoch_loader(datasets, sampler: MixedSampler, train_cfg: TrainConfig, epoch:
     return DataLoader(ConcatDataset(list(datasets)), batch_sampler=batches, collate_fn=collate,
                       num_workers=num_workers, pin_memory=pin_memory,
                       persistent_workers=False, prefetch_factor=4 if num_workers else None,
-                      generator=torch.Generator().manual_seed(train_cfg.seed + epoch))
+                      generator=torch.Generator().manual_seed(train_cfg.seed + epoch),
+                      worker_init_fn=_worker_ignores_sigterm if num_workers else None)
+
+
+def _worker_ignores_sigterm(worker_id: int) -> None:
+    """A SIGTERM sent to the whole process group (``kill -- -PGID``, a job scheduler) reaches the
+    loader's workers too: a worker it killed made the training process fail ("DataLoader worker
+    is killed by signal") instead of finishing its step and writing ``last.pt``. The workers
+    ignore it; the training process stops them when it stops (a worker also exits when it sees
+    its parent gone)."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def to_device(batch: dict, device: torch.device) -> dict:

@@ -201,6 +201,34 @@ def test_sigterm_checkpoints_and_resumes(straight_run, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_sigterm_to_the_process_group_with_loader_workers_still_checkpoints(straight_run, tmp_path):
+    """``kill -- -PGID`` also reaches the DataLoader workers: they ignore it, so the training
+    process finishes its step and writes last.pt instead of failing on a killed worker."""
+    run_a, args = straight_run
+    run = tmp_path / "run"
+    cmd = [sys.executable, str(REPO / "scripts" / "train.py"), *map(str, args), "--threads", "1",
+           "--num-workers", "1", "--out", str(run), "--max-steps", "8"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if (run / "log.csv").is_file() and len((run / "log.csv").read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.05)
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert "killed by signal" not in err, err
+    if proc.returncode != 0:
+        assert proc.returncode == 130 and "stopped by signal SIGTERM" in err, err
+        ckpt = torch.load(run / "last.pt", weights_only=False)
+        assert 2 <= ckpt["step"] < 8
+        assert cli(*args, "--num-workers", 1, "--out", run, "--max-steps", 8, "--resume") == 0
+    a = torch.load(run_a / "final.pt", weights_only=False)["model"]
+    b = torch.load(run / "final.pt", weights_only=False)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_ddp_two_gloo_processes(data_root, tmp_path):
     """torchrun with 2 CPU processes: both replicas end identical, rank 0 alone writes."""
     spy = tmp_path / "spy_train.py"
