@@ -31,9 +31,6 @@ import torch
 
 from simdata.utils.cli import OneLineParser, fail
 
-TOPPLED_DEG = 20.0
-
-
 def _pooled_features(model, ds, idx, batch: int = 64):
     from simdata.dataset import collate
 
@@ -64,7 +61,7 @@ def refit(checkpoint: Path, data: Path, out: Path, frames: int | None = None, sa
 
     from simdata.dataset import AugmentConfig, PoseDataset
     from simdata.prior import load_prior, subsample_prior
-    from ssp_pose.evaluate import frame_tilts
+    from ssp_pose.evaluate import TOPPLED_DEG, frame_tilts
     from ssp_pose.heads import PoseHead
     from ssp_pose.losses import r_y_terms
     from ssp_pose.model import SSPPose
@@ -90,7 +87,7 @@ def refit(checkpoint: Path, data: Path, out: Path, frames: int | None = None, sa
     feats, gy = _pooled_features(model, ds, idx)
     held = torch.zeros(len(idx), dtype=torch.bool)
     held[torch.as_tensor(rng.permutation(len(idx))[:max(1, len(idx) // 10)])] = True
-    toppled = torch.as_tensor(np.nan_to_num(tilt, nan=0.0) > TOPPLED_DEG)
+    toppled = torch.as_tensor(tilt > TOPPLED_DEG)
     head = model.pose_head.rot_y["global"]
 
     def shares():

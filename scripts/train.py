@@ -24,6 +24,7 @@ import argparse
 import sys
 
 from simdata.utils.cli import OneLineParser, fail
+from ssp_pose.evaluate import TOPPLED_DEG
 from ssp_pose.train import TrainOptions, load_config, parse_ratio, train
 
 
@@ -55,8 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--topple-weight", type=float, default=1.0, metavar="W",
                     help="draw instances tilted more than --topple-deg from their frame's support "
                          "normal W times as often (default 1 = off)")
-    ap.add_argument("--topple-deg", type=float, default=20.0, metavar="DEG",
-                    help="tilt above which an instance counts as toppled (default 20)")
+    ap.add_argument("--topple-deg", type=float, default=TOPPLED_DEG, metavar="DEG",
+                    help=f"tilt above which an instance counts as toppled (default {TOPPLED_DEG:g})")
     ap.add_argument("--mask-mode", default="gt", choices=["gt", "perturbed"],
                     help="observed masks: ground truth or detector-like perturbed")
     ap.add_argument("--depth", default="noisy", choices=["noisy", "clean", "mixed"],

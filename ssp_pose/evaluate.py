@@ -220,15 +220,21 @@ def support_tilts(ups: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(ups @ normal, -1.0, 1.0)))
 
 
+#: Degrees of tilt from the support normal above which an object counts as toppled (the default of
+#: ``scripts/pose_by_tilt.py``, ``scripts/refit_axis_head.py`` and ``train.py --topple-deg``).
+TOPPLED_DEG = 20.0
+
+
 def frame_tilts(frames: np.ndarray, ups: np.ndarray, min_objects: int = 3) -> np.ndarray:
     """:func:`support_tilts` of many frames' objects at once: (n,) degrees for the (n,) frame
     indices and (n, 3) unit up axes; NaN for the objects of a frame with fewer than
-    ``min_objects`` objects (too few for the median to find the support)."""
+    ``min_objects`` objects (too few for the median to find the support; NaN compares False
+    with any threshold)."""
     frames, ups = np.asarray(frames), np.asarray(ups, dtype=np.float64)
     out = np.full(len(frames), np.nan)
     order = np.argsort(frames, kind="stable")
     starts = np.flatnonzero(np.r_[True, np.diff(frames[order]) != 0])
-    for members in np.split(order, starts[1:]) if len(frames) else []:
+    for members in np.split(order, starts[1:]):
         if members.size >= min_objects:
             out[members] = support_tilts(ups[members])
     return out

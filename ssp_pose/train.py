@@ -67,6 +67,7 @@ from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_d
 from ssp_pose.config import Config, load_config, parse_ratio
 from ssp_pose.engine import (EpochBatchSampler, build_optimizer, epoch_loader, learning_rate,
                              to_device, train_step)
+from ssp_pose.evaluate import TOPPLED_DEG, frame_tilts
 from ssp_pose.model import SSPPose
 from ssp_pose.train_log import CsvLog, RunningMean, plot_curves, tensorboard_writer
 
@@ -138,7 +139,7 @@ class TrainOptions:
     augment: bool = True
     roll_deg: float = 0.0
     topple_weight: float = 1.0
-    topple_deg: float = 20.0
+    topple_deg: float = TOPPLED_DEG
     mask_mode: str = "gt"
     depth: str = "noisy"
     prior: str | os.PathLike | None = None
@@ -253,15 +254,14 @@ def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset]:
     return datasets
 
 
-def topple_weights(dataset: PoseDataset, weight: float, tilt_deg: float = 20.0,
+def topple_weights(dataset: PoseDataset, weight: float, tilt_deg: float = TOPPLED_DEG,
                    min_objects: int = 3) -> np.ndarray:
     """(len(dataset),) draw weights: ``weight`` for an instance whose ground-truth up axis (NOCS y)
     is tilted more than ``tilt_deg`` from its frame's support normal
     (:func:`ssp_pose.evaluate.frame_tilts`, against the median of the frame's up axes), 1 otherwise and
     for every instance of a frame with fewer than ``min_objects`` instances (no reliable normal)."""
-    from ssp_pose.evaluate import frame_tilts
     tilts = frame_tilts(dataset.instances["frame"], dataset.instances["R"][:, :, 1], min_objects)
-    return np.where(np.nan_to_num(tilts, nan=0.0) > tilt_deg, float(weight), 1.0)
+    return np.where(tilts > tilt_deg, float(weight), 1.0)
 
 
 # --------------------------------------------------------------------------------------------
