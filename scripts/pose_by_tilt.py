@@ -25,7 +25,7 @@ import numpy as np
 
 from simdata import categories
 from simdata.utils.atomic import atomic_write_json
-from ssp_pose.evaluate import TOPPLED_DEG, load_results, rotation_translation_error, support_tilts
+from ssp_pose.evaluate import SUPPORT_MIN_OBJECTS, TOPPLED_DEG, load_results, rotation_translation_error, support_tilts
 
 
 def _unit_rotation(rt: np.ndarray) -> np.ndarray:
@@ -79,7 +79,8 @@ def main(argv=None) -> int:
     ap.add_argument("--results", required=True, help="folder of results_*.pkl (scripts/eval.py's results/)")
     ap.add_argument("--tilt-deg", type=float, default=TOPPLED_DEG,
                     help=f"toppled above this tilt (default {TOPPLED_DEG:g})")
-    ap.add_argument("--min-objects", type=int, default=3, help="frames with fewer objects are left out")
+    ap.add_argument("--min-objects", type=int, default=SUPPORT_MIN_OBJECTS,
+                    help=f"frames with fewer objects are left out (default {SUPPORT_MIN_OBJECTS})")
     ap.add_argument("--json", default=None, help="also write the figures here")
     args = ap.parse_args(argv)
     if not Path(args.results).is_dir():

@@ -31,6 +31,7 @@ import torch
 
 from simdata.utils.cli import OneLineParser, fail
 
+
 def _pooled_features(model, ds, idx, batch: int = 64):
     from simdata.dataset import collate
 

@@ -223,9 +223,12 @@ def support_tilts(ups: np.ndarray) -> np.ndarray:
 #: Degrees of tilt from the support normal above which an object counts as toppled (the default of
 #: ``scripts/pose_by_tilt.py``, ``scripts/refit_axis_head.py`` and ``train.py --topple-deg``).
 TOPPLED_DEG = 20.0
+#: The fewest objects of a frame whose median up axis is taken as its support normal (the default of
+#: :func:`frame_tilts`, ``ssp_pose.train.topple_weights`` and ``pose_by_tilt.py --min-objects``).
+SUPPORT_MIN_OBJECTS = 3
 
 
-def frame_tilts(frames: np.ndarray, ups: np.ndarray, min_objects: int = 3) -> np.ndarray:
+def frame_tilts(frames: np.ndarray, ups: np.ndarray, min_objects: int = SUPPORT_MIN_OBJECTS) -> np.ndarray:
     """:func:`support_tilts` of many frames' objects at once: (n,) degrees for the (n,) frame
     indices and (n, 3) unit up axes; NaN for the objects of a frame with fewer than
     ``min_objects`` objects (too few for the median to find the support; NaN compares False

@@ -67,7 +67,7 @@ from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_d
 from ssp_pose.config import Config, load_config, parse_ratio
 from ssp_pose.engine import (EpochBatchSampler, build_optimizer, epoch_loader, learning_rate,
                              to_device, train_step)
-from ssp_pose.evaluate import TOPPLED_DEG, frame_tilts
+from ssp_pose.evaluate import SUPPORT_MIN_OBJECTS, TOPPLED_DEG, frame_tilts
 from ssp_pose.model import SSPPose
 from ssp_pose.train_log import CsvLog, RunningMean, plot_curves, tensorboard_writer
 
@@ -255,7 +255,7 @@ def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset]:
 
 
 def topple_weights(dataset: PoseDataset, weight: float, tilt_deg: float = TOPPLED_DEG,
-                   min_objects: int = 3) -> np.ndarray:
+                   min_objects: int = SUPPORT_MIN_OBJECTS) -> np.ndarray:
     """(len(dataset),) draw weights: ``weight`` for an instance whose ground-truth up axis (NOCS y)
     is tilted more than ``tilt_deg`` from its frame's support normal
     (:func:`ssp_pose.evaluate.frame_tilts`, against the median of the frame's up axes), 1 otherwise and
