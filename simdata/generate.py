@@ -170,7 +170,8 @@ def generate_scene(
 
     Deterministic: the scene and its camera poses come from ``rng([seed, scene_index])`` and each
     frame's noise from ``rng([seed, scene_index, frame, attempt])``, so a resumed run writes the
-    same bytes. Returns the timing breakdown (s) and counts.
+    same bytes. Returns the timing breakdown (s), counts and ``models``: the model-pickle entries of
+    its labelled shapes (:func:`model_entry`, by model id) for :func:`finalize`.
     """
     config = config or GenerateConfig()
     if not 1 <= frames <= MAX_FRAMES_PER_SCENE:
@@ -229,7 +230,21 @@ def generate_scene(
         if not any(finish(f, *render(f, attempt)) for attempt in range(1, CAMERA_RETRIES)):
             raise RuntimeError(f"scene {scene_index}: no camera pose in {CAMERA_RETRIES} tries sees a labelled object")
     written = len(todo)
-    return {"scene": scene_index, "frames_written": written, "objects": len(scene.objects), **timing}
+    # The model pickles' entries of this scene's shapes, from the shapes already built here, so
+    # that finalize need not rebuild them in one process.
+    models = {obj.shape.instance_id: model_entry(obj.shape) for obj in scene.objects if obj.shape.class_id}
+    return {"scene": scene_index, "frames_written": written, "objects": len(scene.objects), "models": models,
+            **timing}
+
+
+def model_entry(shape: shapes.ShapeInstance) -> tuple[np.ndarray, list | None]:
+    """``shape``'s entries in the model pickles: 1024 surface points in its NOCS frame (float32,
+    seeded by the shape) for ``camera_{split}.pkl`` and, for a mug, [T0, s0] for ``mug_meta.pkl``
+    (None otherwise)."""
+    from simdata.prior import instance_points
+
+    points = instance_points(shape, 1024, seed=shape.seed).astype(np.float32)
+    return points, None if shape.body_shift is None else [shape.body_shift, shape.body_scale]
 
 
 # ----------------------------------------------------------------------------- a whole run
@@ -292,28 +307,34 @@ def write_dataset_meta(root: Path, split: str, run: dict[str, Any]) -> None:
 
 
 def finalize(root: Path, split: str, num_scenes: int, frames: int,
-             config: GenerateConfig | None = None) -> dict[str, int]:
+             config: GenerateConfig | None = None, models: dict | None = None) -> dict[str, int]:
     """Write the model-point pickle, mug_meta and, last, the list file from the complete frames of
-    ``split`` (``config`` names the meshes folder whose models the frames may hold)."""
-    from simdata.prior import instance_points
+    ``split`` (``config`` names the meshes folder whose models the frames may hold).
 
-    entries, model_ids = [], set()
+    ``models``: model id -> :func:`model_entry`, as the scene workers returned them. A model they
+    did not return (a scene done by an earlier run) is taken from the pickles an earlier
+    ``finalize`` of this root wrote, else rebuilt from its id: each is a function of the id, so
+    the files come out the same whichever way.
+    """
+    entries, classes = [], {}
     for s in range(num_scenes):
         d = scene_dir(root, split, s)
         for f in range(frames):
             if not nocs_io.frame_complete(d, f):
                 raise RuntimeError(f"frame {d}/{f:04d} is incomplete: run again with --resume")
             entries.append(nocs_io.frame_entry(split, s, f))
-            model_ids.update(m.model_id for m in nocs_io.read_meta(d / f"{f:04d}_meta.txt") if m.class_id)
-    points, mug_meta = {}, {}
-    known = {s.instance_id: s for s in _SHAPE_CACHE.values()}  # this process's shapes (one worker)
-    for items in (mesh_pool(config.scene, split) or {}).values() if config else ():
-        known.update((s.instance_id, s) for s in items)
-    for model_id in sorted(model_ids):
-        shape = known.get(model_id) or shapes.from_instance_id(model_id)
-        points[model_id] = instance_points(shape, 1024, seed=shape.seed).astype(np.float32)
-        if shape.body_shift is not None:
-            mug_meta[model_id] = [shape.body_shift, shape.body_scale]
+            classes.update((m.model_id, m.class_id) for m in nocs_io.read_meta(d / f"{f:04d}_meta.txt") if m.class_id)
+    found = {k: v for k, v in (models or {}).items() if k in classes}
+    found.update(_earlier_entries(root, split, {k: c for k, c in classes.items() if k not in found}))
+    missing = sorted(set(classes) - set(found))
+    if missing:
+        known = {s.instance_id: s for s in _SHAPE_CACHE.values()}  # this process's shapes (one worker)
+        for items in (mesh_pool(config.scene, split) or {}).values() if config else ():
+            known.update((s.instance_id, s) for s in items)
+        for model_id in missing:
+            found[model_id] = model_entry(known.get(model_id) or shapes.from_instance_id(model_id))
+    points = {k: found[k][0] for k in sorted(found)}
+    mug_meta = {k: found[k][1] for k in sorted(found) if found[k][1] is not None}
     nocs_io.write_model_points(root / "obj_models" / f"camera_{split}.pkl", points)
     if mug_meta:
         nocs_io.write_mug_meta(root / "obj_models" / "mug_meta.pkl", mug_meta)
@@ -321,6 +342,27 @@ def finalize(root: Path, split: str, num_scenes: int, frames: int,
     # models the pickle does not hold yet.
     nocs_io.write_list(root / "CAMERA" / f"{split}_list.txt", entries)
     return {"frames": len(entries), "models": len(points)}
+
+
+def _earlier_entries(root: Path, split: str, classes: dict[str, int]) -> dict[str, tuple]:
+    """The entries of the models ``classes`` names (id -> class id) held by the pickles an earlier
+    ``finalize`` of ``root`` wrote; a mug only with its mug_meta entry. Empty where there are
+    none or they do not read (then the models are rebuilt)."""
+    path, meta_path = root / "obj_models" / f"camera_{split}.pkl", root / "obj_models" / "mug_meta.pkl"
+    if not classes or not path.is_file():
+        return {}
+    try:
+        points = nocs_io.read_model_points(path)
+        mug_meta = nocs_io.read_mug_meta(meta_path) if meta_path.is_file() else {}
+    except ValueError:
+        return {}
+    mug = categories.get("mug").class_id
+    out = {}
+    for model_id, class_id in classes.items():
+        if model_id in points and (class_id != mug or model_id in mug_meta):
+            entry = mug_meta.get(model_id) if class_id == mug else None
+            out[model_id] = (np.asarray(points[model_id], dtype=np.float32), entry)
+    return out
 
 
 def _worker_task(args) -> dict[str, Any]:
@@ -359,7 +401,8 @@ def run(
     start = time.perf_counter()
     stats = list(_execute(tasks, workers, ray_address, progress))
     wall = time.perf_counter() - start
-    counts = finalize(root, split, num_scenes, frames_per_scene, config)
+    models = {k: v for st in stats for k, v in st.pop("models").items()}
+    counts = finalize(root, split, num_scenes, frames_per_scene, config, models)
     written = sum(s["frames_written"] for s in stats)
     breakdown = {k: sum(s[k] for s in stats) for k in ("physics", "render", "noise", "write")}
     run_info.update(status="complete", **counts)

@@ -265,3 +265,27 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, case,
         assert "box.json" in err
     if case != "out_is_file":
         assert not out.exists()
+
+
+def test_finalize_takes_models_from_workers_and_earlier_pickles(tmp_path, monkeypatch):
+    """Growing a split with --resume writes the model pickles of a run made at the larger size in
+    one go, without rebuilding a shape: the new scenes' entries come from their workers, the
+    earlier scenes' from the pickles the first run wrote; with neither, shapes are rebuilt."""
+    from simdata import generate, shapes
+
+    common = dict(frames_per_scene=1, seed=11, split="train", config=_config(), progress=False)
+    full, grown = tmp_path / "full", tmp_path / "grown"
+    run(full, num_scenes=3, **common)
+    run(grown, num_scenes=2, **common)
+    monkeypatch.setattr(generate, "_SHAPE_CACHE", {})
+    monkeypatch.setattr(shapes, "from_instance_id", lambda i: pytest.fail(f"rebuilt {i}"))
+    run(grown, num_scenes=3, resume=True, **common)
+    assert _digest(grown) == _digest(full) and (full / "obj_models" / "mug_meta.pkl").exists()  # a mug among them
+    monkeypatch.undo()
+    pickles = [grown / "obj_models" / n for n in ("camera_train.pkl", "mug_meta.pkl")]
+    before = [p.read_bytes() if p.exists() else None for p in pickles]
+    for p in pickles:
+        p.unlink(missing_ok=True)
+    monkeypatch.setattr(generate, "_SHAPE_CACHE", {})
+    generate.finalize(grown, "train", 3, 1, _config())
+    assert [p.read_bytes() if p.exists() else None for p in pickles] == before
