@@ -156,8 +156,7 @@ def profile_direct(cfg: Config, n_points: int | None = None, repeats: int = 3) -
                 centred = pts_t - mean[:, None]
                 feat, glob = enc(centred, cat)
             with record_function("pose_head"):
-                fused = torch.cat([feat, glob[:, None].expand(-1, feat.shape[1], -1)], dim=2)
-                model.pose_head(fused, centred)
+                model.pose_head(feat, glob, centred)
 
     run()
     with profile(activities=[ProfilerActivity.CPU]) as prof:

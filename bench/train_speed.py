@@ -26,6 +26,7 @@ full model needs several GB and tens of seconds on a laptop CPU): pass --batch 3
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -42,6 +43,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from simdata.dataset import AugmentConfig, PoseDataset, collate  # noqa: E402
+from ssp_pose.config import LossConfig, ModelConfig  # noqa: E402
 from ssp_pose.losses import ssp_pose_loss  # noqa: E402
 from ssp_pose.model import SSPPose  # noqa: E402
 from ssp_pose.train import build_optimizer, load_config, subsample_prior  # noqa: E402
@@ -101,12 +103,22 @@ def bench_train(cfg, batch: dict, device, steps: int) -> tuple[float, float]:
 
 
 # Times training steps with whatever ssp_pose is first on sys.path (the tree under test or the
-# baseline checkout); argv: config json, batch file, steps, threads. Prints samples/s.
+# baseline checkout); argv: config json, batch file, steps, threads. Prints samples/s. A key that
+# tree's config does not know (a switch added since) is dropped when it holds the current tree's
+# default (``_defaults``: the same network without the switch) and refused otherwise.
 _STEP_WORKER = r"""
-import json, sys, time, torch
+import dataclasses, json, sys, time, torch
 cfg_d, batch_path, steps, threads = json.loads(sys.argv[1]), sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
 torch.set_num_threads(threads)
+from ssp_pose import config as config_module
 from ssp_pose.config import Config
+defaults = cfg_d.pop("_defaults")
+for section, cls in (("model", "ModelConfig"), ("loss", "LossConfig"), ("train", "TrainConfig")):
+    known = {f.name for f in dataclasses.fields(getattr(config_module, cls))}
+    for key in [k for k in cfg_d[section] if k not in known]:
+        value = cfg_d[section].pop(key)
+        if value != defaults[section].get(key):
+            sys.exit(f"this tree has no {section}.{key}, and the config sets it to {value!r} (not its default)")
 from ssp_pose.losses import ssp_pose_loss
 from ssp_pose.model import SSPPose
 from ssp_pose.train import build_optimizer
@@ -132,10 +144,13 @@ print(steps * batch["points"].shape[0] / (time.perf_counter() - t))
 def bench_against_baseline(cfg, batch: dict, baseline: Path, steps: int, rounds: int,
                            threads: int) -> tuple[float, float]:
     """Median training samples/s of this tree and of ``baseline`` on ``batch``, alternating."""
-    # Only what both trees understand: the network and loss switches, the optimiser.
+    # Only what both trees understand: the network and loss switches, the optimiser (a switch the
+    # baseline lacks is dropped there when it is at its default here).
     d = cfg.to_dict()
     cfg_d = {"name": d["name"], "model": d["model"], "loss": d["loss"],
-             "train": {k: d["train"][k] for k in ("batch_size", "lr", "optimizer")}}
+             "train": {k: d["train"][k] for k in ("batch_size", "lr", "optimizer")},
+             "_defaults": {"model": dataclasses.asdict(ModelConfig()), "loss": dataclasses.asdict(LossConfig()),
+                           "train": {}}}
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "batch.pt"
         torch.save({k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}, path)
@@ -144,8 +159,10 @@ def bench_against_baseline(cfg, batch: dict, baseline: Path, steps: int, rounds:
             for name, tree in (("baseline", baseline), ("current", REPO)):
                 env = dict(os.environ, PYTHONPATH=str(tree))
                 out = subprocess.run([sys.executable, "-c", _STEP_WORKER, json.dumps(cfg_d), str(path),
-                                      str(steps), str(threads)], env=env, cwd=str(tree), check=True,
+                                      str(steps), str(threads)], env=env, cwd=str(tree),
                                      capture_output=True, text=True)
+                if out.returncode != 0:
+                    raise SystemExit(f"training step with the {name} tree ({tree}) failed:\n{out.stderr[-2000:]}")
                 speeds[name].append(float(out.stdout.strip().splitlines()[-1]))
     return statistics.median(speeds["current"]), statistics.median(speeds["baseline"])
 

@@ -39,8 +39,8 @@ def _pooled_features(model, ds, idx, batch: int = 64):
     with torch.no_grad():
         for s in range(0, len(idx), batch):
             b = collate([ds[int(i)] for i in idx[s:s + batch]])
-            _, _, _, _, fused = model._encode_obs(b["points"], b["category"])
-            feats.append(model.pose_head.rot_y["local"](fused).max(dim=1).values)
+            _, _, feat, glob = model._encode_obs(b["points"], b["category"])
+            feats.append(model.pose_head.pooled("rot_y", feat, glob))
             axes.append(b["R"][:, :, 1])
     return torch.cat(feats), torch.cat(axes)
 

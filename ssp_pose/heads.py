@@ -14,6 +14,13 @@ over the B x N rows (:class:`PointBatchNorm`): the same function and parameters 
 transposes, and faster on CPU. Per-category outputs (SPD: ``n_cat * 3`` / ``n_cat * nv`` channels
 and an ``index_select``) are computed with :class:`CategoryLinear`, which applies only the
 sample's own category slice of the last layer - the same function at 1/6 of the work.
+
+The references feed every head the concatenation of per-point features and global features
+repeated at every point (``torch.cat([f, g.repeat(1, 1, N)], 1)``). Here a head takes the two
+apart and its first layer applies the global columns of its weight once per sample
+(:func:`_mlp_on_pieces`): ``W [f; g] + b = W_f f + (W_g g + b)``, the same function without the
+B x N x G broadcast copy or the G / (C + G) of the first layer's work it costs (28-44 % of it at
+the shipped widths).
 """
 from __future__ import annotations
 
@@ -42,6 +49,38 @@ def _mlp(in_dim: int, widths, batch_norm: bool) -> nn.Sequential:
         layers.append(nn.ReLU(inplace=True))
         in_dim = w
     return nn.Sequential(*layers)
+
+
+def _mlp_on_pieces(mlp: nn.Sequential, pieces) -> torch.Tensor:
+    """``mlp(cat(pieces))`` where a piece is per point, (B, N, C), or per sample, (B, C), the
+    same at every point, without broadcasting the per-sample pieces: the first ``nn.Linear``'s
+    weight columns of the per-point pieces act on the B x N rows, those of the per-sample pieces
+    on the B rows (with the bias), and the two add. Returns (B, N, C_out) as ``mlp`` would on the
+    concatenation (equal up to floating-point summation order)."""
+    first = mlp[0]
+    if not isinstance(first, nn.Linear):
+        raise ValueError(f"_mlp_on_pieces: the first layer must be nn.Linear, got {type(first).__name__}")
+    start, w_point, w_sample, x_point, x_sample = 0, [], [], [], []
+    for x in pieces:
+        c = x.shape[-1]
+        (w_point if x.ndim == 3 else w_sample).append(first.weight[:, start:start + c])
+        (x_point if x.ndim == 3 else x_sample).append(x)
+        start += c
+    if start != first.in_features or not x_point:
+        raise ValueError(f"_mlp_on_pieces: pieces of {start} channels ({len(x_point)} per point) for a "
+                         f"layer of {first.in_features} inputs")
+
+    def cat(ts, dim):
+        return ts[0] if len(ts) == 1 else torch.cat(ts, dim)
+
+    h = torch.matmul(cat(x_point, -1), cat(w_point, 1).t())
+    if x_sample:
+        h = h + torch.addmm(first.bias, cat(x_sample, -1), cat(w_sample, 1).t())[:, None]
+    else:
+        h = h + first.bias
+    for layer in mlp[1:]:
+        h = layer(h)
+    return h
 
 
 def conv1d_to_linear_state(state: dict, model: nn.Module, prefix: str = "") -> None:
@@ -92,8 +131,9 @@ class PoseHead(nn.Module):
     confidences sigmoid-ed. Translation and size: GPV-Pose's ``Pose_Ts`` on the features plus the
     centred coordinates, 6 outputs: t residual (m) and size residual (m).
 
-    forward(feat (B, N, C), centred (B, N, 3)) -> dict of
+    forward(feat (B, N, C), glob (B, G), centred (B, N, 3)) -> dict of
         r_x, r_y (B, 3) unit; conf_x, conf_y (B,) in (0, 1); t_residual (B, 3); size_residual (B, 3).
+    ``in_dim`` is C + G: the branches read ``[feat; glob]`` at every point (GPV-Pose's layout).
 
     ``axis_sign`` (``ModelConfig.axis_sign``): the r_y branch has a fifth output, a direction
     logit (times :data:`AXIS_LOGIT_GAIN`); ``r_y = sign(logit) v`` (ties keep ``v``), and
@@ -140,15 +180,17 @@ class PoseHead(nn.Module):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
 
-    @staticmethod
-    def _run(branch: nn.ModuleDict, x: torch.Tensor) -> torch.Tensor:
-        h = branch["local"](x).max(dim=1).values  # (B, w2): max pool over the points
-        return branch["global"](h)
+    def pooled(self, name: str, feat: torch.Tensor, glob: torch.Tensor,
+               centred: torch.Tensor | None = None) -> torch.Tensor:
+        """Branch ``name``'s (``rot_y``, ``rot_x``, ``ts``: it also takes ``centred``) point-wise
+        layers on ``[feat; glob (; centred)]``, max-pooled over the points: (B, w2)."""
+        pieces = (feat, glob) if centred is None else (feat, glob, centred.to(feat.dtype))
+        return _mlp_on_pieces(getattr(self, name)["local"], pieces).max(dim=1).values
 
-    def forward(self, feat: torch.Tensor, centred: torch.Tensor) -> dict[str, torch.Tensor]:
-        ry = self._run(self.rot_y, feat)
-        rx = self._run(self.rot_x, feat)
-        ts = self._run(self.ts, torch.cat([feat, centred.to(feat.dtype)], dim=2))
+    def forward(self, feat: torch.Tensor, glob: torch.Tensor, centred: torch.Tensor) -> dict[str, torch.Tensor]:
+        ry = self.rot_y["global"](self.pooled("rot_y", feat, glob))
+        rx = self.rot_x["global"](self.pooled("rot_x", feat, glob))
+        ts = self.ts["global"](self.pooled("ts", feat, glob, centred))
         return {
             **self.r_y_outputs(ry, self.axis_sign),
             "r_x": F.normalize(rx[:, 1:], dim=-1, eps=1e-6), "conf_x": torch.sigmoid(rx[:, 0]),
@@ -175,8 +217,8 @@ class ReconstructionHead(nn.Module):
     its mirrored point under S as an offset from the points' mean (the model adds the mean back,
     giving camera-frame metres) and an inlier logit.
 
-    forward(feat (B, N, C), centred (B, N, 3), sym_onehot (B, 3)) ->
-        (mirrored_centred (B, N, 3), inlier_logit (B, N)).
+    forward(feat (B, N, C), glob (B, G), centred (B, N, 3), sym_onehot (B, 3)) ->
+        (mirrored_centred (B, N, 3), inlier_logit (B, N)); ``in_dim`` is C + G.
     """
 
     def __init__(self, in_dim: int, widths=(512, 256, 128)):
@@ -188,10 +230,8 @@ class ReconstructionHead(nn.Module):
         nn.init.normal_(self.out.weight, 0.0, 1e-3)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, feat, centred, sym_onehot):
-        b, n, _ = feat.shape
-        x = torch.cat([feat, centred, sym_onehot[:, None, :].expand(b, n, 3).to(feat.dtype)], dim=2)
-        y = self.out(self.body(x))
+    def forward(self, feat, glob, centred, sym_onehot):
+        y = self.out(_mlp_on_pieces(self.body, (feat, glob, centred.to(feat.dtype), sym_onehot.to(feat.dtype))))
         return y[..., :3], y[..., 3]
 
 
@@ -212,10 +252,7 @@ class DeformationHead(nn.Module):
         self.out = CategoryLinear(widths[-1], 3, n_categories, init_std=1e-4)
 
     def forward(self, prior_feat, prior_global, obs_global, category):
-        b, m, _ = prior_feat.shape
-        x = torch.cat([prior_feat, prior_global[:, None].expand(b, m, -1),
-                       obs_global[:, None].expand(b, m, -1)], dim=2)
-        return self.out(self.body(x), category)
+        return self.out(_mlp_on_pieces(self.body, (prior_feat, prior_global, obs_global)), category)
 
 
 class MatchingHead(nn.Module):
@@ -233,7 +270,4 @@ class MatchingHead(nn.Module):
         self.out = CategoryLinear(widths[-1], n_prior_points, n_categories)
 
     def forward(self, obs_feat, obs_global, prior_global, category):
-        b, n, _ = obs_feat.shape
-        x = torch.cat([obs_feat, obs_global[:, None].expand(b, n, -1),
-                       prior_global[:, None].expand(b, n, -1)], dim=2)
-        return self.out(self.body(x), category)
+        return self.out(_mlp_on_pieces(self.body, (obs_feat, obs_global, prior_global)), category)

@@ -108,12 +108,21 @@ def chamfer_distance(a: torch.Tensor, b: torch.Tensor, squared: bool = True) -> 
     ``mean_i min_j d(a_i, b_j) + mean_j min_i d(a_i, b_j)`` with d the squared Euclidean distance
     (SPD's ``nn_distance``) or, ``squared=False``, the Euclidean distance.
     Args: a (B, N, 3), b (B, M, 3). Returns (B,).
+
+    The nearest neighbours are found on the (B, N, M) distance matrix without autograd; the
+    distances that enter the loss are then recomputed on the N + M chosen pairs alone. The
+    gradient of a min is that of its arg-min entry, so this is the same value and gradient
+    without a backward through the whole matrix.
     """
-    d = (a.pow(2).sum(-1)[:, :, None] + b.pow(2).sum(-1)[:, None, :]
-         - 2.0 * a @ b.transpose(1, 2)).clamp_min(0.0)
+    with torch.no_grad():
+        d = (a.pow(2).sum(-1)[:, :, None] + b.pow(2).sum(-1)[:, None, :]
+             - 2.0 * a @ b.transpose(1, 2))
+        nearest_in_b, nearest_in_a = d.argmin(dim=2), d.argmin(dim=1)  # (B, N), (B, M)
+    d_ab = (a - b.gather(1, nearest_in_b[..., None].expand(-1, -1, 3))).pow(2).sum(-1)
+    d_ba = (b - a.gather(1, nearest_in_a[..., None].expand(-1, -1, 3))).pow(2).sum(-1)
     if not squared:
-        d = torch.sqrt(d + 1e-12)
-    return d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1)
+        d_ab, d_ba = torch.sqrt(d_ab + 1e-12), torch.sqrt(d_ba + 1e-12)
+    return d_ab.mean(dim=1) + d_ba.mean(dim=1)
 
 
 def symmetry_transforms(sym_type: torch.Tensor, n_rotations: int = 30,

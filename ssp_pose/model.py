@@ -126,11 +126,10 @@ class SSPPose(nn.Module):
         mean = points.mean(dim=1)
         centred = points - mean[:, None]
         feat, glob = self.encoder(centred, category)
-        fused = torch.cat([feat, glob[:, None].expand(-1, feat.shape[1], -1)], dim=2)
-        return mean, centred, feat, glob, fused
+        return mean, centred, feat, glob
 
-    def _pose(self, fused, centred, mean, category, sym_rot):
-        out = self.pose_head(fused, centred)
+    def _pose(self, feat, glob, centred, mean, category, sym_rot):
+        out = self.pose_head(feat, glob, centred)
         out["t"] = out["t_residual"] + mean
         out["size"] = out["size_residual"] + self.mean_sizes[category].to(out["size_residual"].dtype)
         out["R"] = rotation_from_axes(out["r_x"], out["r_y"], out["conf_x"], out["conf_y"], sym_rot)
@@ -175,19 +174,19 @@ class SSPPose(nn.Module):
         if self.training and points.shape[0] < 2 and self.pose_head is not None:
             raise ValueError("batch: training mode needs at least 2 samples (the pose head's batch norm "
                              "after the global max pool); call .eval() to run single samples")
-        mean, centred, feat, glob, fused = self._encode_obs(points, category)
+        mean, centred, feat, glob = self._encode_obs(points, category)
         out: dict[str, torch.Tensor] = {"points_mean": mean}
         if self.pose_head is not None:
             sym_rot = (sym_type == SYM_ROTATIONAL) if sym_type is not None else \
                 CATEGORY_IS_ROTATIONAL.to(category.device)[category]
-            out.update(self._pose(fused, centred, mean, category, sym_rot))
+            out.update(self._pose(feat, glob, centred, mean, category, sym_rot))
             # Detached confidences (GPV-Pose): the geometric losses that use R_full (L_con, and
             # L_recon with the predicted pose) move the axes, not the confidences.
             out["R_full"] = rotation_from_axes(out["r_x"], out["r_y"], out["conf_x"].detach(),
                                                out["conf_y"].detach())
         if self.recon_head is not None:
             sym_onehot = F.one_hot(sym_type, N_SYM_TYPES).to(points.dtype)
-            mirrored, logit = self.recon_head(fused, centred, sym_onehot)
+            mirrored, logit = self.recon_head(feat, glob, centred, sym_onehot)
             out["mirrored"] = mirrored + mean[:, None]
             out["inlier_logit"] = logit
             out["inlier_prob"] = torch.sigmoid(logit)
@@ -215,8 +214,8 @@ class SSPPose(nn.Module):
         points, category, _, _ = validate_inputs(points, category)
         if sym_rotational is None:
             sym_rotational = CATEGORY_IS_ROTATIONAL.to(category.device)[category]
-        mean, centred, _, _, fused = self._encode_obs(points, category)
-        return self._pose(fused, centred, mean, category, sym_rotational.reshape(-1).bool())
+        mean, centred, feat, glob = self._encode_obs(points, category)
+        return self._pose(feat, glob, centred, mean, category, sym_rotational.reshape(-1).bool())
 
     def predict(self, points: torch.Tensor, category: torch.Tensor, prior: torch.Tensor | None = None,
                 sym_rotational: torch.Tensor | None = None,
@@ -229,7 +228,7 @@ class SSPPose(nn.Module):
             raise ValueError("prior: required when the configuration has no pose head (direct: false)")
         points, category, prior, _ = validate_inputs(points, category, prior,
                                                      n_prior_points=self.cfg.n_prior_points)
-        _, _, feat, glob, _ = self._encode_obs(points, category)
+        _, _, feat, glob = self._encode_obs(points, category)
         out = self._nocs(feat, glob, prior, category)
         if rng is None:
             rng = np.random.default_rng(self.cfg.ransac_seed)

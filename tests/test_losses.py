@@ -45,6 +45,30 @@ def test_chamfer_matches_brute_force_loop():
         np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-6)
 
 
+def test_chamfer_gradient_equals_the_dense_minimum():
+    """The Chamfer distance takes its nearest neighbours without autograd and recomputes the
+    chosen pairs' distances; value and gradient equal those of the min over the full matrix."""
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(3, 40, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(3, 25, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    for squared in (True, False):
+        d = (a[:, :, None] - b[:, None]).pow(2).sum(-1)
+        if not squared:
+            d = torch.sqrt(d + 1e-12)
+        ref = d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1)
+        got = chamfer_distance(a, b, squared=squared)
+        torch.testing.assert_close(got, ref)
+        w = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+        for x, y in zip(torch.autograd.grad((got * w).sum(), (a, b)), torch.autograd.grad((ref * w).sum(), (a, b))):
+            torch.testing.assert_close(x, y)
+    # b a function of a, as in Eq. 7 (the deformed prior against its mirror image)
+    mirrored = lambda p: p * torch.tensor([1.0, 1.0, -1.0], dtype=p.dtype)
+    d = (a[:, :, None] - mirrored(a)[:, None]).pow(2).sum(-1)
+    ref = d.min(dim=2).values.mean(dim=1) + d.min(dim=1).values.mean(dim=1)
+    torch.testing.assert_close(torch.autograd.grad(chamfer_distance(a, mirrored(a)).sum(), a)[0],
+                               torch.autograd.grad(ref.sum(), a)[0])
+
+
 def test_mirror_maps_match_category_table():
     rng = np.random.default_rng(1)
     pts = rng.normal(size=(3, 5, 3))

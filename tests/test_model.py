@@ -352,6 +352,69 @@ def test_linear_heads_equal_the_conv1d_heads_and_load_their_weights():
                                    net.forward_pose(batch["points"], batch["category"])["R"])
 
 
+def test_heads_on_split_features_equal_the_heads_on_the_broadcast_concatenation():
+    """Each head's first layer applies the global features' weight columns once per sample; the
+    reference repeats them at every point and concatenates (GPV-Pose / SPD). Outputs and the
+    gradients of the inputs and of every weight agree, in training mode (batch norm on the batch)."""
+    from ssp_pose.heads import DeformationHead, MatchingHead, PoseHead, ReconstructionHead
+
+    torch.manual_seed(0)
+    b, n, c, g = 4, 9, 7, 5
+    feat, centred = torch.randn(b, n, c, requires_grad=True), torch.randn(b, n, 3, requires_grad=True)
+    glob, glob2 = torch.randn(b, g, requires_grad=True), torch.randn(b, g, requires_grad=True)
+    onehot = torch.nn.functional.one_hot(torch.tensor([0, 1, 2, 1]), 3).float()
+    cat = torch.tensor([0, 3, 5, 3])
+
+    def bc(x):
+        return x[:, None].expand(-1, n, -1)
+
+    pose = PoseHead(c + g, (16, 8, 8), dropout=0.0).train()
+    for m in pose.modules():  # GPV's init is near zero: spread the weights so that the check bites
+        if isinstance(m, torch.nn.Linear):
+            torch.nn.init.normal_(m.weight, 0.0, 0.5)
+    recon = ReconstructionHead(c + g, (16, 8)).train()
+    deform, match = DeformationHead(c + 2 * g, (16, 8)).train(), MatchingHead(c + 2 * g, 6, (16, 8)).train()
+
+    def pose_raw(pooled):  # the three branches' global layers, on given pooled features
+        return torch.cat([pose.rot_y["global"](pooled[0]), pose.rot_x["global"](pooled[1]),
+                          pose.ts["global"](pooled[2])], 1)
+
+    def pose_out(out):
+        return torch.cat([out["conf_y"][:, None], out["r_y"], out["conf_x"][:, None], out["r_x"],
+                          out["t_residual"], out["size_residual"]], 1)
+
+    def pose_ref():
+        fg = torch.cat([feat, bc(glob)], 2)
+        raw = pose_raw([pose.rot_y["local"](fg).max(1).values, pose.rot_x["local"](fg).max(1).values,
+                        pose.ts["local"](torch.cat([fg, centred], 2)).max(1).values])
+        return pose_out({**PoseHead.r_y_outputs(raw[:, :4], False),
+                         "conf_x": torch.sigmoid(raw[:, 4]),
+                         "r_x": torch.nn.functional.normalize(raw[:, 5:8], dim=-1, eps=1e-6),
+                         "t_residual": raw[:, 8:11], "size_residual": raw[:, 11:]})
+
+    cases = {
+        "pose": (lambda: pose_out(pose(feat, glob, centred)), pose_ref),
+        "recon": (lambda: torch.cat([t.reshape(b, n, -1) for t in recon(feat, glob, centred, onehot)], 2),
+                  lambda: recon.out(recon.body(torch.cat([feat, bc(glob), centred, bc(onehot)], 2)))),
+        "deform": (lambda: deform(feat, glob, glob2, cat),
+                   lambda: deform.out(deform.body(torch.cat([feat, bc(glob), bc(glob2)], 2)), cat)),
+        "match": (lambda: match(feat, glob, glob2, cat),
+                  lambda: match.out(match.body(torch.cat([feat, bc(glob), bc(glob2)], 2)), cat)),
+    }
+    heads = {"pose": pose, "recon": recon, "deform": deform, "match": match}
+    for name, (fast, ref) in cases.items():
+        got, want = fast(), ref()
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5, msg=name)
+        w = torch.randn_like(got)
+        inputs = [feat, glob, glob2, centred] + list(heads[name].parameters())
+        g_fast = torch.autograd.grad((fast() * w).sum(), inputs, allow_unused=True)
+        g_ref = torch.autograd.grad((ref() * w).sum(), inputs, allow_unused=True)
+        for k, (a, r) in enumerate(zip(g_fast, g_ref)):
+            assert (a is None) == (r is None), (name, k)
+            if a is not None:
+                torch.testing.assert_close(a, r, atol=1e-4, rtol=1e-4, msg=f"{name}: input {k}")
+
+
 def test_forward_pose_runs_only_encoder_and_pose_head():
     cfg = tiny(Config.from_yaml(CONFIGS / "D.yaml"))
     torch.manual_seed(0)
