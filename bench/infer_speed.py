@@ -2,7 +2,7 @@
 """Inference speed of SSP-Pose: the direct pose path against the NOCS + Umeyama/RANSAC path.
 
     python bench/infer_speed.py [--batches 1 32] [--repeats 3] [--threads N] [--devices cpu cuda]
-        [--profile] [--options] [--json OUT.json]
+        [--profile] [--options] [--search] [--json OUT.json]
 
 Both paths through :meth:`ssp_pose.infer.Predictor.predict_points` (points already sampled, as a
 detector + sampler would hand them over), on the same inputs, in one run:
@@ -20,7 +20,8 @@ cycling through the six classes. Frames per second = batch / seconds per call (m
 >= 30 FPS at batch 1 on this CPU. ``--profile`` prints where the full direct path spends its time
 (torch.profiler, grouped: kNN = cdist + topk, gathers, matmuls / 1x1 convs, ...); ``--options``
 times speed options that need no model change (thread count, inference_mode vs no_grad, fewer
-points at inference).
+points at inference). ``--search`` times the rotation search (``ssp_pose.search``, an option of
+ours) of one unsure instance at batch 1 beside the plain direct path, for each ``--configs`` entry.
 """
 from __future__ import annotations
 
@@ -223,6 +224,31 @@ def speed_options(cfg: Config, repeats: int) -> list[dict]:
     return rows
 
 
+def search_speed(cfg: Config, repeats: int) -> dict:
+    """Batch 1 on the CPU: the direct path, and the direct path plus the rotation search of the
+    instance as if its first ``conf_y`` were below the threshold (every instance searched)."""
+    from simdata.prior import load_prior, subsample_prior
+    from ssp_pose.search import search_uncertain
+
+    torch.manual_seed(0)
+    model = SSPPose(cfg).eval()
+    prior = torch.as_tensor(subsample_prior(load_prior(), cfg.model.n_prior_points))
+    pts, ids = object_clouds(1, cfg.model.n_points)
+    pts_t, cat = torch.as_tensor(pts), torch.as_tensor(ids - 1)
+
+    def searched():
+        first = model.forward_pose(pts_t, cat)
+        first["conf_y"] = torch.zeros_like(first["conf_y"])
+        return search_uncertain(model, pts_t, cat, first, prior)
+
+    with torch.inference_mode():
+        plain = seconds_per_call(lambda: model.forward_pose(pts_t, cat), repeats, lambda: None)
+        search = seconds_per_call(searched, repeats, lambda: None)
+    print(f"\nrotation search, config {cfg.name}, batch 1, CPU: direct {1000 * plain:.1f} ms, "
+          f"direct + search of an unsure instance {1000 * search:.1f} ms ({search / plain:.1f}x)", flush=True)
+    return {"config": cfg.name, "direct_ms": 1000 * plain, "searched_ms": 1000 * search}
+
+
 # --------------------------------------------------------------------------------------------
 
 def main(argv=None) -> int:
@@ -235,6 +261,8 @@ def main(argv=None) -> int:
                     help="D: paper widths; D_cpu: the shipped model's; tiny: tests'")
     ap.add_argument("--profile", action="store_true", help="profile the full direct path at batch 1")
     ap.add_argument("--options", action="store_true", help="time speed options of the full direct path")
+    ap.add_argument("--search", action="store_true",
+                    help="time the rotation search of an unsure instance (ssp_pose.search)")
     ap.add_argument("--json", default=None, help="also write the figures as JSON here")
     args = ap.parse_args(argv)
     if args.repeats < 1 or any(b < 1 for b in args.batches):
@@ -271,6 +299,8 @@ def main(argv=None) -> int:
         report["profile"] = profile_direct(pairs["D"][0])
     if args.options:
         report["options"] = speed_options(pairs["D"][0], args.repeats)
+    if args.search:
+        report["search"] = [search_speed(pairs[name][0], args.repeats) for name in args.configs]
     if args.json:
         atomic_write_json(args.json, report, indent=1)
     # A benchmark reports; it does not fail the build on a slow or busy machine.

@@ -60,6 +60,8 @@ class RolloutConfig:
     sweep_trans_cm: tuple[float, ...] = SWEEP_TRANS_CM
     #: the camera's depth as a sensor measures it (the env's ``depth_noise``); False: exact depth
     depth_noise: bool = True
+    #: ssp policy: the predictor's rotation search of unsure estimates (ssp_pose.search)
+    rotation_search: bool = False
 
 
 # ---- pose errors and intervals ------------------------------------------------------------------
@@ -128,7 +130,7 @@ def make_env(cfg: RolloutConfig, category: str):
 
 def build_policy(cfg: RolloutConfig, policy_kwargs: dict):
     return make_policy(cfg.policy, checkpoint=cfg.checkpoint, seed=cfg.seed, device=cfg.device,
-                       refine=cfg.refine, masks=cfg.masks, **policy_kwargs)
+                       refine=cfg.refine, masks=cfg.masks, rotation_search=cfg.rotation_search, **policy_kwargs)
 
 
 def run_episode(env, policy, category: str, seed: int, policy_kwargs: dict | None = None,

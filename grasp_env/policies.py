@@ -247,10 +247,13 @@ class SSPPosePolicy(_PlannerPolicy):
         refine: ``"none"`` or ``"icp"``: fit the category prior to the target's depth points
             before planning (:func:`grasp_env.refine.refine_pose`; needs ``mug_frame="body"``).
         masks: where the masks come from (``MASK_SOURCES``, :func:`observed_masks`).
+        rotation_search: the checkpoint's predictor searches the rotation of unsure estimates
+            (``ssp_pose.search``); ignored with ``predictor``.
     """
 
     def __init__(self, checkpoint: str | None = None, device: str = "cpu", mug_frame: str = "body",
-                 planner: GraspPlanner | None = None, predictor=None, refine: str = "none", masks: str = "gt"):
+                 planner: GraspPlanner | None = None, predictor=None, refine: str = "none", masks: str = "gt",
+                 rotation_search: bool = False):
         super().__init__(planner)
         if masks not in MASK_SOURCES:
             raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
@@ -269,7 +272,8 @@ class SSPPosePolicy(_PlannerPolicy):
                 raise ValueError("SSPPosePolicy needs a checkpoint (or a predictor)")
             import ssp_pose
 
-            predictor = ssp_pose.Predictor.from_checkpoint(checkpoint, device=device)
+            predictor = ssp_pose.Predictor.from_checkpoint(checkpoint, device=device,
+                                                           rotation_search=rotation_search)
         self.predictor = predictor  # anything with ssp_pose.Predictor's predict()
         self.mug_frame = mug_frame
 
@@ -317,8 +321,9 @@ POLICIES = ("gt", "ssp", "heuristic", "noisy")
 
 def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float = 0.0, noise_trans_cm: float = 0.0,
                 noise_size_frac: float = 0.0, seed: int = 0, device: str = "cpu", refine: str = "none",
-                masks: str = "gt", noise_axis: str = "random"):
-    """A policy by name (``POLICIES``); ``masks`` applies to the vision policies (ssp, heuristic)."""
+                masks: str = "gt", noise_axis: str = "random", rotation_search: bool = False):
+    """A policy by name (``POLICIES``); ``masks`` applies to the vision policies (ssp, heuristic),
+    ``refine`` and ``rotation_search`` to ssp."""
     if masks not in MASK_SOURCES:
         raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
     if name == "gt":
@@ -330,5 +335,5 @@ def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float =
     if name == "ssp":
         if not checkpoint:
             raise ValueError("the ssp policy needs a checkpoint (--checkpoint)")
-        return SSPPosePolicy(checkpoint, device=device, refine=refine, masks=masks)
+        return SSPPosePolicy(checkpoint, device=device, refine=refine, masks=masks, rotation_search=rotation_search)
     raise ValueError(f"unknown policy {name!r}: expected one of {POLICIES}")

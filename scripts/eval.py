@@ -3,6 +3,7 @@
 
     python scripts/eval.py --checkpoint CKPT --data DIR --out OUT [--masks {gt,perturbed,FILE}]
         [--split test] [--source CAMERA|Real] [--iou-mode nocs|per_axis] [--limit N] [--overlays N]
+        [--rotation-search]
     python scripts/eval.py --results DIR_OR_FILES... --out OUT [--iou-mode nocs|per_axis]
 
 Writes
@@ -225,9 +226,11 @@ def run_checkpoint(args) -> dict:
     mode = args.masks if args.masks in MASK_MODES else "detections"
     masks_arg = None if mode != "detections" else Path(args.masks)
     predictor = Predictor.from_checkpoint(args.checkpoint, device=args.device, seed=args.seed,
-                                          trusted=args.trusted_checkpoint, num_threads=args.threads)
+                                          trusted=args.trusted_checkpoint, num_threads=args.threads,
+                                          rotation_search=args.rotation_search)
     print(f"config {predictor.config.name}: direct={predictor.direct} "
-          f"n_points={predictor.n_points}; masks: {args.masks}", flush=True)
+          f"n_points={predictor.n_points}; masks: {args.masks}"
+          f"{'; rotation search' if args.rotation_search else ''}", flush=True)
     K = load_intrinsics(data, args.source, None)
     entries = frame_entries(data, args.source, args.split, args.limit)
     results, files, n_inst, n_invalid, t_predict = [], {}, 0, 0, 0.0
@@ -265,6 +268,7 @@ def run_checkpoint(args) -> dict:
         mode, f"detections from {args.masks}")
     extra = {"masks": args.masks, "checkpoint": str(args.checkpoint), "config": predictor.config.name,
              "data": str(data), "source": args.source, "split": args.split,
+             "rotation_search": args.rotation_search,
              "instances": n_inst, "instances_too_few_points": n_invalid,
              "predict_s_per_image": t_predict / len(entries)}
     print(f"{len(entries)} images, {n_inst} instances ({n_invalid} with < {predictor.min_points} "
@@ -299,6 +303,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (1 per free core; on a busy machine 1 is often fastest)")
+    ap.add_argument("--rotation-search", action="store_true",
+                    help="search the rotation of unsure estimates (ssp_pose.search; ours, not the paper's)")
     ap.add_argument("--trusted-checkpoint", action="store_true",
                     help="allow full unpickling of a checkpoint that is not weights-only")
     args = ap.parse_args(argv)

@@ -69,6 +69,29 @@ def _rodrigues(v: torch.Tensor, axis: torch.Tensor, angle: torch.Tensor) -> torc
     return v * c + torch.cross(axis, v, dim=-1) * s + axis * (axis * v).sum(-1, keepdim=True) * (1 - c)
 
 
+def rotation_onto(d: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """The smallest rotations taking the directions ``d`` onto ``u``: ``R @ d = u`` (normalised).
+
+    Rodrigues' formula about ``d × u`` by the angle between them; opposite directions turn by
+    180° about an axis perpendicular to ``d`` (:func:`_perpendicular`). Args: d, u (B, 3), any
+    non-zero length. Returns (B, 3, 3), orthonormal, det +1.
+    """
+    _check_vec3(d, "d")
+    _check_vec3(u, "u", tuple(d.shape))
+    d = F.normalize(d, dim=-1, eps=1e-12)
+    u = F.normalize(u, dim=-1, eps=1e-12)
+    axis = torch.cross(d, u, dim=-1)
+    sin = axis.norm(dim=-1)
+    cos = (d * u).sum(-1)
+    axis = torch.where(sin[:, None] > 1e-6, axis / sin.clamp_min(1e-12)[:, None], _perpendicular(d))
+    angle = torch.atan2(sin, cos)
+    k = torch.zeros(d.shape[0], 3, 3, dtype=d.dtype, device=d.device)
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    k = k - k.transpose(1, 2)
+    eye = torch.eye(3, dtype=d.dtype, device=d.device).expand_as(k)
+    return eye + torch.sin(angle)[:, None, None] * k + (1 - torch.cos(angle))[:, None, None] * (k @ k)
+
+
 def rotation_from_axes(r_x: torch.Tensor, r_y: torch.Tensor, conf_x: torch.Tensor | None = None,
                        conf_y: torch.Tensor | None = None,
                        sym: torch.Tensor | None = None) -> torch.Tensor:

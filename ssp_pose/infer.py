@@ -51,6 +51,7 @@ from simdata import categories
 from simdata.camera import backproject_pixels, check_intrinsics, observed_pixels, sample_points
 from ssp_pose.config import Config
 from ssp_pose.model import SSPPose
+from ssp_pose.search import search_uncertain
 
 #: SPD's evaluate.py gives detections with fewer foreground points than this an identity pose.
 MIN_POINTS = 32
@@ -192,17 +193,21 @@ class Predictor:
         device: torch device for the network ("cpu", "cuda", ...).
         seed: base seed of the point sampling (and of RANSAC on the no-Direct path).
         min_points: masks with fewer pixels with depth give an invalid result (score 0).
-        prior: (6, P, 3) category priors for the no-Direct path (default
+        prior: (6, P, 3) category priors for the no-Direct path and the rotation search (default
             ``simdata.prior.load_prior()``; P must equal ``model.n_prior_points``).
         num_threads: if given, ``torch.set_num_threads(num_threads)`` - process-wide. On a
             shared CPU, one thread per free core is fastest; oversubscription costs a lot.
         n_points: override of the config's points per instance (fewer = faster, but the network
             was trained on ``model.n_points``; accuracy at other counts is not validated).
+        rotation_search: on the pose-head path, search the rotation of the instances whose first
+            estimate is unsure (:mod:`ssp_pose.search`; ours, not the paper's): one more batched
+            forward of 49 turned copies of each such instance, and the matching branch once.
     """
 
     def __init__(self, model: SSPPose, config: Config, device="cpu", seed: int = 0,
                  min_points: int = MIN_POINTS, prior: np.ndarray | None = None,
-                 num_threads: int | None = None, n_points: int | None = None):
+                 num_threads: int | None = None, n_points: int | None = None,
+                 rotation_search: bool = False):
         if not isinstance(model, SSPPose):
             raise ValueError(f"model: expected an SSPPose, got {type(model).__name__}")
         if not isinstance(config, Config):
@@ -225,8 +230,14 @@ class Predictor:
         self.min_points = min_points
         self.n_points = int(n_points) if n_points is not None else config.model.n_points
         self.direct = config.model.direct
+        if not isinstance(rotation_search, bool):
+            raise ValueError(f"rotation_search: expected True or False, got {rotation_search!r}")
+        if rotation_search and not self.direct:
+            raise ValueError("rotation_search: needs the pose head (model.direct: true); this "
+                             "configuration solves poses from NOCS")
+        self.rotation_search = rotation_search
         self._prior = None
-        if not self.direct:
+        if not self.direct or (rotation_search and config.model.prior):
             if prior is None:
                 from simdata.prior import load_prior
                 prior = load_prior()
@@ -289,6 +300,8 @@ class Predictor:
         with torch.inference_mode():
             if self.direct:
                 out = self.model.forward_pose(pts, category)
+                if self.rotation_search:
+                    out = search_uncertain(self.model, pts, category, out, self._prior)
                 return {k: out[k].detach().cpu().double().numpy() for k in ("R", "t", "size")}
             return self._predict_nocs_path(pts, category, instance_seeds)
 

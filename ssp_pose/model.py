@@ -217,6 +217,20 @@ class SSPPose(nn.Module):
         mean, centred, feat, glob = self._encode_obs(points, category)
         return self._pose(feat, glob, centred, mean, category, sym_rotational.reshape(-1).bool())
 
+    def forward_nocs(self, points: torch.Tensor, category: torch.Tensor,
+                     prior: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The matching branch alone: encoder on points and prior, deformation and matching heads.
+
+        Args: points (B, N, 3) camera frame, m; category (B,) int 0..5; prior (B, M, 3) NOCS.
+        Returns: dict ``nocs`` (B, N, 3), ``deformed_prior`` (B, M, 3), ``deltas``, ``assign_logits``.
+        """
+        if self.deform_head is None:
+            raise ValueError("forward_nocs: this configuration has no prior branch (prior: false)")
+        points, category, prior, _ = validate_inputs(points, category, prior,
+                                                     n_prior_points=self.cfg.n_prior_points)
+        _, _, feat, glob = self._encode_obs(points, category)
+        return self._nocs(feat, glob, prior, category)
+
     def predict(self, points: torch.Tensor, category: torch.Tensor, prior: torch.Tensor | None = None,
                 sym_rotational: torch.Tensor | None = None,
                 rng: np.random.Generator | None = None) -> dict[str, torch.Tensor]:
@@ -228,8 +242,7 @@ class SSPPose(nn.Module):
             raise ValueError("prior: required when the configuration has no pose head (direct: false)")
         points, category, prior, _ = validate_inputs(points, category, prior,
                                                      n_prior_points=self.cfg.n_prior_points)
-        _, _, feat, glob = self._encode_obs(points, category)
-        out = self._nocs(feat, glob, prior, category)
+        out = self.forward_nocs(points, category, prior)
         if rng is None:
             rng = np.random.default_rng(self.cfg.ransac_seed)
         pose = self.solve_pose_from_nocs(out["nocs"], points, out["deformed_prior"], rng)

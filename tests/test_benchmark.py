@@ -84,6 +84,7 @@ def test_results_do_not_depend_on_the_worker_count():
     (["--policy", "gt", "--image-size", "big"], "--image-size"),
     (["--policy", "gt", "--num-objects", "3,1"], "--num-objects"),
     (["--policy", "gt", "--masks", "segment"], "--masks"),
+    (["--policy", "gt", "--rotation-search"], "--rotation-search"),
     (["--policy", "ssp", "--checkpoint", "/nonexistent/model.pt"], "--checkpoint"),
 ])
 def test_bad_arguments_one_line_exit_2(tmp_path, capsys, args, needle):

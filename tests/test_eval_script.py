@@ -178,6 +178,13 @@ def test_perturbed_masks_are_seeded(data, checkpoint, tmp_path):
     assert doc["iou_mode"] == "per_axis" and doc["label"] != "GT masks"
 
 
+def test_rotation_search_is_recorded(data, checkpoint, tmp_path):
+    out = tmp_path / "rs"
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
+                             "--limit", "1", "--overlays", "0", "--rotation-search"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["rotation_search"] is True
+
+
 def test_errors_name_the_file(data, checkpoint, tmp_path, capsys):
     def fails(args, needle):
         assert eval_script.main(args) == 2

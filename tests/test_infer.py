@@ -293,3 +293,49 @@ def test_bad_checkpoints_raise_value_errors_naming_the_file(tiny, tmp_path):
     torch.save({"config": {"model": {"n_pointz": 3}}, "model": model.state_dict()}, bad_cfg)
     with pytest.raises(ValueError, match="bad_cfg.pt.*n_pointz"):
         Predictor.from_checkpoint(bad_cfg)
+
+
+def test_rotation_search_changes_only_unsure_instances(data, tiny, monkeypatch):
+    import ssp_pose.infer as infer_module
+    from ssp_pose.search import CONF_BELOW
+
+    import copy
+
+    model, cfg = copy.deepcopy(tiny[0]), tiny[1]
+    with torch.no_grad():  # a confidence that varies with the input (at init it is 0.5 everywhere)
+        conf_row = model.pose_head.rot_y["global"][-1]
+        conf_row.weight[0] = 1e6 * torch.randn(conf_row.weight.shape[1], generator=torch.Generator().manual_seed(3))
+        conf_row.bias[0] = 0.4  # some instances above the search threshold, some below
+    rgb, depth, masks, ids, _, _ = load_frame(data)
+    plain = Predictor.from_model(model, cfg).predict(rgb, depth, masks, ids, K)
+    calls = []
+
+    def spy(*args, **kwargs):
+        out = infer_module.search_uncertain.__wrapped_search__(*args, **kwargs)
+        calls.append((args[3]["conf_y"].reshape(-1).clone(), out["searched"].clone()))
+        return out
+
+    spy.__wrapped_search__ = infer_module.search_uncertain
+    monkeypatch.setattr(infer_module, "search_uncertain", spy)
+    predictor = Predictor.from_model(model, cfg, rotation_search=True)
+    assert predictor._prior is not None  # the end choice's category priors are loaded
+    searched = predictor.predict(rgb, depth, masks, ids, K)
+    again = predictor.predict(rgb, depth, masks, ids, K)
+    (conf, used), _ = calls
+    assert used.any() and not used.all()
+    assert not used[conf >= CONF_BELOW].any()
+    for k, (a, b, c) in enumerate(zip(plain, searched, again)):
+        check_rotation(b["R"])
+        np.testing.assert_array_equal(b["R"], c["R"])  # deterministic
+        if not used[k]:
+            np.testing.assert_allclose(a["R"], b["R"], atol=1e-6)
+            np.testing.assert_allclose(a["t"], b["t"], atol=1e-6)
+        np.testing.assert_allclose(a["size"], b["size"], atol=1e-6)
+
+
+def test_rotation_search_needs_the_pose_head(tiny_nocs_path):
+    model, cfg = tiny_nocs_path
+    with pytest.raises(ValueError, match="rotation_search"):
+        Predictor.from_model(model, cfg, rotation_search=True)
+    with pytest.raises(ValueError, match="rotation_search"):
+        Predictor.from_model(model, cfg, rotation_search="yes")

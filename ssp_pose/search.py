@@ -1,0 +1,155 @@
+"""Rotation search for uncertain estimates: an inference option of ours, not the paper's.
+
+Why. The pose head fits objects standing upright and fails on toppled ones (a lying bottle or can:
+``scripts/pose_by_tilt.py``, 0 % within 10°5cm for the shipped model), answering with a direction
+near the table normal and a confidence ``conf_y`` near 0; the same points turned upright about their
+centroid get their axis within a few degrees and a confidence near 1 (README, *Where the errors
+are*). So where the first estimate is unsure, the points are turned so that a candidate direction
+becomes the "up" the network expects, and the network itself says which turn it recognises.
+
+What runs, per instance of a searched category (:data:`SEARCHED_CATEGORIES`: all but the camera)
+whose first ``conf_y`` is below ``conf_below`` (the others keep the first estimate, so an upright
+scene costs one forward as before):
+
+1. *Search*: ``n_directions`` directions ``d_k`` spread over the sphere (Fibonacci lattice, about
+   29° apart for 48); each turn ``Q_k`` (about the points' centroid) takes ``d_k`` onto the first
+   estimate's r_y (the network's "up" when it is lost). The pose head runs on all turned copies
+   in one batch; its estimate, turned back, with the highest ``conf_y`` wins.
+2. *Refine*: the winner's y axis is turned onto that "up" exactly and the pose head runs once
+   more. The result replaces the first estimate only when its ``conf_y`` is higher.
+3. *Re-centre* (rotationally symmetric categories: bottle, bowl, can): a turned estimate of a
+   lying bottle keeps the first pass's translation, which sits several cm toward the wide end
+   (the points' mean; the first pass did not know the axis). The centre's component along the
+   new axis is put at the middle of the points' extent along it (their ``extent_quantile`` and
+   ``1 - extent_quantile`` quantiles, against outliers): the box centre of a body seen whole,
+   as a lying one is from the side. Other categories keep the first translation; sizes are the
+   first pass's.
+4. *End* (configurations with the prior branch, given the ``prior``): which end of the axis is
+   up is the part the pose head cannot tell on a lying object (both ends turned upright look
+   upright to it). The matching branch's NOCS ``C`` of the original points decides: among the
+   estimate and its half-turns (about x; for the categories without rotational symmetry also
+   about z) the one whose implied NOCS ``R^T (p - t) / ||size||`` (Eq. 2) is nearest ``C`` on
+   average wins - for the symmetric categories compared by height and radius only, as their
+   NOCS are defined up to a turn about y.
+
+Cameras are not searched: a camera is a box with a lens, no axis, and its confident turns were
+as often the box upside down or back to front; with the search the shipped file's camera 10°5cm fell
+on both splits (test 47.3 → 45.6, val 33.4 → 31.3), where every other class rose or held. Measured on
+the README's splits (the shipped file, GT masks): the README's *Rotation search* section. The
+defaults (0.5, 48, 0.02) were set on the first splits tried and not tuned further.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from simdata import categories
+from ssp_pose.geometry import CATEGORY_IS_ROTATIONAL, rotation_onto
+
+#: First-pass ``conf_y`` below which an instance is searched.
+CONF_BELOW = 0.5
+#: Candidate directions of the search.
+N_DIRECTIONS = 48
+#: Categories whose unsure estimates are searched (module docstring: not the camera).
+SEARCHED_CATEGORIES = ("bottle", "bowl", "can", "laptop", "mug")
+_SEARCHED = torch.tensor([c.name in SEARCHED_CATEGORIES for c in categories.CATEGORIES])
+#: Lower quantile of the points' extent along the axis used to re-centre (upper: 1 - it).
+EXTENT_QUANTILE = 0.02
+
+# Half-turns about x (y -> -y, z -> -z) and about z (x -> -x, y -> -y), right-multiplied.
+_HALF_TURN_X = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
+_HALF_TURN_Z = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))
+
+
+def sphere_directions(n: int) -> torch.Tensor:
+    """(n, 3) unit vectors spread evenly over the sphere (Fibonacci lattice), deterministic."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 2:
+        raise ValueError(f"n: expected an integer >= 2, got {n!r}")
+    i = torch.arange(n, dtype=torch.float64) + 0.5
+    polar = torch.arccos(1 - 2 * i / n)
+    azimuth = math.pi * (1 + 5 ** 0.5) * i
+    return torch.stack((torch.cos(azimuth) * torch.sin(polar), torch.sin(azimuth) * torch.sin(polar),
+                        torch.cos(polar)), dim=-1).float()
+
+
+def _turned_pose(model, points: torch.Tensor, category: torch.Tensor, turn: torch.Tensor):
+    """The pose head on ``points`` (B, N, 3) turned by ``turn`` (B, 3, 3) about their centroid;
+    returns the rotation turned back (B, 3, 3) and ``conf_y`` (B,)."""
+    centre = points.mean(dim=1, keepdim=True)
+    out = model.forward_pose((points - centre) @ turn.transpose(1, 2) + centre, category)
+    return turn.transpose(1, 2) @ out["R"], out["conf_y"].reshape(-1)
+
+
+def _recentre_on_axis(points: torch.Tensor, t: torch.Tensor, axis: torch.Tensor,
+                      quantile: float) -> torch.Tensor:
+    """t (B, 3) with its component along unit ``axis`` (B, 3) moved to the middle of the points'
+    (B, N, 3) extent along it."""
+    along = ((points - t[:, None]) * axis[:, None]).sum(-1)
+    q = torch.quantile(along, torch.tensor([quantile, 1 - quantile], dtype=along.dtype), dim=1)
+    return t + 0.5 * (q[0] + q[1])[:, None] * axis
+
+
+def _nocs_discrepancy(points, R, t, size, nocs, rotational) -> torch.Tensor:
+    """(B,) mean distance between the NOCS a pose implies (Eq. 2) and predicted ``nocs``."""
+    implied = (points - t[:, None]) @ R / size.norm(dim=-1)[:, None, None]
+    full = (implied - nocs).norm(dim=-1)
+    height_radius = (implied[..., 1] - nocs[..., 1]).abs() + \
+        (implied[..., [0, 2]].norm(dim=-1) - nocs[..., [0, 2]].norm(dim=-1)).abs()
+    return torch.where(rotational[:, None], height_radius, full).mean(dim=1)
+
+
+def _choose_end(model, points, category, R, t, size, prior, rotational) -> torch.Tensor:
+    """R (B, 3, 3) or one of its half-turns, whichever agrees best with the matching branch."""
+    nocs = model.forward_nocs(points, category, prior[category])["nocs"]
+    turns = [torch.eye(3), _HALF_TURN_X, _HALF_TURN_Z]
+    cost = torch.stack([_nocs_discrepancy(points, R @ h.to(R), t, size, nocs, rotational) for h in turns])
+    cost[2, rotational] = math.inf  # about z is the same line as about x for a symmetric body
+    best = cost.argmin(dim=0)
+    return torch.stack([R[i] @ turns[int(k)].to(R) for i, k in enumerate(best)])
+
+
+@torch.no_grad()
+def search_uncertain(model, points: torch.Tensor, category: torch.Tensor, first: dict,
+                     prior: torch.Tensor | None = None, conf_below: float = CONF_BELOW,
+                     n_directions: int = N_DIRECTIONS,
+                     extent_quantile: float = EXTENT_QUANTILE) -> dict[str, torch.Tensor]:
+    """Search the rotation of the unsure instances of :data:`SEARCHED_CATEGORIES` (module docstring).
+
+    Args:
+        model: an :class:`ssp_pose.model.SSPPose` with the pose head, in eval mode.
+        points: (B, N, 3) camera-frame points, m; category: (B,) int 0..5.
+        first: :meth:`~ssp_pose.model.SSPPose.forward_pose`'s output on them (``R, t, size, r_y,
+            conf_y``).
+        prior: (6, M, 3) category priors (``model.n_prior_points``) for the end choice; None, or a
+            model without the prior branch, skips it.
+        conf_below, n_directions, extent_quantile: the module's constants.
+    Returns: ``R`` (B, 3, 3), ``t`` (B, 3), ``size`` (B, 3) - the first estimate where it was sure or
+    the search did not beat it - and ``searched`` (B,) bool, True where the search's answer is used.
+    """
+    R, t, size = first["R"].clone(), first["t"].clone(), first["size"].clone()
+    conf = first["conf_y"].reshape(-1)
+    searched = torch.zeros(conf.shape[0], dtype=torch.bool, device=conf.device)
+    idx = torch.nonzero((conf < conf_below) & _SEARCHED.to(category.device)[category]).reshape(-1)
+    if idx.numel() == 0:
+        return {"R": R, "t": t, "size": size, "searched": searched}
+    pts, cat, m = points[idx], category[idx], idx.numel()
+    up = F.normalize(first["r_y"][idx], dim=-1)
+    dirs = sphere_directions(n_directions).to(pts)
+    turns = rotation_onto(dirs.repeat(m, 1), up.repeat_interleave(n_directions, dim=0))
+    R_k, conf_k = _turned_pose(model, pts.repeat_interleave(n_directions, dim=0),
+                               cat.repeat_interleave(n_directions), turns)
+    best = conf_k.view(m, n_directions).argmax(dim=1)
+    y_best = R_k.view(m, n_directions, 3, 3)[torch.arange(m), best][:, :, 1]
+    R_new, conf_new = _turned_pose(model, pts, cat, rotation_onto(y_best, up))
+    better = conf_new > conf[idx]
+    rotational = CATEGORY_IS_ROTATIONAL.to(cat.device)[cat]
+    t_new = torch.where(rotational[:, None], _recentre_on_axis(pts, t[idx], R_new[:, :, 1], extent_quantile),
+                        t[idx])
+    if prior is not None and getattr(model, "deform_head", None) is not None:
+        R_new = _choose_end(model, pts, cat, R_new, t_new, size[idx], prior.to(pts), rotational)
+    keep = idx[better]
+    R[keep], t[keep] = R_new[better], t_new[better]
+    searched[keep] = True
+    return {"R": R, "t": t, "size": size, "searched": searched}
