@@ -201,7 +201,7 @@ class Predictor:
             was trained on ``model.n_points``; accuracy at other counts is not validated).
         rotation_search: on the pose-head path, search the rotation of the instances whose first
             estimate is unsure (:mod:`ssp_pose.search`; ours, not the paper's): one more batched
-            forward of 49 turned copies of each such instance, and the matching branch once.
+            forward of 25 turned copies of each such instance, and the matching branch once.
     """
 
     def __init__(self, model: SSPPose, config: Config, device="cpu", seed: int = 0,

@@ -11,10 +11,12 @@ What runs, per instance of a searched category (:data:`SEARCHED_CATEGORIES`: all
 whose first ``conf_y`` is below ``conf_below`` (the others keep the first estimate, so an upright
 scene costs one forward as before):
 
-1. *Search*: ``n_directions`` directions ``d_k`` spread over the sphere (Fibonacci lattice, about
-   29° apart for 48); each turn ``Q_k`` (about the points' centroid) takes ``d_k`` onto the first
-   estimate's r_y (the network's "up" when it is lost). The pose head runs on all turned copies
-   in one batch; its estimate, turned back, with the highest ``conf_y`` wins.
+1. *Search*: ``n_lines`` axis lines ``d_k`` spread over the sphere (the upper half of a Fibonacci
+   lattice of twice as many directions, about 29° apart for 24); each turn ``Q_k`` (about the
+   points' centroid) takes ``d_k`` onto the first estimate's r_y (the network's "up" when it is
+   lost). A line's other direction is not tried: it turns the body onto the same upright line,
+   upside down, which the pose head answers alike (step 4 chooses the end). The pose head runs on
+   all turned copies in one batch; its estimate, turned back, with the highest ``conf_y`` wins.
 2. *Refine*: the winner's y axis is turned onto that "up" exactly and the pose head runs once
    more. The result replaces the first estimate only when its ``conf_y`` is higher.
 3. *Re-centre* (rotationally symmetric categories: bottle, bowl, can): a turned estimate of a
@@ -36,7 +38,8 @@ Cameras are not searched: a camera is a box with a lens, no axis, and its confid
 as often the box upside down or back to front; with the search the shipped file's camera 10°5cm fell
 on both splits (test 47.3 → 45.6, val 33.4 → 31.3), where every other class rose or held. Measured on
 the README's splits (the shipped file, GT masks): the README's *Rotation search* section. The
-defaults (0.5, 48, 0.02) were set on the first splits tried and not tuned further.
+defaults (0.5, 0.02) were set on the first splits tried and not tuned further; 24 lines score as the
+48 directions first tried did (within a few objects on both splits) at half the cost.
 """
 from __future__ import annotations
 
@@ -50,8 +53,8 @@ from ssp_pose.geometry import CATEGORY_IS_ROTATIONAL, rotation_onto
 
 #: First-pass ``conf_y`` below which an instance is searched.
 CONF_BELOW = 0.5
-#: Candidate directions of the search.
-N_DIRECTIONS = 48
+#: Candidate axis lines of the search.
+N_LINES = 24
 #: Categories whose unsure estimates are searched (module docstring: not the camera).
 SEARCHED_CATEGORIES = ("bottle", "bowl", "can", "laptop", "mug")
 _SEARCHED = torch.tensor([c.name in SEARCHED_CATEGORIES for c in categories.CATEGORIES])
@@ -61,6 +64,15 @@ EXTENT_QUANTILE = 0.02
 # Half-turns about x (y -> -y, z -> -z) and about z (x -> -x, y -> -y), right-multiplied.
 _HALF_TURN_X = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
 _HALF_TURN_Z = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))
+
+
+def search_lines(n: int) -> torch.Tensor:
+    """(n, 3) unit vectors, one per axis line, spread evenly: the z > 0 half of
+    ``sphere_directions(2 n)`` (the lattice is symmetric in z, so exactly n)."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n: expected a positive integer, got {n!r}")
+    dirs = sphere_directions(2 * n)
+    return dirs[dirs[:, 2] > 0]
 
 
 def sphere_directions(n: int) -> torch.Tensor:
@@ -113,7 +125,7 @@ def _choose_end(model, points, category, R, t, size, prior, rotational) -> torch
 @torch.no_grad()
 def search_uncertain(model, points: torch.Tensor, category: torch.Tensor, first: dict,
                      prior: torch.Tensor | None = None, conf_below: float = CONF_BELOW,
-                     n_directions: int = N_DIRECTIONS,
+                     n_lines: int = N_LINES,
                      extent_quantile: float = EXTENT_QUANTILE) -> dict[str, torch.Tensor]:
     """Search the rotation of the unsure instances of :data:`SEARCHED_CATEGORIES` (module docstring).
 
@@ -124,7 +136,7 @@ def search_uncertain(model, points: torch.Tensor, category: torch.Tensor, first:
             conf_y``).
         prior: (6, M, 3) category priors (``model.n_prior_points``) for the end choice; None, or a
             model without the prior branch, skips it.
-        conf_below, n_directions, extent_quantile: the module's constants.
+        conf_below, n_lines, extent_quantile: the module's constants.
     Returns: ``R`` (B, 3, 3), ``t`` (B, 3), ``size`` (B, 3) - the first estimate where it was sure or
     the search did not beat it - and ``searched`` (B,) bool, True where the search's answer is used.
     """
@@ -136,12 +148,12 @@ def search_uncertain(model, points: torch.Tensor, category: torch.Tensor, first:
         return {"R": R, "t": t, "size": size, "searched": searched}
     pts, cat, m = points[idx], category[idx], idx.numel()
     up = F.normalize(first["r_y"][idx], dim=-1)
-    dirs = sphere_directions(n_directions).to(pts)
-    turns = rotation_onto(dirs.repeat(m, 1), up.repeat_interleave(n_directions, dim=0))
-    R_k, conf_k = _turned_pose(model, pts.repeat_interleave(n_directions, dim=0),
-                               cat.repeat_interleave(n_directions), turns)
-    best = conf_k.view(m, n_directions).argmax(dim=1)
-    y_best = R_k.view(m, n_directions, 3, 3)[torch.arange(m), best][:, :, 1]
+    lines = search_lines(n_lines).to(pts)
+    turns = rotation_onto(lines.repeat(m, 1), up.repeat_interleave(n_lines, dim=0))
+    R_k, conf_k = _turned_pose(model, pts.repeat_interleave(n_lines, dim=0), cat.repeat_interleave(n_lines),
+                               turns)
+    best = conf_k.view(m, n_lines).argmax(dim=1)
+    y_best = R_k.view(m, n_lines, 3, 3)[torch.arange(m), best][:, :, 1]
     R_new, conf_new = _turned_pose(model, pts, cat, rotation_onto(y_best, up))
     better = conf_new > conf[idx]
     rotational = CATEGORY_IS_ROTATIONAL.to(cat.device)[cat]

@@ -9,7 +9,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from ssp_pose.geometry import rot_mat_y_first, rotation_onto
-from ssp_pose.search import search_uncertain, sphere_directions
+from ssp_pose.search import search_lines, search_uncertain, sphere_directions
 
 BOTTLE, CAMERA, LAPTOP = 0, 2, 4  # category indices: rotationally symmetric, not symmetric (two)
 
@@ -41,6 +41,15 @@ def test_sphere_directions_cover_the_sphere():
     assert torch.equal(sphere_directions(48), sphere_directions(48))
     with pytest.raises(ValueError):
         sphere_directions(1)
+
+
+def test_search_lines_cover_every_axis_line():
+    lines = search_lines(24).double()
+    assert lines.shape == (24, 3) and bool((lines[:, 2] > 0).all())
+    probe = torch.nn.functional.normalize(torch.randn(20000, 3, generator=torch.Generator().manual_seed(2),
+                                                      dtype=torch.float64), dim=1)
+    nearest = torch.rad2deg(torch.arccos((probe @ lines.T).abs().max(dim=1).values.clamp(-1, 1)))
+    assert nearest.max() < 25.0  # a line and its opposite direction are one candidate
 
 
 def lying_body(axis, centre, n=400, seed=0):
