@@ -315,6 +315,8 @@ def main(argv=None) -> int:
             raise ValueError(f"--overlays must be >= 0, got {args.overlays}")
         if args.threads is not None and args.threads < 1:
             raise ValueError(f"--threads must be at least 1, got {args.threads}")
+        if args.rotation_search and not args.checkpoint:
+            raise ValueError("--rotation-search applies to --checkpoint only (--results are scored as they are)")
         prepare_output_dir(args.out, "--out")
         if args.checkpoint:
             if not args.data:

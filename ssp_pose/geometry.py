@@ -74,12 +74,14 @@ def rotation_onto(d: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 
     Rodrigues' formula about ``d × u`` by the angle between them; opposite directions turn by
     180° about an axis perpendicular to ``d`` (:func:`_perpendicular`). Args: d, u (B, 3), any
-    non-zero length. Returns (B, 3, 3), orthonormal, det +1.
+    non-zero length. Returns (B, 3, 3) in ``d``'s dtype, orthonormal, det +1; computed in float64
+    (in float32 the axis of nearly opposite directions, a rounding error over a tiny sine, tilts).
     """
     _check_vec3(d, "d")
     _check_vec3(u, "u", tuple(d.shape))
-    d = F.normalize(d, dim=-1, eps=1e-12)
-    u = F.normalize(u, dim=-1, eps=1e-12)
+    out_dtype = d.dtype
+    d = F.normalize(d.double(), dim=-1, eps=1e-12)
+    u = F.normalize(u.double(), dim=-1, eps=1e-12)
     axis = torch.cross(d, u, dim=-1)
     sin = axis.norm(dim=-1)
     cos = (d * u).sum(-1)
@@ -89,7 +91,7 @@ def rotation_onto(d: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
     k = k - k.transpose(1, 2)
     eye = torch.eye(3, dtype=d.dtype, device=d.device).expand_as(k)
-    return eye + torch.sin(angle)[:, None, None] * k + (1 - torch.cos(angle))[:, None, None] * (k @ k)
+    return (eye + torch.sin(angle)[:, None, None] * k + (1 - torch.cos(angle))[:, None, None] * (k @ k)).to(out_dtype)
 
 
 def rotation_from_axes(r_x: torch.Tensor, r_y: torch.Tensor, conf_x: torch.Tensor | None = None,

@@ -200,8 +200,9 @@ class Predictor:
         n_points: override of the config's points per instance (fewer = faster, but the network
             was trained on ``model.n_points``; accuracy at other counts is not validated).
         rotation_search: on the pose-head path, search the rotation of the instances whose first
-            estimate is unsure (:mod:`ssp_pose.search`; ours, not the paper's): one more batched
-            forward of 25 turned copies of each such instance, and the matching branch once.
+            estimate is unsure (:mod:`ssp_pose.search`; ours, not the paper's): two more pose-head
+            forwards (24 turned copies of each such instance in one batch, then the refining turn)
+            and, with the prior branch (``model.prior``), the matching branch once for the end.
     """
 
     def __init__(self, model: SSPPose, config: Config, device="cpu", seed: int = 0,
@@ -212,6 +213,11 @@ class Predictor:
             raise ValueError(f"model: expected an SSPPose, got {type(model).__name__}")
         if not isinstance(config, Config):
             raise ValueError(f"config: expected a Config, got {type(config).__name__}")
+        if not isinstance(rotation_search, bool):
+            raise ValueError(f"rotation_search: expected True or False, got {rotation_search!r}")
+        if rotation_search and not config.model.direct:
+            raise ValueError("rotation_search: needs the pose head (model.direct: true); this "
+                             "configuration solves poses from NOCS")
         if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 1:
             raise ValueError(f"min_points: expected a positive integer, got {min_points!r}")
         least = max(2 * config.model.pool_rate ** 2, config.model.neighbor_num + 1)
@@ -230,11 +236,6 @@ class Predictor:
         self.min_points = min_points
         self.n_points = int(n_points) if n_points is not None else config.model.n_points
         self.direct = config.model.direct
-        if not isinstance(rotation_search, bool):
-            raise ValueError(f"rotation_search: expected True or False, got {rotation_search!r}")
-        if rotation_search and not self.direct:
-            raise ValueError("rotation_search: needs the pose head (model.direct: true); this "
-                             "configuration solves poses from NOCS")
         self.rotation_search = rotation_search
         self._prior = None
         if not self.direct or (rotation_search and config.model.prior):

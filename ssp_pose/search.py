@@ -99,12 +99,16 @@ def _recentre_on_axis(points: torch.Tensor, t: torch.Tensor, axis: torch.Tensor,
     """t (B, 3) with its component along unit ``axis`` (B, 3) moved to the middle of the points'
     (B, N, 3) extent along it."""
     along = ((points - t[:, None]) * axis[:, None]).sum(-1)
-    q = torch.quantile(along, torch.tensor([quantile, 1 - quantile], dtype=along.dtype), dim=1)
+    q = torch.quantile(along, torch.tensor([quantile, 1 - quantile], dtype=along.dtype, device=along.device),
+                       dim=1)
     return t + 0.5 * (q[0] + q[1])[:, None] * axis
 
 
 def _nocs_discrepancy(points, R, t, size, nocs, rotational) -> torch.Tensor:
-    """(B,) mean distance between the NOCS a pose implies (Eq. 2) and predicted ``nocs``."""
+    """(B,) mean distance between the NOCS a pose implies (Eq. 2) and predicted ``nocs``.
+
+    points (B, N, 3) m, R (B, 3, 3), t (B, 3) m, size (B, 3) m, nocs (B, N, 3), rotational (B,) bool
+    (compared by height and radius only)."""
     implied = (points - t[:, None]) @ R / size.norm(dim=-1)[:, None, None]
     full = (implied - nocs).norm(dim=-1)
     height_radius = (implied[..., 1] - nocs[..., 1]).abs() + \
@@ -113,13 +117,14 @@ def _nocs_discrepancy(points, R, t, size, nocs, rotational) -> torch.Tensor:
 
 
 def _choose_end(model, points, category, R, t, size, prior, rotational) -> torch.Tensor:
-    """R (B, 3, 3) or one of its half-turns, whichever agrees best with the matching branch."""
+    """R (B, 3, 3) or one of its half-turns, whichever agrees best with the matching branch.
+
+    points (B, N, 3), category (B,), t (B, 3), size (B, 3), prior (6, M, 3), rotational (B,) bool."""
     nocs = model.forward_nocs(points, category, prior[category])["nocs"]
-    turns = [torch.eye(3), _HALF_TURN_X, _HALF_TURN_Z]
-    cost = torch.stack([_nocs_discrepancy(points, R @ h.to(R), t, size, nocs, rotational) for h in turns])
+    turns = torch.stack([torch.eye(3), _HALF_TURN_X, _HALF_TURN_Z]).to(R)
+    cost = torch.stack([_nocs_discrepancy(points, R @ h, t, size, nocs, rotational) for h in turns])
     cost[2, rotational] = math.inf  # about z is the same line as about x for a symmetric body
-    best = cost.argmin(dim=0)
-    return torch.stack([R[i] @ turns[int(k)].to(R) for i, k in enumerate(best)])
+    return R @ turns[cost.argmin(dim=0)]
 
 
 @torch.no_grad()

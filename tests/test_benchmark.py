@@ -74,6 +74,12 @@ def test_results_do_not_depend_on_the_worker_count():
     assert all(abs(r["trans_err_cm"] - 1.5) < 1e-9 for r in one)
 
 
+def test_rotation_search_reaches_the_config(tmp_path):
+    cfg = _rollout_module().parse_args(["--policy", "ssp", "--rotation-search", "--out", str(tmp_path / "o")])
+    assert cfg.rotation_search is True and cfg.depth_noise is True and cfg.refine == "none"
+    assert _rollout_module().parse_args(["--policy", "gt", "--out", str(tmp_path / "p")]).rotation_search is False
+
+
 @pytest.mark.parametrize("args, needle", [
     (["--policy", "teleport"], "--policy"),
     (["--policy", "gt", "--episodes", "0"], "--episodes"),

@@ -183,6 +183,8 @@ def test_rotation_search_is_recorded(data, checkpoint, tmp_path):
     assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
                              "--limit", "1", "--overlays", "0", "--rotation-search"]) == 0
     assert json.loads((out / "metrics.json").read_text())["rotation_search"] is True
+    assert eval_script.main(["--results", str(out / "results"), "--out", str(tmp_path / "scored"),
+                             "--rotation-search"]) == 2  # a search needs the network, not pickles
 
 
 def test_errors_name_the_file(data, checkpoint, tmp_path, capsys):

@@ -296,10 +296,10 @@ def test_bad_checkpoints_raise_value_errors_naming_the_file(tiny, tmp_path):
 
 
 def test_rotation_search_changes_only_unsure_instances(data, tiny, monkeypatch):
+    import copy
+
     import ssp_pose.infer as infer_module
     from ssp_pose.search import CONF_BELOW
-
-    import copy
 
     model, cfg = copy.deepcopy(tiny[0]), tiny[1]
     with torch.no_grad():  # a confidence that varies with the input (at init it is 0.5 everywhere)
@@ -308,14 +308,13 @@ def test_rotation_search_changes_only_unsure_instances(data, tiny, monkeypatch):
         conf_row.bias[0] = 0.4  # some instances above the search threshold, some below
     rgb, depth, masks, ids, _, _ = load_frame(data)
     plain = Predictor.from_model(model, cfg).predict(rgb, depth, masks, ids, K)
-    calls = []
+    calls, real = [], infer_module.search_uncertain
 
     def spy(*args, **kwargs):
-        out = infer_module.search_uncertain.__wrapped_search__(*args, **kwargs)
+        out = real(*args, **kwargs)
         calls.append((args[3]["conf_y"].reshape(-1).clone(), out["searched"].clone()))
         return out
 
-    spy.__wrapped_search__ = infer_module.search_uncertain
     monkeypatch.setattr(infer_module, "search_uncertain", spy)
     predictor = Predictor.from_model(model, cfg, rotation_search=True)
     assert predictor._prior is not None  # the end choice's category priors are loaded
@@ -324,8 +323,11 @@ def test_rotation_search_changes_only_unsure_instances(data, tiny, monkeypatch):
     (conf, used), _ = calls
     assert used.any() and not used.all()
     assert not used[conf >= CONF_BELOW].any()
+    assert all(r["valid"] for r in plain)  # so the network batch is the masks in order
     for k, (a, b, c) in enumerate(zip(plain, searched, again)):
         check_rotation(b["R"])
+        if used[k]:  # the search's answer reaches the result
+            assert not np.allclose(a["R"], b["R"], atol=1e-6)
         np.testing.assert_array_equal(b["R"], c["R"])  # deterministic
         if not used[k]:
             np.testing.assert_allclose(a["R"], b["R"], atol=1e-6)

@@ -31,6 +31,18 @@ def test_rotation_onto_takes_d_onto_u_by_the_angle_between_them():
         rotation_onto(d, u[:3])
 
 
+def test_rotation_onto_is_exact_in_float32_for_nearly_opposite_directions():
+    gen = torch.Generator().manual_seed(0)
+    u = torch.nn.functional.normalize(torch.randn(2000, 3, dtype=torch.float64, generator=gen), dim=1)
+    p = torch.nn.functional.normalize(torch.cross(u, torch.randn(2000, 3, dtype=torch.float64, generator=gen),
+                                                  dim=1), dim=1)
+    d = (-u * math.cos(2e-6) + p * math.sin(2e-6)).float()
+    R = rotation_onto(d, u.float())
+    assert R.dtype == torch.float32
+    err = (R @ torch.nn.functional.normalize(d, dim=1)[..., None])[..., 0] - u.float()
+    assert err.norm(dim=1).max() < 1e-5
+
+
 def test_sphere_directions_cover_the_sphere():
     dirs = sphere_directions(48).double()
     assert dirs.shape == (48, 3) and torch.allclose(dirs.norm(dim=1), torch.ones(48, dtype=dirs.dtype))
@@ -156,7 +168,6 @@ def test_the_matching_branch_chooses_the_end(category):
 
     model = WithNocs(up)
     cat = torch.tensor([category])
-    first = base.forward_pose(pts, cat)
     for flip in (1.0, -1.0):  # whichever end the search lands on
         model.up = base.up = flip * up
         first = base.forward_pose(pts, cat)
