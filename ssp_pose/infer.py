@@ -10,7 +10,9 @@ C, D) only the shared encoder on the observed points and the pose head
 branch is needed at inference". For the rows without it (A2, B1) the encoder runs on the points
 and the category prior, the deformation and matching heads give NOCS coordinates, and the pose is
 solved by Umeyama + RANSAC (:meth:`~ssp_pose.model.SSPPose.solve_pose_from_nocs`, SPD's
-post-processing). All instances of a call go through one batched forward.
+post-processing). All instances of a call go through one batched forward. With
+``rotation_search=True`` (ours, not the paper's; off by default) the unsure estimates of the pose
+head are searched again over turned copies of their points (:mod:`ssp_pose.search`).
 
 Points are sampled from each mask as the training dataset does (:mod:`simdata.dataset`): the
 pixels of the mask with depth > 0, in row-major order, ``n_points`` of them drawn by
