@@ -77,6 +77,8 @@ __all__ = ["TrainOptions", "TrainResult", "train", "load_config", "parse_ratio",
 #: Sample ratio CAMERA : Real of GPV-Pose's ``CAMERA+Real`` training.
 DEFAULT_RATIO = (3, 1)
 #: Run options that change what is trained on; a resume must not change them.
+#: The augmentation's default turn about the camera origin (GPV's ``defor_3D_rt``: 15 degrees).
+DEFAULT_ROTATION_DEG = AugmentConfig().rotation_deg
 _DATA_OPTIONS = ("data", "ratio", "real_source", "augment", "mask_mode", "depth", "prior")
 
 
@@ -106,6 +108,8 @@ class TrainOptions:
         augment: FS-Net-style augmentation (:class:`simdata.dataset.AugmentConfig` defaults).
         roll_deg: the augmentation's roll about the optical axis, up to this many degrees
             (``AugmentConfig.roll_deg``; 0 = off).
+        rotation_deg: the augmentation's turn about the camera origin (random axis), up to this
+            many degrees (``AugmentConfig.rotation_deg``; default GPV's 15).
         topple_weight: draw weight of a training instance tilted more than ``topple_deg`` from its
             frame's support normal (:func:`topple_weights`), relative to 1 for the others; 1 = off
             (each root walked in random order). Lying bottles, cans and mugs are ~17 % of the
@@ -138,6 +142,7 @@ class TrainOptions:
     real_source: str = "Real"
     augment: bool = True
     roll_deg: float = 0.0
+    rotation_deg: float = DEFAULT_ROTATION_DEG
     topple_weight: float = 1.0
     topple_deg: float = TOPPLED_DEG
     mask_mode: str = "gt"
@@ -185,6 +190,9 @@ class TrainOptions:
         if isinstance(self.roll_deg, bool) or not isinstance(self.roll_deg, (int, float)) \
                 or not 0 <= self.roll_deg <= 180:
             raise ValueError(f"--roll-deg: expected degrees in [0, 180], got {self.roll_deg!r}")
+        if isinstance(self.rotation_deg, bool) or not isinstance(self.rotation_deg, (int, float)) \
+                or not 0 <= self.rotation_deg <= 180:
+            raise ValueError(f"--rotation-deg: expected degrees in [0, 180], got {self.rotation_deg!r}")
         if isinstance(self.topple_weight, bool) or not isinstance(self.topple_weight, (int, float)) \
                 or not 1 <= self.topple_weight < float("inf"):
             raise ValueError(f"--topple-weight: expected a finite number >= 1, got {self.topple_weight!r}")
@@ -223,6 +231,8 @@ class TrainOptions:
             d["init"] = str(Path(self.init).resolve())
         if self.roll_deg:  # absent when off: older runs resume as before
             d["roll_deg"] = float(self.roll_deg)
+        if self.rotation_deg != DEFAULT_ROTATION_DEG:  # absent at the default: older runs resume as before
+            d["rotation_deg"] = float(self.rotation_deg)
         if self.topple_weight != 1:  # absent when off: older runs resume as before
             d["topple_weight"], d["topple_deg"] = float(self.topple_weight), float(self.topple_deg)
         return d
@@ -237,7 +247,7 @@ def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset]:
     except FileNotFoundError as e:
         raise ValueError(str(e)) from None
     prior = subsample_prior(prior, cfg.model.n_prior_points)
-    augment = AugmentConfig(roll_deg=options.roll_deg) if options.augment else None
+    augment = AugmentConfig(roll_deg=options.roll_deg, rotation_deg=options.rotation_deg) if options.augment else None
     datasets = []
     for k, (root, source) in enumerate(zip(options.data, options.sources)):
         list_file = Path(root) / source / "train_list.txt"

@@ -377,6 +377,9 @@ def test_bad_input(data_root, tmp_path, capsys, straight_run):
     assert "config differs" in msg and "train.lr" in msg
     assert "depth" in err(*args, "--out", run, "--resume", "--depth", "mixed")  # a data option
     assert "roll_deg" in err(*args, "--out", run, "--resume", "--roll-deg", "90")  # so is the roll
+    assert "rotation_deg" in err(*args, "--out", run, "--resume", "--rotation-deg", "45")  # and the turn
+    assert "--rotation-deg: expected degrees in [0, 180], got -5.0" in err(*base, "--data", data_root,
+                                                                            "--rotation-deg", "-5")
     assert "--roll-deg: expected degrees in [0, 180], got 200.0" in err(*base, "--data", data_root,
                                                                          "--roll-deg", "200")
     assert "topple_weight" in err(*args, "--out", run, "--resume", "--topple-weight", "3")
@@ -419,7 +422,7 @@ def test_ship_model_card_covers_warm_restarts(straight_run, data_root, tmp_path)
     that counts both stages' steps and time."""
     run_a, args = straight_run
     run_b = tmp_path / "warm"
-    assert cli(*args, "--out", run_b, "--init", run_a / "final.pt", "--max-steps", 2) == 0
+    assert cli(*args, "--out", run_b, "--init", run_a / "final.pt", "--max-steps", 2, "--rotation-deg", 30) == 0
     ev = tmp_path / "eval"
     subprocess.run([sys.executable, str(REPO / "scripts" / "eval.py"), "--checkpoint", str(run_b / "final.pt"),
                     "--data", str(data_root), "--split", "train", "--out", str(ev), "--overlays", "0",
@@ -430,6 +433,8 @@ def test_ship_model_card_covers_warm_restarts(straight_run, data_root, tmp_path)
     card = (out / "MODEL_CARD.md").read_text()
     assert "in 2 stages" in card and "- steps: 10 in all, 80 samples" in card, card
     assert f"`{run_a.name}` 8 steps at 128 points, seed 0" in card and "`warm` 2 steps at 128 points, seed 0" in card
+    assert "`warm` 2 steps at 128 points, seed 0, turns up to 30 deg" in card  # a non-default augmentation
+    assert f"`{run_a.name}` 8 steps at 128 points, seed 0, turns" not in card
     from ssp_pose.infer import Predictor
 
     pred = Predictor.from_checkpoint(out / "ssp_pose_d_cpu.pt")
