@@ -149,7 +149,7 @@ def main(argv=None) -> None:
                             "n_points": fin["config"]["model"]["n_points"],
                             "hours": training_wall_s(r / "log.csv", fin["config"]["train"]["batch_size"]) / 3600,
                             "data": run_json.get("data"), "roll_deg": float(run_json.get("roll_deg", 0.0)),
-                            **({"rotation_deg": float(run_json["rotation_deg"])} if "rotation_deg" in run_json else {})})
+                            "rotation_deg": run_json.get("rotation_deg")})  # None: the default
         recorded = json.loads((run / "run.json").read_text()).get("instances")
         stats = training_data_stats(data, instances=recorded[0] if recorded else None)
     else:
@@ -190,7 +190,7 @@ def main(argv=None) -> None:
     wall = 3600 * sum(h["hours"] for h in history)
     stages = "; ".join(f"`{h['run']}` {h['steps']} steps at {h.get('n_points', '?')} points, seed {h['seed']}, "
                        + (f"roll augmentation up to {h['roll_deg']:g} deg, " if h.get("roll_deg") else "")
-                       + (f"turns up to {h['rotation_deg']:g} deg, " if "rotation_deg" in h else "")
+                       + (f"turns up to {h['rotation_deg']:g} deg, " if h.get("rotation_deg") is not None else "")
                        + f"{h['hours']:.2f} h" for h in history)
     previous = None
     if args.previous_eval:

@@ -94,7 +94,8 @@ def main(argv=None) -> int:
             data=args.data, out=args.out, ratio=ratio, max_steps=args.max_steps, resume=args.resume, init=args.init,
             num_workers=args.num_workers, device=args.device, log_every=args.log_every,
             ckpt_every=args.ckpt_every, real_source=args.real_source, augment=not args.no_augment,
-            roll_deg=args.roll_deg, rotation_deg=args.rotation_deg, topple_weight=args.topple_weight, topple_deg=args.topple_deg,
+            roll_deg=args.roll_deg, rotation_deg=args.rotation_deg, topple_weight=args.topple_weight,
+            topple_deg=args.topple_deg,
             mask_mode=args.mask_mode, depth=args.depth, prior=args.prior, progress=not args.no_progress,
             sync_bn=args.sync_bn, val_data=args.val_data, val_split=args.val_split,
             val_frames=args.val_frames, val_every=args.val_every)

@@ -87,11 +87,8 @@ def rotation_onto(d: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     cos = (d * u).sum(-1)
     axis = torch.where(sin[:, None] > 1e-6, axis / sin.clamp_min(1e-12)[:, None], _perpendicular(d))
     angle = torch.atan2(sin, cos)
-    k = torch.zeros(d.shape[0], 3, 3, dtype=d.dtype, device=d.device)
-    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
-    k = k - k.transpose(1, 2)
-    eye = torch.eye(3, dtype=d.dtype, device=d.device).expand_as(k)
-    return (eye + torch.sin(angle)[:, None, None] * k + (1 - torch.cos(angle))[:, None, None] * (k @ k)).to(out_dtype)
+    eye = torch.eye(3, dtype=d.dtype, device=d.device)
+    return torch.stack([_rodrigues(e.expand_as(d), axis, angle) for e in eye], dim=-1).to(out_dtype)
 
 
 def rotation_from_axes(r_x: torch.Tensor, r_y: torch.Tensor, conf_x: torch.Tensor | None = None,

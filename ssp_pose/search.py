@@ -36,7 +36,7 @@ scene costs one forward as before):
 
 Cameras are not searched: a camera is a box with a lens, no axis, and its confident turns were
 as often the box upside down or back to front; with the search the shipped file's camera 10°5cm fell
-on both splits (test 47.3 → 45.6, val 33.4 → 31.3), where every other class rose or held. Measured on
+on both splits (test 47.3 → 45.6, val 33.4 → 31.3; at 24 lines 44.2 and 31.3). Measured on
 the README's splits (the shipped file, GT masks): the README's *Rotation search* section. The
 defaults (0.5, 0.02) were set on the first splits tried and not tuned further; 24 lines score as the
 48 directions first tried did (within a few objects on both splits) at half the cost.
@@ -149,8 +149,9 @@ def search_uncertain(model, points: torch.Tensor, category: torch.Tensor, first:
     conf = first["conf_y"].reshape(-1)
     searched = torch.zeros(conf.shape[0], dtype=torch.bool, device=conf.device)
     idx = torch.nonzero((conf < conf_below) & _SEARCHED.to(category.device)[category]).reshape(-1)
+    result = {"R": R, "t": t, "size": size, "searched": searched}
     if idx.numel() == 0:
-        return {"R": R, "t": t, "size": size, "searched": searched}
+        return result
     pts, cat, m = points[idx], category[idx], idx.numel()
     up = F.normalize(first["r_y"][idx], dim=-1)
     lines = search_lines(n_lines).to(pts)
@@ -161,12 +162,15 @@ def search_uncertain(model, points: torch.Tensor, category: torch.Tensor, first:
     y_best = R_k.view(m, n_lines, 3, 3)[torch.arange(m), best][:, :, 1]
     R_new, conf_new = _turned_pose(model, pts, cat, rotation_onto(y_best, up))
     better = conf_new > conf[idx]
+    if not better.any():
+        return result
+    # Re-centring and the end choice only for the answers that replace the first estimate.
+    keep, pts, cat, R_new = idx[better], pts[better], cat[better], R_new[better]
     rotational = CATEGORY_IS_ROTATIONAL.to(cat.device)[cat]
-    t_new = torch.where(rotational[:, None], _recentre_on_axis(pts, t[idx], R_new[:, :, 1], extent_quantile),
-                        t[idx])
+    t_new = torch.where(rotational[:, None], _recentre_on_axis(pts, t[keep], R_new[:, :, 1], extent_quantile),
+                        t[keep])
     if prior is not None and getattr(model, "deform_head", None) is not None:
-        R_new = _choose_end(model, pts, cat, R_new, t_new, size[idx], prior.to(pts), rotational)
-    keep = idx[better]
-    R[keep], t[keep] = R_new[better], t_new[better]
+        R_new = _choose_end(model, pts, cat, R_new, t_new, size[keep], prior.to(pts), rotational)
+    R[keep], t[keep] = R_new, t_new
     searched[keep] = True
-    return {"R": R, "t": t, "size": size, "searched": searched}
+    return result

@@ -76,9 +76,9 @@ __all__ = ["TrainOptions", "TrainResult", "train", "load_config", "parse_ratio",
 
 #: Sample ratio CAMERA : Real of GPV-Pose's ``CAMERA+Real`` training.
 DEFAULT_RATIO = (3, 1)
-#: Run options that change what is trained on; a resume must not change them.
 #: The augmentation's default turn about the camera origin (GPV's ``defor_3D_rt``: 15 degrees).
 DEFAULT_ROTATION_DEG = AugmentConfig().rotation_deg
+#: Run options that change what is trained on; a resume must not change them.
 _DATA_OPTIONS = ("data", "ratio", "real_source", "augment", "mask_mode", "depth", "prior")
 
 
