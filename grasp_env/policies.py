@@ -248,7 +248,7 @@ class SSPPosePolicy(_PlannerPolicy):
             before planning (:func:`grasp_env.refine.refine_pose`; needs ``mug_frame="body"``).
         masks: where the masks come from (``MASK_SOURCES``, :func:`observed_masks`).
         rotation_search: the checkpoint's predictor searches the rotation of unsure estimates
-            (``ssp_pose.search``); ignored with ``predictor``.
+            (``ssp_pose.search``); with ``predictor``, set it on the predictor instead (an error here).
     """
 
     def __init__(self, checkpoint: str | None = None, device: str = "cpu", mug_frame: str = "body",
@@ -267,6 +267,9 @@ class SSPPosePolicy(_PlannerPolicy):
                              "mug_frame='body'")
         self.refine = refine
         self._prior = load_prior() if refine == "icp" else None
+        if predictor is not None and rotation_search:
+            raise ValueError("rotation_search: applies to a checkpoint's predictor; with predictor=..., "
+                             "build it with ssp_pose.Predictor(..., rotation_search=True) instead")
         if predictor is None:
             if checkpoint is None:
                 raise ValueError("SSPPosePolicy needs a checkpoint (or a predictor)")

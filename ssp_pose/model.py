@@ -224,10 +224,14 @@ class SSPPose(nn.Module):
         Args: points (B, N, 3) camera frame, m; category (B,) int 0..5; prior (B, M, 3) NOCS.
         Returns: dict ``nocs`` (B, N, 3), ``deformed_prior`` (B, M, 3), ``deltas``, ``assign_logits``.
         """
-        if self.deform_head is None:
-            raise ValueError("forward_nocs: this configuration has no prior branch (prior: false)")
         points, category, prior, _ = validate_inputs(points, category, prior,
                                                      n_prior_points=self.cfg.n_prior_points)
+        return self._forward_nocs_checked(points, category, prior)
+
+    def _forward_nocs_checked(self, points, category, prior) -> dict[str, torch.Tensor]:
+        """:meth:`forward_nocs` on inputs :func:`validate_inputs` has already checked."""
+        if self.deform_head is None:
+            raise ValueError("forward_nocs: this configuration has no prior branch (prior: false)")
         _, _, feat, glob = self._encode_obs(points, category)
         return self._nocs(feat, glob, prior, category)
 
@@ -242,7 +246,7 @@ class SSPPose(nn.Module):
             raise ValueError("prior: required when the configuration has no pose head (direct: false)")
         points, category, prior, _ = validate_inputs(points, category, prior,
                                                      n_prior_points=self.cfg.n_prior_points)
-        out = self.forward_nocs(points, category, prior)
+        out = self._forward_nocs_checked(points, category, prior)
         if rng is None:
             rng = np.random.default_rng(self.cfg.ransac_seed)
         pose = self.solve_pose_from_nocs(out["nocs"], points, out["deformed_prior"], rng)
