@@ -2,7 +2,7 @@
 """Inference speed of SSP-Pose: the direct pose path against the NOCS + Umeyama/RANSAC path.
 
     python bench/infer_speed.py [--batches 1 32] [--repeats 3] [--threads N] [--devices cpu cuda]
-        [--profile] [--options] [--search] [--json OUT.json]
+        [--profile] [--options] [--search] [--resamples K ...] [--json OUT.json]
 
 Both paths through :meth:`ssp_pose.infer.Predictor.predict_points` (points already sampled, as a
 detector + sampler would hand them over), on the same inputs, in one run:
@@ -21,7 +21,9 @@ cycling through the six classes. Frames per second = batch / seconds per call (m
 (torch.profiler, grouped: kNN = cdist + topk, gathers, matmuls / 1x1 convs, ...); ``--options``
 times speed options that need no model change (thread count, inference_mode vs no_grad, fewer
 points at inference). ``--search`` times the rotation search (``ssp_pose.search``, an option of
-ours) of one unsure instance at batch 1 beside the plain direct path, for each ``--configs`` entry.
+ours) of one unsure instance at batch 1 beside the plain direct path, for each ``--configs`` entry;
+``--resamples 4 8`` the point-resampling ensemble (``ssp_pose.ensemble``, ours too) of one instance
+at batch 1: K draws through one forward plus their average, against one draw.
 """
 from __future__ import annotations
 
@@ -249,6 +251,29 @@ def search_speed(cfg: Config, repeats: int) -> dict:
     return {"config": cfg.name, "direct_ms": 1000 * plain, "searched_ms": 1000 * search}
 
 
+def resample_speed(cfg: Config, ks: list[int], repeats: int) -> dict:
+    """Batch 1 on the CPU: one instance's K draws through the direct path in one forward and
+    their average (:func:`ssp_pose.ensemble.average_draws`), for each K, against one draw."""
+    from ssp_pose.ensemble import average_draws
+
+    torch.manual_seed(0)
+    predictor = Predictor(SSPPose(cfg), cfg)
+    row = {"config": cfg.name, "ms": {}}
+    for k in sorted({1, *ks}):
+        pts, _ = object_clouds(k, cfg.model.n_points)  # k different clouds stand in for k draws
+        ids = np.ones(k, dtype=np.int64) * 6  # one mug's draws
+
+        def call(pts=pts, ids=ids, k=k):
+            return average_draws(predictor.predict_points(pts, ids), ids[:1], k)
+
+        row["ms"][k] = 1000 * seconds_per_call(call, repeats, lambda: None)
+    one = row["ms"][1]
+    print(f"\npoint resampling, config {cfg.name}, batch 1, CPU: " +
+          ", ".join(f"{k} draws {ms:.1f} ms ({ms / one:.1f}x, {1000 / ms:.1f} FPS)" for k, ms in row["ms"].items()),
+          flush=True)
+    return row
+
+
 # --------------------------------------------------------------------------------------------
 
 def main(argv=None) -> int:
@@ -263,10 +288,12 @@ def main(argv=None) -> int:
     ap.add_argument("--options", action="store_true", help="time speed options of the full direct path")
     ap.add_argument("--search", action="store_true",
                     help="time the rotation search of an unsure instance (ssp_pose.search)")
+    ap.add_argument("--resamples", type=int, nargs="+", default=None, metavar="K",
+                    help="time the point-resampling ensemble of one instance at K draws (ssp_pose.ensemble)")
     ap.add_argument("--json", default=None, help="also write the figures as JSON here")
     args = ap.parse_args(argv)
-    if args.repeats < 1 or any(b < 1 for b in args.batches):
-        print("error: --repeats and --batches must be positive", file=sys.stderr)
+    if args.repeats < 1 or any(b < 1 for b in args.batches) or any(k < 1 for k in args.resamples or []):
+        print("error: --repeats, --batches and --resamples must be positive", file=sys.stderr)
         return 2
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -301,6 +328,8 @@ def main(argv=None) -> int:
         report["options"] = speed_options(pairs["D"][0], args.repeats)
     if args.search:
         report["search"] = [search_speed(pairs[name][0], args.repeats) for name in args.configs]
+    if args.resamples:
+        report["resamples"] = [resample_speed(pairs[name][0], args.resamples, args.repeats) for name in args.configs]
     if args.json:
         atomic_write_json(args.json, report, indent=1)
     # A benchmark reports; it does not fail the build on a slow or busy machine.

@@ -62,6 +62,8 @@ class RolloutConfig:
     depth_noise: bool = True
     #: ssp policy: the predictor's rotation search of unsure estimates (ssp_pose.search)
     rotation_search: bool = False
+    #: ssp policy: point draws per instance the predictor averages (ssp_pose.ensemble)
+    resamples: int = 1
 
 
 # ---- pose errors and intervals ------------------------------------------------------------------
@@ -130,7 +132,8 @@ def make_env(cfg: RolloutConfig, category: str):
 
 def build_policy(cfg: RolloutConfig, policy_kwargs: dict):
     return make_policy(cfg.policy, checkpoint=cfg.checkpoint, seed=cfg.seed, device=cfg.device,
-                       refine=cfg.refine, masks=cfg.masks, rotation_search=cfg.rotation_search, **policy_kwargs)
+                       refine=cfg.refine, masks=cfg.masks, rotation_search=cfg.rotation_search,
+                       resamples=cfg.resamples, **policy_kwargs)
 
 
 def run_episode(env, policy, category: str, seed: int, policy_kwargs: dict | None = None,

@@ -249,11 +249,13 @@ class SSPPosePolicy(_PlannerPolicy):
         masks: where the masks come from (``MASK_SOURCES``, :func:`observed_masks`).
         rotation_search: the checkpoint's predictor searches the rotation of unsure estimates
             (``ssp_pose.search``); with ``predictor``, set it on the predictor instead (an error here).
+        resamples: the checkpoint's predictor averages this many point draws per instance
+            (``ssp_pose.ensemble``); with ``predictor``, likewise set it on the predictor.
     """
 
     def __init__(self, checkpoint: str | None = None, device: str = "cpu", mug_frame: str = "body",
                  planner: GraspPlanner | None = None, predictor=None, refine: str = "none", masks: str = "gt",
-                 rotation_search: bool = False):
+                 rotation_search: bool = False, resamples: int = 1):
         super().__init__(planner)
         if masks not in MASK_SOURCES:
             raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
@@ -267,16 +269,17 @@ class SSPPosePolicy(_PlannerPolicy):
                              "mug_frame='body'")
         self.refine = refine
         self._prior = load_prior() if refine == "icp" else None
-        if predictor is not None and rotation_search:
-            raise ValueError("rotation_search: applies to a checkpoint's predictor; with predictor=..., "
-                             "build it with ssp_pose.Predictor(..., rotation_search=True) instead")
+        if predictor is not None and (rotation_search or resamples != 1):
+            what = "rotation_search" if rotation_search else "resamples"
+            raise ValueError(f"{what}: applies to a checkpoint's predictor; with predictor=..., "
+                             f"build it with ssp_pose.Predictor(..., {what}=...) instead")
         if predictor is None:
             if checkpoint is None:
                 raise ValueError("SSPPosePolicy needs a checkpoint (or a predictor)")
             import ssp_pose
 
             predictor = ssp_pose.Predictor.from_checkpoint(checkpoint, device=device,
-                                                           rotation_search=rotation_search)
+                                                           rotation_search=rotation_search, resamples=resamples)
         self.predictor = predictor  # anything with ssp_pose.Predictor's predict()
         self.mug_frame = mug_frame
 
@@ -324,9 +327,10 @@ POLICIES = ("gt", "ssp", "heuristic", "noisy")
 
 def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float = 0.0, noise_trans_cm: float = 0.0,
                 noise_size_frac: float = 0.0, seed: int = 0, device: str = "cpu", refine: str = "none",
-                masks: str = "gt", noise_axis: str = "random", rotation_search: bool = False):
+                masks: str = "gt", noise_axis: str = "random", rotation_search: bool = False,
+                resamples: int = 1):
     """A policy by name (``POLICIES``); ``masks`` applies to the vision policies (ssp, heuristic),
-    ``refine`` and ``rotation_search`` to ssp."""
+    ``refine``, ``rotation_search`` and ``resamples`` to ssp."""
     if masks not in MASK_SOURCES:
         raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
     if name == "gt":
@@ -338,5 +342,6 @@ def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float =
     if name == "ssp":
         if not checkpoint:
             raise ValueError("the ssp policy needs a checkpoint (--checkpoint)")
-        return SSPPosePolicy(checkpoint, device=device, refine=refine, masks=masks, rotation_search=rotation_search)
+        return SSPPosePolicy(checkpoint, device=device, refine=refine, masks=masks, rotation_search=rotation_search,
+                             resamples=resamples)
     raise ValueError(f"unknown policy {name!r}: expected one of {POLICIES}")

@@ -3,7 +3,7 @@
 
     python scripts/eval.py --checkpoint CKPT --data DIR --out OUT [--masks {gt,perturbed,FILE}]
         [--split test] [--source CAMERA|Real] [--iou-mode nocs|per_axis] [--limit N] [--overlays N]
-        [--rotation-search]
+        [--rotation-search] [--resamples K]
     python scripts/eval.py --results DIR_OR_FILES... --out OUT [--iou-mode nocs|per_axis]
 
 Writes
@@ -227,10 +227,11 @@ def run_checkpoint(args) -> dict:
     masks_arg = None if mode != "detections" else Path(args.masks)
     predictor = Predictor.from_checkpoint(args.checkpoint, device=args.device, seed=args.seed,
                                           trusted=args.trusted_checkpoint, num_threads=args.threads,
-                                          rotation_search=args.rotation_search)
+                                          rotation_search=args.rotation_search, resamples=args.resamples)
     print(f"config {predictor.config.name}: direct={predictor.direct} "
           f"n_points={predictor.n_points}; masks: {args.masks}"
-          f"{'; rotation search' if args.rotation_search else ''}", flush=True)
+          f"{'; rotation search' if args.rotation_search else ''}"
+          f"{f'; {args.resamples} point draws averaged' if args.resamples > 1 else ''}", flush=True)
     K = load_intrinsics(data, args.source, None)
     entries = frame_entries(data, args.source, args.split, args.limit)
     results, files, n_inst, n_invalid, t_predict = [], {}, 0, 0, 0.0
@@ -268,7 +269,7 @@ def run_checkpoint(args) -> dict:
         mode, f"detections from {args.masks}")
     extra = {"masks": args.masks, "checkpoint": str(args.checkpoint), "config": predictor.config.name,
              "data": str(data), "source": args.source, "split": args.split,
-             "rotation_search": args.rotation_search,
+             "rotation_search": args.rotation_search, "resamples": args.resamples,
              "instances": n_inst, "instances_too_few_points": n_invalid,
              "predict_s_per_image": t_predict / len(entries)}
     print(f"{len(entries)} images, {n_inst} instances ({n_invalid} with < {predictor.min_points} "
@@ -305,6 +306,9 @@ def main(argv=None) -> int:
                     help="torch CPU threads (1 per free core; on a busy machine 1 is often fastest)")
     ap.add_argument("--rotation-search", action="store_true",
                     help="search the rotation of unsure estimates (ssp_pose.search; ours, not the paper's)")
+    ap.add_argument("--resamples", type=int, default=1, metavar="K",
+                    help="draw each instance's points K times and average the answers (ssp_pose.ensemble; "
+                         "ours, not the paper's; default 1)")
     ap.add_argument("--trusted-checkpoint", action="store_true",
                     help="allow full unpickling of a checkpoint that is not weights-only")
     args = ap.parse_args(argv)
@@ -317,6 +321,10 @@ def main(argv=None) -> int:
             raise ValueError(f"--threads must be at least 1, got {args.threads}")
         if args.rotation_search and not args.checkpoint:
             raise ValueError("--rotation-search applies to --checkpoint only (--results are scored as they are)")
+        if args.resamples < 1:
+            raise ValueError(f"--resamples must be at least 1, got {args.resamples}")
+        if args.resamples > 1 and not args.checkpoint:
+            raise ValueError("--resamples applies to --checkpoint only (--results are scored as they are)")
         prepare_output_dir(args.out, "--out")
         if args.checkpoint:
             if not args.data:

@@ -21,6 +21,11 @@ Inputs
                       camera, can, laptop, mug) or ids 1..6, comma- or space-separated.
   --checkpoint FILE   default: the shipped model (ssp_pose/checkpoints/ssp_pose_d_cpu.pt), read with
                       torch.load(weights_only=True).
+  --rotation-search   search the rotation of unsure estimates again (ssp_pose.search; ours, not the
+                      paper's): toppled bottles, cans, mugs.
+  --resamples K       draw each instance's points K times and average the K answers
+                      (ssp_pose.ensemble; ours, not the paper's): K times the network's work, steadier
+                      rotations (README, *Point resampling*). Default 1.
 
 Writes (each file atomically; on an error none is left half-written)
   OUT/poses.json      {"frame": the camera frame, "instances": [...]}: per instance, in instance-id
@@ -345,8 +350,11 @@ def predict(args) -> Path:
     class_ids = parse_classes(args.classes, len(ids), ids)
     prepare_output_dir(out, "--out")
     checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
+    if args.resamples < 1:
+        raise ValueError(f"--resamples must be at least 1, got {args.resamples}")
     predictor = Predictor.from_checkpoint(checkpoint, device=args.device, seed=args.seed,
-                                          num_threads=args.threads)
+                                          num_threads=args.threads, rotation_search=args.rotation_search,
+                                          resamples=args.resamples)
     preds = predictor.predict(rgb, depth, masks, class_ids, K)
     for i, p, s in zip(ids, preds, sources):
         if not p["valid"]:
@@ -355,6 +363,7 @@ def predict(args) -> Path:
     meta = {"image_size": [int(depth.shape[1]), int(depth.shape[0])],
             "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]},
             "checkpoint": str(checkpoint), "config": predictor.config.name,
+            "rotation_search": args.rotation_search, "resamples": args.resamples,
             "inputs": {"rgb": str(args.rgb), "depth": str(args.depth), "masks": str(args.masks)}}
     write_files(out, build_outputs(rgb, K, preds, ids, sources, meta), "--out")
     for rec in json.loads((out / "poses.json").read_text())["instances"]:
@@ -378,6 +387,10 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seed", type=int, default=0, help="point sampling seed")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    ap.add_argument("--rotation-search", action="store_true",
+                    help="search the rotation of unsure estimates (ssp_pose.search; ours, not the paper's)")
+    ap.add_argument("--resamples", type=int, default=1, metavar="K",
+                    help="average K point draws per instance (ssp_pose.ensemble; ours, not the paper's)")
     args = ap.parse_args(argv)
     try:
         out = predict(args)

@@ -5,6 +5,7 @@
     python scripts/rollout.py --policy ssp --masks segment --episodes 24 --out out/grasp_ssp_seg
     python scripts/rollout.py --policy ssp --refine icp --episodes 24 --out out/grasp_ssp_icp
     python scripts/rollout.py --policy ssp --rotation-search --episodes 24 --out out/grasp_ssp_rs
+    python scripts/rollout.py --policy ssp --resamples 4 --episodes 24 --out out/grasp_ssp_r4  # 4 draws averaged
     python scripts/rollout.py --policy heuristic --masks segment --episodes 24 --out out/grasp_heur_seg
     python scripts/rollout.py --policy noisy --noise-rot 10 --noise-trans 1 --episodes 10 --out out/n
     python scripts/rollout.py --policy noisy --sweep --noise-axis z --episodes 20 --out out/sweep
@@ -105,6 +106,9 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
     ap.add_argument("--failure-images", type=int, default=3, help="failure pictures saved per category")
     ap.add_argument("--rotation-search", action="store_true",
                     help="ssp policy: search the rotation of unsure estimates (ssp_pose.search; ours, not the paper's)")
+    ap.add_argument("--resamples", type=int, default=1, metavar="K",
+                    help="ssp policy: average K point draws per instance (ssp_pose.ensemble; ours, not the "
+                         "paper's; default 1)")
     ap.add_argument("--refine", default="none", choices=REFINE_MODES,
                     help="ssp policy: refine the estimate on the depth image before planning "
                          "(icp: fit the category prior to the target's points, grasp_env.refine)")
@@ -124,6 +128,10 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
         ap.error("--refine applies to --policy ssp only")
     if a.rotation_search and a.policy != "ssp":
         ap.error("--rotation-search applies to --policy ssp only")
+    if a.resamples < 1:
+        ap.error(f"--resamples must be at least 1, got {a.resamples}")
+    if a.resamples != 1 and a.policy != "ssp":
+        ap.error("--resamples applies to --policy ssp only")
     if a.masks != "gt" and a.policy not in ("ssp", "heuristic"):
         ap.error(f"--masks {a.masks} applies to --policy ssp and heuristic only")
     sweep_pts = []
@@ -163,7 +171,7 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
         a.policy, a.episodes, a.seed, a.out, cats, a.checkpoint, a.noise_rot, a.noise_trans, a.noise_size, a.sweep,
         (lo, hi), w, h, a.device, a.refine, a.masks, a.workers, a.failure_images,
         a.noise_axis if a.policy == "noisy" else "random", sweep_pts[0], sweep_pts[1], a.depth == "sensor",
-        a.rotation_search)
+        a.rotation_search, a.resamples)
 
 
 def _check_policy(cfg: benchmark.RolloutConfig) -> None:
@@ -201,7 +209,8 @@ def main(argv=None) -> dict:
     else:
         benchmark.plot_success(summary, out / "success.png", f"policy {cfg.policy}, masks {cfg.masks}" +
                                (f", refine {cfg.refine}" if cfg.refine != "none" else "") +
-                               (", rotation search" if cfg.rotation_search else ""))
+                               (", rotation search" if cfg.rotation_search else "") +
+                               (f", {cfg.resamples} point draws" if cfg.resamples > 1 else ""))
     atomic_write_json(out / "summary.json", summary, indent=2)
     print(json.dumps({k: summary[k] for k in ("success_rate", "ci95", "failure_reasons", "median_episode_s")}))
     for c, s in summary["per_category"].items():

@@ -12,7 +12,9 @@ and the category prior, the deformation and matching heads give NOCS coordinates
 solved by Umeyama + RANSAC (:meth:`~ssp_pose.model.SSPPose.solve_pose_from_nocs`, SPD's
 post-processing). All instances of a call go through one batched forward. With
 ``rotation_search=True`` (ours, not the paper's; off by default) the unsure estimates of the pose
-head are searched again over turned copies of their points (:mod:`ssp_pose.search`).
+head are searched again over turned copies of their points (:mod:`ssp_pose.search`); with
+``resamples=K`` (ours too, default 1) each instance's points are drawn K times and the K answers
+averaged (:mod:`ssp_pose.ensemble`), every draw through the same batched forward.
 
 Points are sampled from each mask as the training dataset does (:mod:`simdata.dataset`): the
 pixels of the mask with depth > 0, in row-major order, ``n_points`` of them drawn by
@@ -52,6 +54,7 @@ import torch
 from simdata import categories
 from simdata.camera import backproject_pixels, check_intrinsics, observed_pixels, sample_points
 from ssp_pose.config import Config
+from ssp_pose.ensemble import average_draws
 from ssp_pose.model import SSPPose
 from ssp_pose.search import search_uncertain
 
@@ -205,12 +208,14 @@ class Predictor:
             estimate is unsure (:mod:`ssp_pose.search`; ours, not the paper's): two more pose-head
             forwards (24 turned copies of each such instance in one batch, then the refining turn)
             and, with the prior branch (``model.prior``), the matching branch once for the end.
+        resamples: point sets drawn per instance, their answers averaged (:mod:`ssp_pose.ensemble`;
+            ours, not the paper's): K times the network's work; 1 (default) is the plain prediction.
     """
 
     def __init__(self, model: SSPPose, config: Config, device="cpu", seed: int = 0,
                  min_points: int = MIN_POINTS, prior: np.ndarray | None = None,
                  num_threads: int | None = None, n_points: int | None = None,
-                 rotation_search: bool = False):
+                 rotation_search: bool = False, resamples: int = 1):
         if not isinstance(model, SSPPose):
             raise ValueError(f"model: expected an SSPPose, got {type(model).__name__}")
         if not isinstance(config, Config):
@@ -220,6 +225,8 @@ class Predictor:
         if rotation_search and not config.model.direct:
             raise ValueError("rotation_search: needs the pose head (model.direct: true); this "
                              "configuration solves poses from NOCS")
+        if isinstance(resamples, bool) or not isinstance(resamples, int) or resamples < 1:
+            raise ValueError(f"resamples: expected a positive integer, got {resamples!r}")
         if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 1:
             raise ValueError(f"min_points: expected a positive integer, got {min_points!r}")
         least = max(2 * config.model.pool_rate ** 2, config.model.neighbor_num + 1)
@@ -239,6 +246,7 @@ class Predictor:
         self.n_points = int(n_points) if n_points is not None else config.model.n_points
         self.direct = config.model.direct
         self.rotation_search = rotation_search
+        self.resamples = resamples
         self._prior = None
         if not self.direct or (rotation_search and config.model.prior):
             if prior is None:
@@ -361,10 +369,12 @@ class Predictor:
             res = {"class_id": int(ids[k]), "n_pixels": int(pixels.size), "bbox": mask_box(masks[k]),
                    "valid": pixels.size >= self.min_points}
             if res["valid"]:
-                rng = np.random.default_rng(seed)
-                batch_pts.append(sample_points(depth_mm, masks[k], K, self.n_points, rng, pixels))
+                for draw in range(self.resamples):  # the first draw is the plain prediction's
+                    draw_seed = seed if draw == 0 else seed + [draw]
+                    rng = np.random.default_rng(draw_seed)
+                    batch_pts.append(sample_points(depth_mm, masks[k], K, self.n_points, rng, pixels))
+                    batch_seeds.append(int(np.random.SeedSequence(draw_seed).generate_state(1)[0]))
                 batch_idx.append(k)
-                batch_seeds.append(int(np.random.SeedSequence(seed).generate_state(1)[0]))
                 res["score"] = float(scores[k])
             else:
                 rows, cols = np.unravel_index(pixels, masks[k].shape)
@@ -376,7 +386,8 @@ class Predictor:
                                nocs_size=res["size"] / np.linalg.norm(res["size"]), success=False)
             results.append(res)
         if batch_pts:
-            out = self.predict_points(np.stack(batch_pts), ids[batch_idx], batch_seeds)
+            out = self.predict_points(np.stack(batch_pts), np.repeat(ids[batch_idx], self.resamples), batch_seeds)
+            out = average_draws(out, ids[batch_idx], self.resamples)
             for j, k in enumerate(batch_idx):
                 for key, value in out.items():
                     v = value[j]

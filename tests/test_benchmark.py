@@ -78,6 +78,9 @@ def test_rotation_search_reaches_the_config(tmp_path):
     cfg = _rollout_module().parse_args(["--policy", "ssp", "--rotation-search", "--out", str(tmp_path / "o")])
     assert cfg.rotation_search is True and cfg.depth_noise is True and cfg.refine == "none"
     assert _rollout_module().parse_args(["--policy", "gt", "--out", str(tmp_path / "p")]).rotation_search is False
+    cfg = _rollout_module().parse_args(["--policy", "ssp", "--resamples", "4", "--out", str(tmp_path / "q")])
+    assert cfg.resamples == 4 and cfg.rotation_search is False
+    assert _rollout_module().parse_args(["--policy", "ssp", "--out", str(tmp_path / "r")]).resamples == 1
 
 
 @pytest.mark.parametrize("args, needle", [
@@ -91,6 +94,8 @@ def test_rotation_search_reaches_the_config(tmp_path):
     (["--policy", "gt", "--num-objects", "3,1"], "--num-objects"),
     (["--policy", "gt", "--masks", "segment"], "--masks"),
     (["--policy", "gt", "--rotation-search"], "--rotation-search"),
+    (["--policy", "gt", "--resamples", "4"], "--resamples"),
+    (["--policy", "ssp", "--resamples", "0"], "--resamples"),
     (["--policy", "ssp", "--checkpoint", "/nonexistent/model.pt"], "--checkpoint"),
 ])
 def test_bad_arguments_one_line_exit_2(tmp_path, capsys, args, needle):

@@ -187,6 +187,18 @@ def test_rotation_search_is_recorded(data, checkpoint, tmp_path):
                              "--rotation-search"]) == 2  # a search needs the network, not pickles
 
 
+def test_resamples_are_recorded(data, checkpoint, tmp_path):
+    out = tmp_path / "r2"
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
+                             "--limit", "1", "--overlays", "0", "--resamples", "2"]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["resamples"] == 2 and doc["rotation_search"] is False
+    assert eval_script.main(["--results", str(out / "results"), "--out", str(tmp_path / "scored"),
+                             "--resamples", "2"]) == 2  # draws need the network, not pickles
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(tmp_path / "z"),
+                             "--resamples", "0"]) == 2
+
+
 def test_errors_name_the_file(data, checkpoint, tmp_path, capsys):
     def fails(args, needle):
         assert eval_script.main(args) == 2

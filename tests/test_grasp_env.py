@@ -266,6 +266,8 @@ def test_ssp_policy_icp_refinement_keeps_a_true_estimate_and_fixes_an_offset(cat
             SSPPosePolicy(predictor=oracle, refine="icp", mug_frame="box")
         with pytest.raises(ValueError, match="rotation_search"):  # it would be silently ignored
             SSPPosePolicy(predictor=oracle, rotation_search=True)
+        with pytest.raises(ValueError, match="resamples"):
+            SSPPosePolicy(predictor=oracle, resamples=4)
         policy.close()
     finally:
         e.close()

@@ -341,3 +341,57 @@ def test_rotation_search_needs_the_pose_head(tiny_nocs_path):
         Predictor.from_model(model, cfg, rotation_search=True)
     with pytest.raises(ValueError, match="rotation_search"):
         Predictor.from_model(model, cfg, rotation_search="yes")
+
+
+def test_resamples_average_the_draws_of_one_forward(data, tiny, monkeypatch):
+    import ssp_pose.infer as infer_module
+    from ssp_pose.ensemble import average_draws
+
+    model, cfg = tiny
+    rgb, depth, masks, ids, _, _ = load_frame(data)
+    plain = Predictor.from_model(model, cfg).predict(rgb, depth, masks, ids, K)
+    one = Predictor.from_model(model, cfg, resamples=1).predict(rgb, depth, masks, ids, K)
+    for a, b in zip(plain, one):  # one draw is the plain prediction, bit for bit
+        for key in ("R", "t", "size"):
+            np.testing.assert_array_equal(a[key], b[key])
+    seen = []
+
+    def spy(out, class_ids, k, **kwargs):
+        seen.append(({key: v.copy() for key, v in out.items()}, np.asarray(class_ids).copy(), k))
+        return average_draws(out, class_ids, k, **kwargs)
+
+    monkeypatch.setattr(infer_module, "average_draws", spy)
+    predictor = Predictor.from_model(model, cfg, resamples=3)
+    counts, hooks = _count_calls(model, ("encoder", "pose_head"))
+    try:
+        three = predictor.predict(rgb, depth, masks, ids, K)
+    finally:
+        for h in hooks:
+            h.remove()
+    assert counts == {"encoder": 1, "pose_head": 1}  # every draw of every instance in one forward
+    (draws, seen_ids, k), = seen
+    assert k == 3 and all(r["valid"] for r in plain)
+    np.testing.assert_array_equal(seen_ids, ids)
+    assert draws["R"].shape == (3 * len(masks), 3, 3)
+    want = average_draws(draws, ids, 3)
+    for i, (a, b) in enumerate(zip(plain, three)):
+        np.testing.assert_allclose(draws["t"][3 * i], a["t"], atol=1e-6)  # draw 0 is the plain one
+        assert not np.allclose(draws["t"][3 * i + 1], a["t"], atol=1e-7)  # the others are new draws
+        for key in ("R", "t", "size"):
+            np.testing.assert_allclose(b[key], want[key][i], atol=1e-9)
+        check_rotation(b["R"])
+    again = predictor.predict(rgb, depth, masks, ids, K)
+    for a, b in zip(three, again):
+        np.testing.assert_array_equal(a["R"], b["R"])  # deterministic
+
+
+def test_resamples_on_the_nocs_path_and_bad_values(data, tiny, tiny_nocs_path):
+    model, cfg = tiny_nocs_path
+    rgb, depth, masks, ids, _, _ = load_frame(data)
+    out = Predictor.from_model(model, cfg, resamples=2).predict(rgb, depth, masks, ids, K)
+    for r in out:
+        check_rotation(r["R"])
+        assert {"scale", "nocs_size", "success"} <= set(r) and np.all(r["size"] > 0)
+    for bad in (0, -1, True, 2.0, "4"):
+        with pytest.raises(ValueError, match="resamples"):
+            Predictor.from_model(*tiny, resamples=bad)

@@ -179,3 +179,19 @@ def test_segment_mode_picks_the_segment_under_each_point(default_run, tmp_path):
     assert [r["class"] for r in inst] == CLASSES
     for a, b in zip(default_run[1]["instances"], inst):
         assert np.linalg.norm(np.subtract(a["t_m"], b["t_m"])) < 0.03
+
+
+def test_inference_options_reach_the_predictor_and_poses_json(default_run, tmp_path):
+    _, doc = default_run
+    assert doc["rotation_search"] is False and doc["resamples"] == 1
+    out = tmp_path / "r3"
+    assert run_predict(out, **{"--resamples": 3, "--rotation-search": []}) == 0
+    doc3 = json.loads((out / "poses.json").read_text())
+    assert doc3["rotation_search"] is True and doc3["resamples"] == 3
+    moved = [not np.allclose(a["T_cam_obj"], b["T_cam_obj"], atol=1e-6)
+             for a, b in zip(doc["instances"], doc3["instances"])]
+    assert any(moved)  # three draws averaged are not the single draw
+    for rec in doc3["instances"]:
+        R = np.array(rec["R"])
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
+    assert run_predict(tmp_path / "bad", **{"--resamples": 0}) == 2
