@@ -253,15 +253,20 @@ def search_speed(cfg: Config, repeats: int) -> dict:
 
 def resample_speed(cfg: Config, ks: list[int], repeats: int) -> dict:
     """Batch 1 on the CPU: one instance's K draws through the direct path in one forward and
-    their average (:func:`ssp_pose.ensemble.average_draws`), for each K, against one draw."""
+    their average (:func:`ssp_pose.ensemble.average_draws`), for each K, against one draw (the
+    network and the average; drawing K point sets from a mask, which ``predict`` also does, is
+    left out)."""
     from ssp_pose.ensemble import average_draws
 
     torch.manual_seed(0)
     predictor = Predictor(SSPPose(cfg), cfg)
     row = {"config": cfg.name, "ms": {}}
+    n = cfg.model.n_points
+    cloud, _ = object_clouds(1, 4 * n)  # one object's pixels; each draw takes n of them
+    rng = np.random.default_rng(0)
     for k in sorted({1, *ks}):
-        pts, _ = object_clouds(k, cfg.model.n_points)  # k different clouds stand in for k draws
-        ids = np.ones(k, dtype=np.int64) * 6  # one mug's draws
+        pts = np.stack([cloud[0, rng.choice(4 * n, n, replace=False)] for _ in range(k)])
+        ids = np.ones(k, dtype=np.int64)  # one object's draws (the clouds' first class)
 
         def call(pts=pts, ids=ids, k=k):
             return average_draws(predictor.predict_points(pts, ids), ids[:1], k)

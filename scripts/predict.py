@@ -332,6 +332,8 @@ def build_outputs(rgb, K, preds: list[dict], ids: list[int], sources: list[str],
 def predict(args) -> Path:
     from ssp_pose.infer import SHIPPED_CHECKPOINT, Predictor
 
+    if args.resamples < 1:
+        raise ValueError(f"--resamples must be at least 1, got {args.resamples}")
     out = Path(args.out)
     rgb = read_rgb(Path(args.rgb))
     depth = read_depth_mm(Path(args.depth))
@@ -350,8 +352,6 @@ def predict(args) -> Path:
     class_ids = parse_classes(args.classes, len(ids), ids)
     prepare_output_dir(out, "--out")
     checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
-    if args.resamples < 1:
-        raise ValueError(f"--resamples must be at least 1, got {args.resamples}")
     predictor = Predictor.from_checkpoint(checkpoint, device=args.device, seed=args.seed,
                                           num_threads=args.threads, rotation_search=args.rotation_search,
                                           resamples=args.resamples)

@@ -16,8 +16,10 @@ K = 1 is the plain prediction), runs all of them in one batched forward, and
    are kept: a draw that turned a bottle over or a laptop about is left out, not averaged in;
 3. the rotation is the chordal L2 mean of the kept rotations (``scipy``'s ``Rotation.mean``), for
    the symmetric categories the medoid turned (minimally) onto the normalised mean of the kept y
-   axes; ``t``, ``size`` and every other floating output the mean over the kept draws; other
-   outputs (the no-Direct path's ``success``) the medoid's.
+   axes; ``t``, ``size`` and every other floating output the mean over the kept draws (on the
+   no-Direct path ``size`` is then ``scale * nocs_size`` of the means, as the model defines it);
+   boolean outputs (the no-Direct path's ``success``) true only if true for every kept draw.
+   A draw with a non-finite rotation keeps the medoid alone (the plain path's NaN passes through).
 
 The inlier angle (15°) was set on the first try, not tuned; the robust mean and the plain mean of
 all draws scored alike (README).
@@ -46,6 +48,8 @@ def draw_distances(R: np.ndarray, rotational: bool) -> np.ndarray:
 
 
 def _mean_rotation(R: np.ndarray, medoid: int, rotational: bool) -> np.ndarray:
+    if len(R) == 1:
+        return R[0]
     if not rotational:
         return Rotation.from_matrix(R).mean().as_matrix()
     y = R[:, :, 1].mean(axis=0)
@@ -83,12 +87,17 @@ def average_draws(out: dict[str, np.ndarray], class_ids, k: int,
         dist = draw_distances(R, rotational)
         medoid = int(np.argmin(dist.sum(axis=1)))
         keep = dist[medoid] <= inlier_deg
-        kept_medoid = int(np.flatnonzero(np.flatnonzero(keep) == medoid)[0])
+        keep[medoid] = True  # also when its own distance is NaN
+        kept_medoid = int(keep[:medoid].sum())
         for key, value in rows.items():
             if key == "R":
                 result[key][i] = _mean_rotation(R[keep], kept_medoid, rotational)
             elif np.issubdtype(value.dtype, np.floating):
                 result[key][i] = value[i][keep].mean(axis=0)
+            elif value.dtype == bool:
+                result[key][i] = value[i][keep].all(axis=0)
             else:
                 result[key][i] = value[i][medoid]
+    if {"size", "scale", "nocs_size"} <= set(result):  # the no-Direct path: size = scale x NOCS size
+        result["size"] = result["scale"][:, None] * result["nocs_size"]
     return result

@@ -80,6 +80,11 @@ def test_rotation_search_reaches_the_config(tmp_path):
     assert _rollout_module().parse_args(["--policy", "gt", "--out", str(tmp_path / "p")]).rotation_search is False
     cfg = _rollout_module().parse_args(["--policy", "ssp", "--resamples", "4", "--out", str(tmp_path / "q")])
     assert cfg.resamples == 4 and cfg.rotation_search is False
+    policy = benchmark.build_policy(cfg, {})  # the shipped checkpoint's predictor gets the draws
+    try:
+        assert policy.predictor.resamples == 4 and policy.predictor.rotation_search is False
+    finally:
+        policy.close()
     assert _rollout_module().parse_args(["--policy", "ssp", "--out", str(tmp_path / "r")]).resamples == 1
 
 

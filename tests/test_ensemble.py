@@ -77,3 +77,23 @@ def test_bad_shapes_name_the_output():
         average_draws({"R": np.stack([np.eye(3)] * 4), "t": np.zeros((3, 3))}, [MUG, MUG], 2)
     with pytest.raises(ValueError, match="k"):
         average_draws({"R": np.stack([np.eye(3)] * 2)}, [MUG], 0)
+
+
+def test_a_non_finite_draw_passes_through_and_flags_need_every_kept_draw():
+    nan = np.full((3, 3), np.nan)
+    got = average_draws(_draws([nan, nan]), [MUG], 2)  # the plain path's NaN pose, not a crash
+    assert np.isnan(got["R"][0]).all()
+    out = _draws([_rot("y", 0), _rot("y", 2), _rot("y", 4)])  # the last draw's success is False
+    assert not average_draws(out, [MUG], 3)["success"][0]
+    out["success"][:] = True
+    assert average_draws(out, [MUG], 3)["success"][0]
+
+
+def test_the_nocs_path_keeps_size_equal_to_scale_times_nocs_size():
+    out = _draws([_rot("y", 0), _rot("y", 3), _rot("y", 5)])
+    out["scale"] = np.array([1.0, 2.0, 3.0])
+    out["nocs_size"] = np.array([[1.0, 1, 1], [2, 2, 2], [3, 3, 3]])
+    out["size"] = out["scale"][:, None] * out["nocs_size"]
+    got = average_draws(out, [MUG], 3)
+    np.testing.assert_allclose(got["size"][0], got["scale"][0] * got["nocs_size"][0])
+    assert got["scale"][0] == pytest.approx(2.0)

@@ -193,6 +193,11 @@ def test_resamples_are_recorded(data, checkpoint, tmp_path):
                              "--limit", "1", "--overlays", "0", "--resamples", "2"]) == 0
     doc = json.loads((out / "metrics.json").read_text())
     assert doc["resamples"] == 2 and doc["rotation_search"] is False
+    one = tmp_path / "r1"
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(one),
+                             "--limit", "1", "--overlays", "0"]) == 0
+    (two_res,), (one_res,) = load_results(out / "results"), load_results(one / "results")
+    assert not np.allclose(two_res["pred_RTs"], one_res["pred_RTs"], atol=1e-7)  # the draws reach the predictor
     assert eval_script.main(["--results", str(out / "results"), "--out", str(tmp_path / "scored"),
                              "--resamples", "2"]) == 2  # draws need the network, not pickles
     assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(tmp_path / "z"),

@@ -383,15 +383,22 @@ def test_resamples_average_the_draws_of_one_forward(data, tiny, monkeypatch):
     again = predictor.predict(rgb, depth, masks, ids, K)
     for a, b in zip(three, again):
         np.testing.assert_array_equal(a["R"], b["R"])  # deterministic
+    for k in (0, len(masks) - 1):  # an instance's draws do not depend on the other instances
+        single = predictor.predict(rgb, depth, masks[k:k + 1], ids[k:k + 1], K)[0]
+        for key in ("R", "t", "size"):
+            np.testing.assert_allclose(single[key], three[k][key], atol=1e-5)
 
 
 def test_resamples_on_the_nocs_path_and_bad_values(data, tiny, tiny_nocs_path):
     model, cfg = tiny_nocs_path
     rgb, depth, masks, ids, _, _ = load_frame(data)
+    plain = Predictor.from_model(model, cfg).predict(rgb, depth, masks, ids, K)
     out = Predictor.from_model(model, cfg, resamples=2).predict(rgb, depth, masks, ids, K)
-    for r in out:
+    for r, p in zip(out, plain):
         check_rotation(r["R"])
         assert {"scale", "nocs_size", "success"} <= set(r) and np.all(r["size"] > 0)
+        np.testing.assert_allclose(r["size"], r["nocs_size"] * r["scale"], rtol=1e-9)
+    assert any(not np.allclose(r["t"], p["t"], atol=1e-7) for r, p in zip(out, plain))
     for bad in (0, -1, True, 2.0, "4"):
         with pytest.raises(ValueError, match="resamples"):
             Predictor.from_model(*tiny, resamples=bad)

@@ -185,9 +185,9 @@ def test_inference_options_reach_the_predictor_and_poses_json(default_run, tmp_p
     _, doc = default_run
     assert doc["rotation_search"] is False and doc["resamples"] == 1
     out = tmp_path / "r3"
-    assert run_predict(out, **{"--resamples": 3, "--rotation-search": []}) == 0
+    assert run_predict(out, **{"--resamples": 3}) == 0
     doc3 = json.loads((out / "poses.json").read_text())
-    assert doc3["rotation_search"] is True and doc3["resamples"] == 3
+    assert doc3["rotation_search"] is False and doc3["resamples"] == 3
     moved = [not np.allclose(a["T_cam_obj"], b["T_cam_obj"], atol=1e-6)
              for a, b in zip(doc["instances"], doc3["instances"])]
     assert any(moved)  # three draws averaged are not the single draw
@@ -195,3 +195,6 @@ def test_inference_options_reach_the_predictor_and_poses_json(default_run, tmp_p
         R = np.array(rec["R"])
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
     assert run_predict(tmp_path / "bad", **{"--resamples": 0}) == 2
+    assert not (tmp_path / "bad").exists()  # refused before anything is read or written
+    assert run_predict(tmp_path / "rs", **{"--rotation-search": []}) == 0
+    assert json.loads((tmp_path / "rs" / "poses.json").read_text())["rotation_search"] is True
