@@ -11,7 +11,8 @@ DIR is our generator's output or an SPD-prepared CAMERA25 root (its CAMERA/train
 the first at --ratio (default 3:1). train.batch_size is the global batch; with torchrun each
 process takes batch_size / W of it. RUN_DIR gets config.yaml, run.json, log.csv, last.pt (resume
 checkpoint) and final.pt ({"config", "model", "step", "total_steps"}); with --val-data also the
-validation metrics in log.csv and curves.png (loss and metrics against steps).
+validation metrics in log.csv and curves.png (loss and metrics against steps); with --ema DECAY
+also final_ema.pt, the moving average of the weights (validated beside the model: ema_val_*).
 
 Example (the shipped model's recipe, warm start from the shipped weights):
 
@@ -75,6 +76,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--val-frames", type=int, default=60, help="first frames of the split to use")
     ap.add_argument("--val-every", type=int, default=None,
                     help="steps between validations (default: every checkpoint)")
+    ap.add_argument("--ema", type=float, default=0.0, metavar="DECAY",
+                    help="also keep an exponential moving average of the weights (e.g. 0.998; ours, not "
+                         "the paper's): RUN_DIR/final_ema.pt, validated beside the model (default 0 = off)")
     return ap
 
 
@@ -98,7 +102,7 @@ def main(argv=None) -> int:
             topple_deg=args.topple_deg,
             mask_mode=args.mask_mode, depth=args.depth, prior=args.prior, progress=not args.no_progress,
             sync_bn=args.sync_bn, val_data=args.val_data, val_split=args.val_split,
-            val_frames=args.val_frames, val_every=args.val_every)
+            val_frames=args.val_frames, val_every=args.val_every, ema=args.ema)
         train(cfg, options)
     except ValueError as e:
         return fail(e)

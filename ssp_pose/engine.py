@@ -43,6 +43,19 @@ def build_optimizer(model: torch.nn.Module, train_cfg: TrainConfig) -> torch.opt
     return torch.optim.AdamW(params, lr=train_cfg.lr, weight_decay=train_cfg.weight_decay)
 
 
+def build_ema(model: torch.nn.Module, decay: float) -> torch.optim.swa_utils.AveragedModel:
+    """An exponential moving average of ``model``'s weights *and* buffers (batch-norm statistics):
+    ``torch.optim.swa_utils.AveragedModel`` with ``get_ema_multi_avg_fn(decay)``. Its first update
+    copies the model; each later one moves every floating-point tensor ``1 - decay`` of the way to
+    the model's (a horizon of about ``1 / (1 - decay)`` steps). Not in the paper, nor in GPV-Pose or
+    RBP-Pose: an option of ours (``--ema``)."""
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    if not 0 < decay < 1:
+        raise ValueError(f"--ema: expected a decay in (0, 1), got {decay!r}")
+    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+
+
 def learning_rate(train_cfg: TrainConfig, step: int) -> float:
     """Learning rate of optimiser step ``step`` (0-based): ``lr * lr_factor(step)``."""
     return train_cfg.lr * train_cfg.lr_factor(step)

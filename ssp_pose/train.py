@@ -34,7 +34,7 @@ Run folder ``RUN_DIR``: ``config.yaml`` (the :class:`~ssp_pose.config.Config`), 
 data options), ``log.csv`` (every loss term, the learning rate, the gradient norm and the
 validation metrics), ``curves.png`` (loss and validation curves), ``last.pt`` (resume checkpoint,
 written atomically), ``final.pt`` (``{"config", "model", "step", "total_steps"}``, read by the
-inference loader), ``tb/`` (TensorBoard, when installed).
+inference loader), with ``--ema`` also ``final_ema.pt`` (the same, the averaged weights), ``tb/`` (TensorBoard, when installed).
 
 The code is split as torchvision's detection references: this module orchestrates (options,
 data, restore, DDP, checkpoints, signals); :mod:`ssp_pose.engine` holds the loop body (optimiser,
@@ -65,8 +65,8 @@ from simdata.utils.atomic import atomic_write_text
 from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_diff, init_weights,
                                  load_resume, rng_state, set_rng_state)
 from ssp_pose.config import Config, load_config, parse_ratio
-from ssp_pose.engine import (EpochBatchSampler, build_optimizer, epoch_loader, learning_rate,
-                             to_device, train_step)
+from ssp_pose.engine import (EpochBatchSampler, build_ema, build_optimizer, epoch_loader,
+                             learning_rate, to_device, train_step)
 from ssp_pose.evaluate import SUPPORT_MIN_OBJECTS, TOPPLED_DEG, frame_tilts
 from ssp_pose.model import SSPPose
 from ssp_pose.train_log import CsvLog, RunningMean, plot_curves, tensorboard_writer
@@ -127,6 +127,10 @@ class TrainOptions:
         val_data: root of the validation subset (its ``val_split``), None = no validation.
         val_split, val_frames: the split and how many of its first frames to use.
         val_every: steps between validations (and at the last step); None = every checkpoint.
+        ema: decay of an exponential moving average of the weights and batch-norm statistics
+            (:func:`ssp_pose.engine.build_ema`; an option of ours, not the paper's), kept beside the
+            trained model: ``last.pt`` carries it, ``final_ema.pt`` is written next to ``final.pt``
+            and the validation scores it too (``ema_val_*`` columns); 0 = off.
     """
 
     data: Sequence[str | os.PathLike]
@@ -154,6 +158,7 @@ class TrainOptions:
     val_split: str = "val"
     val_frames: int = 60
     val_every: int | None = None
+    ema: float = 0.0
 
     def __post_init__(self):
         if isinstance(self.data, (str, os.PathLike)):
@@ -217,6 +222,9 @@ class TrainOptions:
         if self.val_every is not None and (isinstance(self.val_every, bool) or not isinstance(self.val_every, int)
                                            or self.val_every < 1):
             raise ValueError(f"--val-every: expected a positive integer, got {self.val_every!r}")
+        if isinstance(self.ema, bool) or not isinstance(self.ema, (int, float)) or not (
+                self.ema == 0 or 0 < self.ema < 1):
+            raise ValueError(f"--ema: expected 0 (off) or a decay in (0, 1), got {self.ema!r}")
 
     @property
     def sources(self) -> list[str]:
@@ -235,6 +243,8 @@ class TrainOptions:
             d["rotation_deg"] = float(self.rotation_deg)
         if self.topple_weight != 1:  # absent when off: older runs resume as before
             d["topple_weight"], d["topple_deg"] = float(self.topple_weight), float(self.topple_deg)
+        if self.ema:  # absent when off: older runs resume as before
+            d["ema"] = float(self.ema)
         return d
 
 
@@ -346,8 +356,9 @@ def _checked_run_dir(options: TrainOptions) -> tuple[Path, Path, Path]:
 
 
 def _restore(cfg: Config, options: TrainOptions, last_path: Path, model, optimizer, dd: _Dist,
-             device) -> int:
-    """Load ``last.pt`` into model and optimiser (and this process's RNG); the step reached."""
+             device, ema=None) -> int:
+    """Load ``last.pt`` into model, optimiser and weight average (and this process's RNG); the
+    step reached."""
     ckpt = load_resume(last_path, device)
     diff = config_diff(cfg.to_dict(), ckpt["config"])
     if diff:
@@ -357,6 +368,8 @@ def _restore(cfg: Config, options: TrainOptions, last_path: Path, model, optimiz
         raise ValueError(f"--resume: the data options differ from the checkpoint's ({'; '.join(diff)})")
     model.load_state_dict(ckpt["model"])
     optimizer.load_state_dict(ckpt["optimizer"])
+    if ema is not None:
+        ema.load_state_dict(ckpt["ema"])
     states = ckpt["rng"]
     if len(states) == dd.world_size:
         set_rng_state(states[dd.rank])
@@ -395,6 +408,7 @@ class _Run:
     step: int
     stop: int
     validation: Any = None
+    ema: Any = None
     log: CsvLog | None = None
     tb: Any = None
     columns: list[str] | None = None
@@ -420,7 +434,8 @@ class _Run:
                                "optimizer": self.optimizer.state_dict(), "step": self.step,
                                "epoch": self.step // spe, "batch_in_epoch": self.step % spe,
                                "total_steps": self.cfg.train.total_steps, "world_size": self.dd.world_size,
-                               "rng": states}, self.last_path)
+                               "rng": states, **({"ema": self.ema.state_dict()} if self.ema is not None else {})},
+                              self.last_path)
         self.saved_at = self.step
 
     def record(self, terms: dict, grad_norm: torch.Tensor, lr: float) -> None:
@@ -430,11 +445,13 @@ class _Run:
             if self.validation is not None:
                 from ssp_pose.validate import METRICS
                 self.columns += [f"val_{m}" for m in METRICS]
+                if self.ema is not None:
+                    self.columns += [f"ema_val_{m}" for m in METRICS]
             if self.main:
                 resume_step = self.step - 1 if self.options.resume else None
                 self.log = CsvLog(self.run_dir / "log.csv", self.columns, resume_step)
                 self.tb = tensorboard_writer(self.run_dir / "tb")
-        loss_keys = [c for c in self.columns[5:] if not c.startswith("val_")]
+        loss_keys = [c for c in self.columns[5:] if not c.startswith(("val_", "ema_val_"))]
         self.mean.add([grad_norm] + [terms[k] for k in loss_keys])
         if self.step % self.options.log_every and self.step != self.stop:
             return
@@ -449,6 +466,9 @@ class _Run:
                **self.last_terms}
         if self._validation_due():
             row.update(self.validation.evaluate(self.model, self.cfg, seed=self.cfg.train.seed))
+            if self.ema is not None:
+                row.update({f"ema_{k}": v for k, v in self.validation.evaluate(
+                    self.ema.module, self.cfg, seed=self.cfg.train.seed).items()})
             now = time.perf_counter()  # validation time is not training time
         if self.main:
             self.log.write(row)
@@ -505,7 +525,8 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
     if dd.rank == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
     model, optimizer = _build_model(cfg, options, dd, device)
-    step = _restore(cfg, options, last_path, model, optimizer, dd, device) if options.resume else 0
+    ema = build_ema(model, options.ema) if options.ema else None
+    step = _restore(cfg, options, last_path, model, optimizer, dd, device, ema) if options.resume else 0
     if options.sync_bn and use_cuda and dd.enabled:
         # The heads' norms; the encoder's two-stream norms (observed / prior) stay per process.
         for name, child in list(model.named_children()):
@@ -526,7 +547,7 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
     stop = total if options.max_steps is None else min(int(options.max_steps), total)
     ckpt_every = spe if options.ckpt_every is None else options.ckpt_every
     num_workers = tc.num_workers if options.num_workers is None else options.num_workers
-    run = _Run(cfg, options, dd, run_dir, last_path, model, optimizer, step, stop, validation,
+    run = _Run(cfg, options, dd, run_dir, last_path, model, optimizer, step, stop, validation, ema,
                saved_at=step if options.resume else -1)
     if run.main:
         _write_run_files(run, datasets, device, num_workers)
@@ -544,6 +565,8 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
             for batch in loader:
                 lr = learning_rate(tc, run.step)
                 terms, grad_norm = train_step(net, model, to_device(batch, device), cfg, optimizer, lr, run.step)
+                if ema is not None:
+                    ema.update_parameters(model)
                 run.step += 1
                 run.record(terms, grad_norm, lr)
                 if bar is not None:
@@ -566,6 +589,10 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
         if run.main:
             atomic_torch_save({"config": cfg.to_dict(), "model": model.state_dict(), "step": run.step,
                                "total_steps": total}, final_path)
+            if ema is not None:
+                atomic_torch_save({"config": cfg.to_dict(), "model": ema.module.state_dict(), "step": run.step,
+                                   "total_steps": total, "ema": float(options.ema)},
+                                  run_dir / "final_ema.pt")
             if bar is not None:
                 bar.close()
                 bar = None

@@ -114,7 +114,10 @@ def plot_curves(log_csv: Path, out_png: Path, title: str = "") -> Path | None:
     for k in VAL_METRICS:
         pts = [(s, v) for s, v in zip(steps, cols.get(k, [])) if not math.isnan(v)]
         if pts:
-            ax_v.plot(*zip(*pts), marker="o", ms=3, label=k[4:])
+            line, = ax_v.plot(*zip(*pts), marker="o", ms=3, label=k[4:])
+            ema = [(s, v) for s, v in zip(steps, cols.get(f"ema_{k}", [])) if not math.isnan(v)]
+            if ema:  # --ema: the averaged weights, dashed in the same colour
+                ax_v.plot(*zip(*ema), ls="--", marker="x", ms=3, color=line.get_color(), label=f"{k[4:]} (EMA)")
     ax_v.set_xlabel("step")
     ax_v.set_ylabel("%")
     ax_v.set_title("validation subset (NOCS protocol, mean over classes)")

@@ -47,15 +47,19 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-@pytest.fixture(scope="module")
-def data_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("frames")
+def generate_frames(root: Path, split: str, scenes: int, frames: int, seed: int) -> Path:
+    """The real generator's 160 x 120 frames of one split into ``root/data``."""
     cfg = root / "gen.yaml"
     cfg.write_text("scene: {image_width: 160, image_height: 120, intrinsics: [144.375, 144.375, 79.5, 59.5]}\n")
     subprocess.run([sys.executable, str(REPO / "scripts" / "generate_scenes.py"), "--out", str(root / "data"),
-                    "--num-scenes", "2", "--frames-per-scene", "3", "--seed", "0", "--split", "train",
-                    "--config", str(cfg), "--quiet"], check=True, capture_output=True)
+                    "--num-scenes", str(scenes), "--frames-per-scene", str(frames), "--seed", str(seed),
+                    "--split", split, "--config", str(cfg), "--quiet"], check=True, capture_output=True)
     return root / "data"
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory) -> Path:
+    return generate_frames(tmp_path_factory.mktemp("frames"), "train", scenes=2, frames=3, seed=0)
 
 
 def cli(*args) -> int:
@@ -68,7 +72,7 @@ def sets(*overrides) -> list[str]:
 
 def read_log(run: Path) -> list[dict[str, float]]:
     with open(run / "log.csv", newline="") as f:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+        return [{k: float(v) if v != "" else math.nan for k, v in row.items()} for row in csv.DictReader(f)]
 
 
 def rotation_errors_deg(R_pred: np.ndarray, R_gt: np.ndarray, rotational: np.ndarray) -> np.ndarray:
@@ -629,3 +633,53 @@ def test_refit_axis_head_changes_only_the_r_y_branchs_global_layers(straight_run
             argv = argv[:-2]
         assert refit.main(argv + extra) == 2
         assert want in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def val_root(tmp_path_factory) -> Path:
+    """A 2-frame validation split (its own root, unseen seed) for the scores during training."""
+    return generate_frames(tmp_path_factory.mktemp("val_frames"), "val", scenes=1, frames=2, seed=7)
+
+
+def test_validation_and_weight_average_in_the_run_folder(data_root, val_root, tmp_path, capsys):
+    """--val-data scores the model (and with --ema the average) every --val-every steps into
+    log.csv and curves.png; --ema writes final_ema.pt, the average of the steps' weights and
+    batch-norm statistics (first copy, then lerp by 1 - decay), and resumes bit-identically."""
+    args = ["--config", TINY, "--data", data_root, "--no-progress", "--log-every", 1,
+            *sets("train.steps_per_epoch=2", "train.epochs=2")]
+    val = ["--val-data", val_root, "--val-frames", 2, "--val-every", 2]
+    run = tmp_path / "ema"
+    assert cli(*args, *val, "--ema", 0.75, "--out", run, "--max-steps", 2) == 0
+    log = read_log(run)
+    assert [r["step"] for r in log] == [1, 2]
+    for m in ("IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg5cm"):
+        assert math.isnan(log[0][f"val_{m}"]) and math.isnan(log[0][f"ema_val_{m}"])  # step 1: not due
+        assert 0 <= log[1][f"val_{m}"] <= 100 and 0 <= log[1][f"ema_val_{m}"] <= 100
+    assert (run / "curves.png").stat().st_size > 0
+    assert json.loads((run / "run.json").read_text())["ema"] == 0.75
+
+    one = tmp_path / "one"  # the same stream without the average: its first step's weights
+    assert cli(*args, "--out", one, "--max-steps", 1) == 0
+    w1 = torch.load(one / "final.pt", weights_only=True)["model"]
+    w2 = torch.load(run / "final.pt", weights_only=True)["model"]
+    ema = torch.load(run / "final_ema.pt", weights_only=True)
+    assert ema["step"] == 2 and ema["ema"] == 0.75 and ema["model"].keys() == w2.keys()
+    moved = 0
+    for k, v in ema["model"].items():
+        if v.is_floating_point():
+            torch.testing.assert_close(v, w1[k] + 0.25 * (w2[k] - w1[k]), rtol=1e-5, atol=1e-6, msg=k)
+            moved += int(not torch.equal(w1[k], w2[k]))
+    assert moved > 10  # weights and running statistics both changed between the two steps
+    assert any("running_mean" in k and not torch.equal(w1[k], w2[k]) for k in w2)
+
+    resumed = tmp_path / "resumed"
+    assert cli(*args, "--ema", 0.75, "--out", resumed, "--max-steps", 1) == 0
+    assert cli(*args, "--ema", 0.75, "--out", resumed, "--max-steps", 2, "--resume") == 0
+    again = torch.load(resumed / "final_ema.pt", weights_only=True)["model"]
+    assert all(torch.equal(again[k], ema["model"][k]) for k in again)
+    capsys.readouterr()
+    assert cli(*args, "--ema", 0.5, "--out", resumed, "--max-steps", 3, "--resume") == 2
+    assert "ema" in capsys.readouterr().err
+    for bad in ("1", "-0.1", "1.5"):
+        assert cli(*args, "--ema", bad, "--out", tmp_path / f"bad{bad}") == 2
+        assert "--ema" in capsys.readouterr().err
