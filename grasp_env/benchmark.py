@@ -64,6 +64,8 @@ class RolloutConfig:
     rotation_search: bool = False
     #: ssp policy: point draws per instance the predictor averages (ssp_pose.ensemble)
     resamples: int = 1
+    #: the env's target_in_view: targets never cut off by the image border
+    target_in_view: bool = False
 
 
 # ---- pose errors and intervals ------------------------------------------------------------------
@@ -127,7 +129,7 @@ def make_env(cfg: RolloutConfig, category: str):
     # pybullet's view of failures needs visual meshes (never freed by pybullet): only when asked
     return gym.make(ENV_ID, categories=(category,), num_objects=cfg.num_objects, image_width=cfg.image_width,
                     image_height=cfg.image_height, render_mode="rgb_array" if cfg.failure_images > 0 else None,
-                    depth_noise=cfg.depth_noise)
+                    depth_noise=cfg.depth_noise, target_in_view=cfg.target_in_view)
 
 
 def build_policy(cfg: RolloutConfig, policy_kwargs: dict):

@@ -66,6 +66,12 @@ WORKSPACE_LOW = np.array([-0.45, -0.45, -0.02])
 WORKSPACE_HIGH = np.array([0.45, 0.45, 0.6])
 
 
+def _touches_border(instance: np.ndarray, instance_id: int) -> bool:
+    """Whether the pixels of ``instance_id`` in the instance image reach its outermost rows or columns."""
+    m = instance == instance_id
+    return bool(m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any())
+
+
 class CategoryGraspEnv(gym.Env):
     """Grasp a target object of a NOCS category with a Panda (see the module docstring).
 
@@ -92,6 +98,11 @@ class CategoryGraspEnv(gym.Env):
         min_target_fraction: the target covers at least this fraction of the image (0.2 % is
             614 pixels at 640 x 480): the camera is resampled, and the target drawn among the
             objects it sees, until one does (10 tries; then the most visible object).
+        target_in_view: also require the target's mask not to touch the image border (no part
+            of it cut off by the frame), as a robot that turns its camera toward the object it is
+            about to grasp sees it; the camera is resampled until one does (the default's 10
+            tries, then 20 aimed at a random candidate; then the default rule's first choice). Off by default: a large laptop framed with the
+            others is then often cut off, and its pose is estimated from part of it.
         graspable_targets: offer only targets on which :class:`grasp_env.planner.GraspPlanner`
             finds a feasible grasp from the true pose (reachable, fits the hand, no collision);
             a scene without one is resampled (5 tries). Objects that settled where no grasp of
@@ -142,6 +153,7 @@ class CategoryGraspEnv(gym.Env):
         meshes: str | None = None,
         mix: str | None = None,
         depth_noise: bool = True,
+        target_in_view: bool = False,
     ):
         super().__init__()
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -158,6 +170,7 @@ class CategoryGraspEnv(gym.Env):
         if not 0.0 <= min_target_fraction < 1.0:
             raise ValueError(f"min_target_fraction must be in [0, 1), got {min_target_fraction!r}")
         self.depth_noise = check_bool(depth_noise, "depth_noise")
+        self.target_in_view = check_bool(target_in_view, "target_in_view")
         self.render_mode = render_mode
         self.min_target_pixels = int(np.ceil(min_target_fraction * image_width * image_height))
         self.control_mode = control_mode
@@ -251,19 +264,29 @@ class CategoryGraspEnv(gym.Env):
                 candidates = graspable or candidates
                 break
         chosen, fallback = None, None  # fallback: (pixels, camera, frame, target) of the most visible
-        for _ in range(10):
-            camera = self._sample_camera(rng)
+        partial = None  # target_in_view: the first choice the default rule would have made
+        for attempt in range(30 if self.target_in_view else 10):
+            # target_in_view, after the default's 10 tries: aim at one of the candidates instead
+            aim = candidates[int(rng.integers(len(candidates)))] if attempt >= 10 else None
+            camera = self._sample_camera(rng, aim)
             if not any(self._may_see(camera, o) for o in candidates):
                 continue  # no candidate can cover min_target_pixels from here: skip the render
             frame = self._render(camera)
             pixels = np.bincount(frame.instance.ravel(), minlength=256)
             seen = [o for o in candidates if pixels[o.instance_id] >= self.min_target_pixels]
+            if seen and self.target_in_view:
+                whole = [o for o in seen if not _touches_border(frame.instance, o.instance_id)]
+                if not whole:
+                    partial = partial or (camera, frame, seen[int(rng.integers(len(seen)))])
+                    continue
+                seen = whole
             if seen:
                 chosen = (camera, frame, seen[int(rng.integers(len(seen)))])
                 break
             most = max(candidates, key=lambda o: pixels[o.instance_id])
             if fallback is None or pixels[most.instance_id] > fallback[0]:
                 fallback = (pixels[most.instance_id], camera, frame, most)
+        chosen = chosen or partial
         if chosen is None and fallback is None:  # every camera hopeless: the last one, as it is
             frame = self._render(camera)
             pixels = np.bincount(frame.instance.ravel(), minlength=256)
@@ -418,9 +441,14 @@ class CategoryGraspEnv(gym.Env):
         hi = np.clip(uv.max(0), 0, [self.width, self.height])
         return float(np.prod(hi - lo)) >= self.min_target_pixels
 
-    def _sample_camera(self, rng: np.random.Generator) -> np.ndarray:
-        lo, hi = self._scene.objects_bounds()
-        return sample_hemisphere_pose(rng, (lo + hi) / 2, self.camera_distance_m, self.camera_elevation_deg,
+    def _sample_camera(self, rng: np.random.Generator, aim: SceneObject | None = None) -> np.ndarray:
+        """A camera looking at the objects' centre, or at object ``aim``'s."""
+        if aim is None:
+            lo, hi = self._scene.objects_bounds()
+            centre = (lo + hi) / 2
+        else:
+            centre = self._pose(self._bodies[aim.instance_id])[:3, 3]
+        return sample_hemisphere_pose(rng, centre, self.camera_distance_m, self.camera_elevation_deg,
                                       self.camera_azimuth_deg, min_target_z_m=0.0)
 
     # ---------------------------------------------------------------------------------------

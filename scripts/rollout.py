@@ -10,6 +10,7 @@
     python scripts/rollout.py --policy noisy --noise-rot 10 --noise-trans 1 --episodes 10 --out out/n
     python scripts/rollout.py --policy noisy --sweep --noise-axis z --episodes 20 --out out/sweep
     python scripts/rollout.py --policy ssp --depth exact --episodes 24 --out out/grasp_ssp_exact    # exact depth
+    python scripts/rollout.py --policy ssp --target-in-view --episodes 24 --out out/grasp_ssp_view  # targets never cut off
 
 ``--episodes`` episodes per category (episode i of a category uses seed S + i, so every policy sees
 the same scenes; results are identical for any ``--workers``). ``--masks segment`` takes the
@@ -20,7 +21,9 @@ verdicts, median pose errors, the median episode time, the config), ``OUT/episod
 ``OUT/failures.md``, up to ``--failure-images`` pictures a category of failed grasps in
 ``OUT/failures/``, and a plot (``OUT/success.png``, or ``OUT/sweep.png`` with ``--sweep``). Nothing
 is written until every episode has run. ``--depth exact`` gives the policies the exact rendered depth
-instead of the sensor-like depth (the default). The logic lives in :mod:`grasp_env.benchmark`.
+instead of the sensor-like depth (the default). ``--target-in-view`` draws each episode's camera until
+the target is not cut off by the image border (the env's ``target_in_view``; other scenes and cameras
+than the default's where the first camera cut it off). The logic lives in :mod:`grasp_env.benchmark`.
 """
 from __future__ import annotations
 
@@ -115,6 +118,9 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
     ap.add_argument("--depth", default="sensor", choices=("sensor", "exact"),
                     help="the camera's depth: as an RGB-D sensor measures it (simdata.noise, the noise "
                          "of the training data; default) or the exact rendered depth")
+    ap.add_argument("--target-in-view", action="store_true",
+                    help="resample the camera until the target is not cut off by the image border "
+                         "(the env's target_in_view; default: as the camera frames the scene)")
     a = ap.parse_args(argv)
     cats = tuple(c for c in a.categories.split(",") if c)
     if not cats:
@@ -171,7 +177,7 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
         a.policy, a.episodes, a.seed, a.out, cats, a.checkpoint, a.noise_rot, a.noise_trans, a.noise_size, a.sweep,
         (lo, hi), w, h, a.device, a.refine, a.masks, a.workers, a.failure_images,
         a.noise_axis if a.policy == "noisy" else "random", sweep_pts[0], sweep_pts[1], a.depth == "sensor",
-        a.rotation_search, a.resamples)
+        a.rotation_search, a.resamples, a.target_in_view)
 
 
 def _check_policy(cfg: benchmark.RolloutConfig) -> None:
@@ -210,7 +216,8 @@ def main(argv=None) -> dict:
         benchmark.plot_success(summary, out / "success.png", f"policy {cfg.policy}, masks {cfg.masks}" +
                                (f", refine {cfg.refine}" if cfg.refine != "none" else "") +
                                (", rotation search" if cfg.rotation_search else "") +
-                               (f", {cfg.resamples} point draws" if cfg.resamples > 1 else ""))
+                               (f", {cfg.resamples} point draws" if cfg.resamples > 1 else "") +
+                               (", target in view" if cfg.target_in_view else ""))
     atomic_write_json(out / "summary.json", summary, indent=2)
     print(json.dumps({k: summary[k] for k in ("success_rate", "ci95", "failure_reasons", "median_episode_s")}))
     for c, s in summary["per_category"].items():

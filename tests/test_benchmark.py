@@ -88,6 +88,18 @@ def test_rotation_search_reaches_the_config(tmp_path):
     assert _rollout_module().parse_args(["--policy", "ssp", "--out", str(tmp_path / "r")]).resamples == 1
 
 
+def test_target_in_view_reaches_the_environment(tmp_path):
+    cfg = _rollout_module().parse_args(["--policy", "gt", "--target-in-view", "--out", str(tmp_path / "v")])
+    assert cfg.target_in_view is True
+    assert _rollout_module().parse_args(["--policy", "gt", "--out", str(tmp_path / "w")]).target_in_view is False
+    env = benchmark.make_env(__import__("dataclasses").replace(cfg, image_width=64, image_height=48,
+                                                               failure_images=0), "laptop")
+    try:
+        assert env.unwrapped.target_in_view is True
+    finally:
+        env.close()
+
+
 @pytest.mark.parametrize("args, needle", [
     (["--policy", "teleport"], "--policy"),
     (["--policy", "gt", "--episodes", "0"], "--episodes"),

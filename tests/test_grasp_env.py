@@ -289,6 +289,32 @@ def test_the_target_is_always_visible():
         grasp_env.env.CategoryGraspEnv(min_target_fraction=1.5)
 
 
+def test_target_in_view_keeps_the_target_inside_the_image():
+    """Laptops framed with the other objects are often cut off by the image border; with
+    target_in_view the camera is resampled (then aimed at the candidates) until the target is
+    whole, and an episode whose first camera already saw it whole is the default's own."""
+    from grasp_env.env import _touches_border
+
+    kw = dict(categories=("laptop",), num_objects=(1, 3), **SMALL)
+    runs = {}
+    for tv in (False, True):
+        e = gym.make(grasp_env.ENV_ID, target_in_view=tv, **kw)
+        try:
+            runs[tv] = [e.reset(seed=s)[0] for s in range(6)]
+        finally:
+            e.close()
+    cut = [_touches_border(o["mask"], o["target_id"]) for o in runs[False]]
+    assert sum(cut) >= 2, cut  # the default cuts laptops off (4 of these 6 seeds)
+    for s, (a, b) in enumerate(zip(runs[False], runs[True])):
+        assert not _touches_border(b["mask"], b["target_id"]), s
+        if not cut[s]:
+            assert np.array_equal(a["camera_pose"], b["camera_pose"]) and np.array_equal(a["depth_mm"], b["depth_mm"]), s
+    assert _touches_border(np.pad(np.ones((2, 2), np.uint8), ((0, 3), (4, 0))), 1)
+    assert not _touches_border(np.pad(np.ones((2, 2), np.uint8), 1), 1)
+    with pytest.raises(ValueError, match="target_in_view"):
+        gym.make(grasp_env.ENV_ID, target_in_view="yes", **SMALL)
+
+
 def test_env_draws_objects_from_a_mesh_folder(tmp_path):
     """gymnasium.make(..., meshes=DIR): the objects are the folder's meshes (trimesh primitives
     here), placed, seen and grasped like procedural ones."""
