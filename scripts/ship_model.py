@@ -214,6 +214,9 @@ def main(argv=None) -> None:
         f"- parameters: {n_params / 1e6:.2f} M, stored in fp16 ({(out / f'{args.name}.pt').stat().st_size / 1e6:.1f} MB)",
         f"- config: {json.dumps(cfg['model'])}",
     ]
+    if ckpt.get("ema"):
+        lines.append(f"- weights: the last stage's exponential moving average (decay {ckpt['ema']:g}) of its weights "
+                     "and batch-norm statistics (`scripts/train.py --ema`, `final_ema.pt`)")
     bn = ckpt.get("bn_calibration")
     if bn:
         lines.append(f"- batch-norm statistics: re-estimated after training on {bn['samples']} unaugmented "

@@ -683,3 +683,12 @@ def test_validation_and_weight_average_in_the_run_folder(data_root, val_root, tm
     for bad in ("1", "-0.1", "1.5"):
         assert cli(*args, "--ema", bad, "--out", tmp_path / f"bad{bad}") == 2
         assert "--ema" in capsys.readouterr().err
+
+    ev, ship = tmp_path / "eval", tmp_path / "ship"  # the average shipped: the card says so
+    subprocess.run([sys.executable, str(REPO / "scripts" / "eval.py"), "--checkpoint", str(run / "final_ema.pt"),
+                    "--data", str(val_root), "--split", "val", "--out", str(ev), "--overlays", "0",
+                    "--threads", "1"], check=True, capture_output=True)
+    subprocess.run([sys.executable, str(REPO / "scripts" / "ship_model.py"), "--run", str(run), "--checkpoint",
+                    str(run / "final_ema.pt"), "--data", str(data_root), "--eval", str(ev), "--out", str(ship)],
+                   check=True, capture_output=True)
+    assert "exponential moving average (decay 0.75)" in (ship / "MODEL_CARD.md").read_text()
