@@ -101,8 +101,9 @@ class CategoryGraspEnv(gym.Env):
         target_in_view: also require the target's mask not to touch the image border (no part
             of it cut off by the frame), as a robot that turns its camera toward the object it is
             about to grasp sees it; the camera is resampled until one does (the default's 10
-            tries, then 20 aimed at a random candidate; then the default rule's first choice). Off by default: a large laptop framed with the
-            others is then often cut off, and its pose is estimated from part of it.
+            tries, then 20 aimed at a random candidate; then the default rule's first choice).
+            Off by default: a large laptop framed with the others is then often cut off, and its
+            pose is estimated from part of it.
         graspable_targets: offer only targets on which :class:`grasp_env.planner.GraspPlanner`
             finds a feasible grasp from the true pose (reachable, fits the hand, no collision);
             a scene without one is resampled (5 tries). Objects that settled where no grasp of

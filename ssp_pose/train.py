@@ -34,7 +34,8 @@ Run folder ``RUN_DIR``: ``config.yaml`` (the :class:`~ssp_pose.config.Config`), 
 data options), ``log.csv`` (every loss term, the learning rate, the gradient norm and the
 validation metrics), ``curves.png`` (loss and validation curves), ``last.pt`` (resume checkpoint,
 written atomically), ``final.pt`` (``{"config", "model", "step", "total_steps"}``, read by the
-inference loader), with ``--ema`` also ``final_ema.pt`` (the same, the averaged weights), ``tb/`` (TensorBoard, when installed).
+inference loader), with ``--ema`` also ``final_ema.pt`` (the same, the averaged weights), ``tb/``
+(TensorBoard, when installed).
 
 The code is split as torchvision's detection references: this module orchestrates (options,
 data, restore, DDP, checkpoints, signals); :mod:`ssp_pose.engine` holds the loop body (optimiser,
@@ -587,11 +588,10 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
         if dd.enabled:
             _sync_and_check_replicas(model)
         if run.main:
-            atomic_torch_save({"config": cfg.to_dict(), "model": model.state_dict(), "step": run.step,
-                               "total_steps": total}, final_path)
-            if ema is not None:
-                atomic_torch_save({"config": cfg.to_dict(), "model": ema.module.state_dict(), "step": run.step,
-                                   "total_steps": total, "ema": float(options.ema)},
+            final = {"config": cfg.to_dict(), "step": run.step, "total_steps": total}
+            atomic_torch_save({**final, "model": model.state_dict()}, final_path)
+            if ema is not None:  # the same record, the averaged weights
+                atomic_torch_save({**final, "model": ema.module.state_dict(), "ema": float(options.ema)},
                                   run_dir / "final_ema.pt")
             if bar is not None:
                 bar.close()
