@@ -2,7 +2,7 @@
 """Training and inference speed of SSP-Pose (default: the full config, configs/D.yaml).
 
     python bench/train_speed.py [--config configs/D.yaml] [--data DIR] [--batch B] [--steps N]
-                                [--threads T] [--device cpu|cuda|all]
+                                [--threads T] [--device cpu|cuda|all] [--baseline DIR|REV|none]
 
 Measures, on every device asked for (CPU always; CUDA when torch.cuda.is_available()):
 
@@ -14,10 +14,13 @@ Measures, on every device asked for (CPU always; CUDA when torch.cuda.is_availab
 * inference: wall time of ``SSPPose.forward_pose`` (encoder + pose head, eval, no grad) at batch
   1 and 32, median over repeats.
 
-With ``--baseline DIR`` (a checkout of an earlier commit, e.g. ``git worktree add /tmp/base
-<commit>``) the training step is also timed with that tree's code on the same batch, the two trees
-alternating in fresh processes (``--rounds``), and the ratio of their medians is printed: the
-figure survives a machine shared with other jobs, since both sides see the same load.
+The training step is also timed with the code before issue 10 (commit ``PRE_ISSUE_COMMIT``, exported
+from this clone's git history into a temporary folder) on the same batch, the two trees alternating
+in fresh processes (``--rounds``), and the ratio of their medians is printed: the figure survives a
+machine shared with other jobs, since both sides see the same load. ``--baseline`` names another
+tree (a folder: a checkout, e.g. ``git worktree add /tmp/base <commit>``) or revision (exported the
+same way), or ``none``; when the default commit is not in the clone (a shallow clone, no git) the
+ratio is skipped with a note.
 
 Without --data a small dataset is generated into a temporary folder first (3 scenes x 2 frames,
 320 x 240). On CPU the default training batch is 8, not the config's 32 (a batch-32 step of the
@@ -27,12 +30,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import io
 import json
 import os
 import resource
 import statistics
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
@@ -48,6 +53,9 @@ from ssp_pose.losses import ssp_pose_loss  # noqa: E402
 from ssp_pose.model import SSPPose  # noqa: E402
 from ssp_pose.train import build_optimizer, load_config, subsample_prior  # noqa: E402
 from simdata.prior import load_prior  # noqa: E402
+
+#: The last commit before issue 10 (the loss fixes and the training speed-ups): the default baseline.
+PRE_ISSUE_COMMIT = "6142205dd1be7b7378516b637a107fd346283009"
 
 
 def generate(root: Path) -> None:
@@ -69,6 +77,49 @@ def to(batch: dict, device) -> dict:
 def sync(device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+
+
+def export_revision(rev: str, dest: Path, repo: Path = REPO) -> Path:
+    """The tree of git revision ``rev`` of ``repo`` written under ``dest`` (``git archive``).
+
+    Raises ValueError (with git's message) when ``repo`` is not a git clone holding ``rev``, or the
+    revision's tree is not this project's (no ``ssp_pose/model.py``)."""
+    try:
+        out = subprocess.run(["git", "-C", str(repo), "archive", "--format=tar", rev], capture_output=True)
+    except FileNotFoundError:
+        raise ValueError("git is not installed") from None
+    if out.returncode != 0:
+        msg = out.stderr.decode(errors="replace").strip().splitlines()
+        raise ValueError(f"revision {rev!r} not in {repo}: {msg[-1] if msg else 'git archive failed'}")
+    dest.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(fileobj=io.BytesIO(out.stdout)) as tar:
+        tar.extractall(dest, filter="data")
+    if not (dest / "ssp_pose" / "model.py").is_file():
+        raise ValueError(f"revision {rev!r}: not a tree of this repository (no ssp_pose/model.py)")
+    return dest
+
+
+def resolve_baseline(arg: str | None, tmp: Path) -> tuple[Path | None, str]:
+    """The baseline tree for ``--baseline`` ``arg`` and how to name it in the output.
+
+    ``None`` (the default): :data:`PRE_ISSUE_COMMIT` exported under ``tmp``, or no baseline (with
+    the reason) when this clone does not hold it; ``"none"``: no baseline; an existing folder: that
+    checkout; anything else: a git revision, exported. Raises ValueError for a folder that is not
+    a checkout of this repository or a revision that cannot be exported."""
+    if arg is not None and arg.lower() == "none":
+        return None, "--baseline none"
+    if arg is None:
+        try:
+            name = f"the code before issue 10 ({PRE_ISSUE_COMMIT[:7]})"
+            return export_revision(PRE_ISSUE_COMMIT, tmp / "baseline"), name
+        except ValueError as e:
+            return None, f"{name} is not available: {e}"
+    path = Path(arg)
+    if path.is_dir():
+        if not (path / "ssp_pose" / "model.py").is_file():
+            raise ValueError(f"--baseline {arg}: not a checkout of this repository (no ssp_pose/model.py)")
+        return path.resolve(), str(path)
+    return export_revision(arg, tmp / "baseline"), f"revision {arg}"
 
 
 def bench_train(cfg, batch: dict, device, steps: int) -> tuple[float, float]:
@@ -195,16 +246,20 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="timed forward_pose calls per batch size")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ap.add_argument("--device", default="all", choices=["cpu", "cuda", "all"])
-    ap.add_argument("--baseline", default=None, type=Path,
-                    help="checkout of an earlier commit: also time its training step, print the ratio")
+    ap.add_argument("--baseline", default=None, metavar="DIR|REV|none",
+                    help="the tree to time the training step against, printing the ratio: a checkout "
+                         f"folder, a git revision, or none (default: the commit before issue 10, "
+                         f"{PRE_ISSUE_COMMIT[:7]})")
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds with --baseline")
     args = ap.parse_args(argv)
-    if args.baseline is not None and not (args.baseline / "ssp_pose" / "model.py").is_file():
-        ap.error(f"--baseline {args.baseline}: not a checkout of this repository (no ssp_pose/model.py)")
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = load_config(args.config)
     with tempfile.TemporaryDirectory() as tmp:
+        try:
+            baseline, baseline_name = resolve_baseline(args.baseline, Path(tmp))
+        except ValueError as e:
+            ap.error(str(e))
         root = Path(args.data) if args.data else Path(tmp) / "data"
         if not args.data:
             print(f"generating a small dataset in {root} ...", flush=True)
@@ -235,11 +290,13 @@ def main(argv=None) -> int:
             sps, mem = bench_train(cfg, batch_of(ds, b), dev, steps)
             mem_name = "max allocated" if dev.type == "cuda" else "process max RSS"
             print(f"train : {sps:8.2f} samples/s  {name}, batch {b}, {steps} steps; {mem_name} {mem:.2f} GiB")
-            if args.baseline is not None and dev.type == "cpu":
-                cur, base = bench_against_baseline(cfg, batch_of(ds, b), args.baseline.resolve(), steps,
+            if baseline is None and dev.type == "cpu":
+                print(f"step  : no ratio ({baseline_name})")
+            if baseline is not None and dev.type == "cpu":
+                cur, base = bench_against_baseline(cfg, batch_of(ds, b), baseline, steps,
                                                    args.rounds, torch.get_num_threads())
                 print(f"step  : {cur:8.2f} samples/s this tree vs {base:8.2f} baseline "
-                      f"({args.baseline}): {cur / base:.2f}x (median of {args.rounds} alternating rounds, "
+                      f"({baseline_name}): {cur / base:.2f}x (median of {args.rounds} alternating rounds, "
                       f"batch {b})")
                 # The baseline loaded data in the training process (num_workers 0: data time adds to
                 # the step); this tree's configs load it in a worker process beside the step.
