@@ -109,8 +109,8 @@ def resolve_baseline(arg: str | None, tmp: Path) -> tuple[Path | None, str]:
     if arg is not None and arg.lower() == "none":
         return None, "--baseline none"
     if arg is None:
+        name = f"the code before issue 10 ({PRE_ISSUE_COMMIT[:7]})"
         try:
-            name = f"the code before issue 10 ({PRE_ISSUE_COMMIT[:7]})"
             return export_revision(PRE_ISSUE_COMMIT, tmp / "baseline"), name
         except ValueError as e:
             return None, f"{name} is not available: {e}"
@@ -292,7 +292,7 @@ def main(argv=None) -> int:
             print(f"train : {sps:8.2f} samples/s  {name}, batch {b}, {steps} steps; {mem_name} {mem:.2f} GiB")
             if baseline is None and dev.type == "cpu":
                 print(f"step  : no ratio ({baseline_name})")
-            if baseline is not None and dev.type == "cpu":
+            elif dev.type == "cpu":
                 cur, base = bench_against_baseline(cfg, batch_of(ds, b), baseline, steps,
                                                    args.rounds, torch.get_num_threads())
                 print(f"step  : {cur:8.2f} samples/s this tree vs {base:8.2f} baseline "

@@ -1,17 +1,29 @@
-"""Test helper: import a command of scripts/ as a module (they are files, not a package)."""
+"""Test helpers: import a command of scripts/ (or bench/) as a module (they are files, not a
+package); generate a few small frames with the real generator."""
 import importlib.util
+import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def load_script(name: str, module_name: str | None = None):
-    """``scripts/{name}.py`` as a module (registered in ``sys.modules``: dataclasses look their
+def load_script(name: str, module_name: str | None = None, folder: str = "scripts"):
+    """``{folder}/{name}.py`` as a module (registered in ``sys.modules``: dataclasses look their
     module up while it loads), named ``module_name`` or ``{name}_script``."""
     module_name = module_name or f"{name}_script"
-    spec = importlib.util.spec_from_file_location(module_name, ROOT / "scripts" / f"{name}.py")
+    spec = importlib.util.spec_from_file_location(module_name, ROOT / folder / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     sys.modules[module_name] = mod
     spec.loader.exec_module(mod)
     return mod
+
+
+def generate_frames(root: Path, split: str, scenes: int, frames: int, seed: int) -> Path:
+    """The real generator's 160 x 120 frames of one split into ``root/data``."""
+    cfg = root / "gen.yaml"
+    cfg.write_text("scene: {image_width: 160, image_height: 120, intrinsics: [144.375, 144.375, 79.5, 59.5]}\n")
+    subprocess.run([sys.executable, str(ROOT / "scripts" / "generate_scenes.py"), "--out", str(root / "data"),
+                    "--num-scenes", str(scenes), "--frames-per-scene", str(frames), "--seed", str(seed),
+                    "--split", split, "--config", str(cfg), "--quiet"], check=True, capture_output=True)
+    return root / "data"

@@ -1,24 +1,16 @@
 """The grasp benchmark (grasp_env.benchmark) and its command line (scripts/rollout.py): summaries,
 failure tables, worker-count independence, and bad input answered with one line."""
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from _scripts import load_script
 from grasp_env import benchmark
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "rollout.py"
 
 
 def _rollout_module():
-    spec = importlib.util.spec_from_file_location("rollout", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["rollout"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("rollout", "rollout")
 
 
 def test_wilson_interval_solves_its_equation():

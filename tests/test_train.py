@@ -28,7 +28,7 @@ from simdata.dataset import MixedSampler, PoseDataset, collate
 from simdata.prior import load_prior
 from ssp_pose.model import SSPPose
 from ssp_pose.train import EpochBatchSampler, build_optimizer, load_config, subsample_prior
-from _scripts import load_script  # noqa: E402
+from _scripts import generate_frames, load_script  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 train_cli = load_script("train", "scripts_train")
@@ -45,16 +45,6 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
-
-
-def generate_frames(root: Path, split: str, scenes: int, frames: int, seed: int) -> Path:
-    """The real generator's 160 x 120 frames of one split into ``root/data``."""
-    cfg = root / "gen.yaml"
-    cfg.write_text("scene: {image_width: 160, image_height: 120, intrinsics: [144.375, 144.375, 79.5, 59.5]}\n")
-    subprocess.run([sys.executable, str(REPO / "scripts" / "generate_scenes.py"), "--out", str(root / "data"),
-                    "--num-scenes", str(scenes), "--frames-per-scene", str(frames), "--seed", str(seed),
-                    "--split", split, "--config", str(cfg), "--quiet"], check=True, capture_output=True)
-    return root / "data"
 
 
 @pytest.fixture(scope="module")

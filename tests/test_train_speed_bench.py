@@ -1,21 +1,19 @@
 """bench/train_speed.py prints the training-step ratio to the code before issue 10 by default: the
 baseline tree is exported from the clone's git history (or named as a folder or revision)."""
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from _scripts import generate_frames, load_script
+
 REPO = Path(__file__).resolve().parents[1]
 BENCH = REPO / "bench" / "train_speed.py"
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("train_speed_bench", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("train_speed", "train_speed_bench", folder="bench")
 
 
 def _has_revision(rev: str) -> bool:
@@ -50,13 +48,9 @@ def test_default_run_prints_the_ratio_to_the_code_before_the_issue(tmp_path):
     tree, name = bench.resolve_baseline(None, tmp_path)
     assert bench.PRE_ISSUE_COMMIT[:7] in name
     assert not (tree / "ssp_pose" / "ensemble.py").exists()  # the earlier code, not this tree's
-    cfg = tmp_path / "gen.yaml"
-    cfg.write_text("scene: {image_width: 160, image_height: 120, intrinsics: [144.375, 144.375, 79.5, 59.5]}\n")
-    subprocess.run([sys.executable, str(REPO / "scripts" / "generate_scenes.py"), "--out", str(tmp_path / "data"),
-                    "--num-scenes", "1", "--frames-per-scene", "2", "--seed", "0", "--split", "train",
-                    "--config", str(cfg), "--quiet"], check=True, capture_output=True)
+    data = generate_frames(tmp_path, "train", scenes=1, frames=2, seed=0)
     out = subprocess.run([sys.executable, str(BENCH), "--config", str(REPO / "configs" / "tiny.yaml"),
-                          "--data", str(tmp_path / "data"), "--steps", "1", "--rounds", "1", "--repeats", "1",
+                          "--data", str(data), "--steps", "1", "--rounds", "1", "--repeats", "1",
                           "--device", "cpu", "--threads", "1"], capture_output=True, text=True, cwd=str(tmp_path))
     assert out.returncode == 0, out.stderr
     step = next(line for line in out.stdout.splitlines() if line.startswith("step  :"))
