@@ -178,6 +178,17 @@ def load_intrinsics(root: Path, source: str, intrinsics) -> np.ndarray:
     return np.array(CAMERA25_K if source == "CAMERA" else REAL275_K)
 
 
+def category_prior(prior: np.ndarray | None = None) -> np.ndarray:
+    """``prior`` checked as (6, P, 3) float32; None = the shipped ``simdata.prior.load_prior()``."""
+    if prior is None:
+        from simdata.prior import load_prior
+        prior = load_prior()
+    prior = np.asarray(prior, dtype=np.float32)
+    if prior.ndim != 3 or prior.shape[0] != categories.NUM_CATEGORIES or prior.shape[2] != 3:
+        raise ValueError(f"prior must be (6, P, 3), got {prior.shape}")
+    return prior
+
+
 def _rotation_matrix(rng: np.random.Generator, max_deg: float) -> np.ndarray:
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
@@ -254,13 +265,7 @@ class PoseDataset(Dataset):
             self.mask_config = None
         self._margin = self._crop_margin()
 
-        if prior is None:
-            from simdata.prior import load_prior
-            prior = load_prior()
-        prior = np.asarray(prior, dtype=np.float32)
-        if prior.ndim != 3 or prior.shape[0] != categories.NUM_CATEGORIES or prior.shape[2] != 3:
-            raise ValueError(f"prior must be (6, P, 3), got {prior.shape}")
-        self.prior = prior
+        self.prior = category_prior(prior)
 
         list_path = self.root / source / f"{split}_list.txt"
         self.frames = [f"{source}/{entry}" for entry in nocs_io.read_list(list_path)]
@@ -387,108 +392,132 @@ class PoseDataset(Dataset):
                                            origin=(x0, y0), dtype=np.float64, return_pixels=True)
 
         nocs_valid = has_nocs[rows, cols]
-        nocs = np.where(nocs_valid[:, None], coord[rows, cols].astype(np.float64) - 0.5, 0.0)
-        model = self.models[model_id].astype(np.float64)
-        if class_id == nocs_io.MUG_CLASS_ID:  # SPD's body-centred mug frame
-            T0 = np.asarray(self.mug_meta[model_id][0], dtype=np.float64)
-            s0 = float(self.mug_meta[model_id][1])
-            nocs = np.where(nocs_valid[:, None], s0 * (nocs + T0), 0.0)
-        R, t, scale, nocs_size = gt["R"], gt["t"], float(gt["scale"]), gt["nocs_size"]
-        if not np.all(np.isfinite(nocs_size)) or not np.linalg.norm(nocs_size) > 0:
-            raise ValueError(f"{prefix}: instance {inst_id} (model {model_id!r}) has NOCS size "
-                             f"{nocs_size.tolist()}: check its label 'size' or model points")
-        handle = bool(gt["handle"])
+        mug = None
+        if class_id == nocs_io.MUG_CLASS_ID:
+            mug = (self.mug_meta[model_id][0], self.mug_meta[model_id][1])
+        return assemble_sample(
+            rng, aug, points, coord[rows, cols], nocs_valid, self.models[model_id], mug, gt,
+            self.prior, self.lambda_pt, self.frames[f],
+            where=f"{prefix}: instance {inst_id} (model {model_id!r})")
 
-        cat = class_id - 1
-        sym = categories.SYMMETRY_TYPES.index(categories.symmetry_type(class_id, handle))
-        if aug is not None:
-            points, nocs, model, R, t, scale, nocs_size = self._augment_geometry(
-                rng, aug, points, nocs, model, R, t, scale, nocs_size,
-                tie_xz=categories.SYMMETRY_TYPES[sym] == "rotational",
-                cage=categories.NAMES[cat] in aug.cage_categories)
 
-        residual = np.linalg.norm(points - (scale * nocs @ R.T + t), axis=1)
-        inlier = nocs_valid & (residual <= self.lambda_pt)
-        return Sample(**{
-            "points": points.astype(np.float32),
-            "nocs": nocs.astype(np.float32),
-            "nocs_valid": nocs_valid,
-            "inlier": inlier.astype(np.float32),
-            "R": R.astype(np.float32),
-            "t": t.astype(np.float32),
-            "scale": np.asarray(scale, dtype=np.float32),
-            "size": (scale * nocs_size).astype(np.float32),
-            "nocs_size": nocs_size.astype(np.float32),
-            "class_id": np.asarray(class_id, dtype=np.int64),
-            "category": np.asarray(cat, dtype=np.int64),
-            "sym_type": np.asarray(sym, dtype=np.int64),
-            "handle_visible": np.asarray(handle),
-            "prior": self.prior[cat],
-            "model": model.astype(np.float32),
-            "mean_size": categories.MEAN_SIZES_M[cat].astype(np.float32),
-            "instance_id": np.asarray(inst_id, dtype=np.int64),
-            "frame": self.frames[f],
-        })
+def assemble_sample(rng: np.random.Generator, aug: AugmentConfig | None, points: np.ndarray,
+                    coord: np.ndarray, nocs_valid: np.ndarray, model: np.ndarray, mug, gt: dict,
+                    prior: np.ndarray, lambda_pt: float, frame: str, where: str = "") -> Sample:
+    """A :class:`Sample` from an instance's drawn pixels: the one rule of :class:`PoseDataset`
+    and :class:`simdata.pack.PackDataset` once each has its points.
 
-    @staticmethod
-    def _augment_geometry(rng, aug: AugmentConfig, points, nocs, model, R, t, scale, nocs_size,
-                          tie_xz: bool = False, cage: bool = False):
-        """Box cage, box scaling, translation, rotation about the camera, jitter (each with
-        probability ``aug.prob``); keeps p = s R c + t for inliers. ``tie_xz``: the sample is
-        rotationally symmetric; ``cage``: its category takes the box-cage deformation."""
-        # Fixed number of draws whatever is switched on, so ablations keep the other draws.
-        apply = rng.random(5) < aug.prob
-        f_cage = rng.uniform(*aug.cage_range, size=2)  # factor at the bottom, at the top
-        k = rng.uniform(*aug.scale_range, size=3)
-        dt = rng.uniform(-aug.translation_m, aug.translation_m, size=3)
-        dR = _rotation_matrix(rng, aug.rotation_deg)
-        noise = np.clip(rng.normal(0.0, aug.jitter_std_m, size=points.shape),
-                        -aug.jitter_clip_m, aug.jitter_clip_m)
-        if aug.roll_deg > 0:  # drawn after the others: with roll off, the draws are as before
-            roll = rng.random() < aug.prob
-            angle = np.deg2rad(rng.uniform(-aug.roll_deg, aug.roll_deg))
-            dRz = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
-        else:
-            roll, dRz = False, None
-        if tie_xz:
-            k[0] = k[2] = 0.5 * (k[0] + k[2])
+    ``points`` (N, 3) float64 camera-frame points of the drawn pixels; ``coord`` (N, 3) their
+    values as :func:`simdata.nocs_io.read_coord` reads them (``c + 0.5``); ``nocs_valid`` (N,) which
+    of them lie on the instance with a NOCS value; ``model`` the instance's model points; ``mug``
+    ``(T0, s0)`` of a mug (SPD's body-centred frame), else None; ``gt`` the instance's row of
+    ``instances`` (``instance_id``, ``class_id``, ``R``, ``t``, ``scale``, ``nocs_size``, ``handle``);
+    ``prior`` (6, M, 3). Draws the augmentation from ``rng`` (after the points' own draws).
+    """
+    inst_id, class_id = int(gt["instance_id"]), int(gt["class_id"])
+    nocs = np.where(nocs_valid[:, None], coord.astype(np.float64) - 0.5, 0.0)
+    model = np.asarray(model, dtype=np.float64)
+    if mug is not None:  # SPD's body-centred mug frame
+        T0 = np.asarray(mug[0], dtype=np.float64)
+        s0 = float(mug[1])
+        nocs = np.where(nocs_valid[:, None], s0 * (nocs + T0), 0.0)
+    R, t, scale, nocs_size = gt["R"], gt["t"], float(gt["scale"]), gt["nocs_size"]
+    if not np.all(np.isfinite(nocs_size)) or not np.linalg.norm(nocs_size) > 0:
+        raise ValueError(f"{where} has NOCS size {np.asarray(nocs_size).tolist()}: check its label "
+                         f"'size' or model points")
+    handle = bool(gt["handle"])
 
-        def deform(fn, points, nocs, model, scale, nocs_size):
-            # fn maps object-frame NOCS coordinates (M, 3) to deformed ones; points follow through
-            # their own object coordinates, then everything is renormalised to the NOCS size's norm.
-            extent = np.ptp(model, axis=0)
-            obj = ((points - t) @ R) / scale
-            model_d = fn(model)
-            new_size = nocs_size * np.ptp(model_d, axis=0) / np.where(extent > 0, extent, 1.0)
-            d = np.linalg.norm(new_size) / np.linalg.norm(nocs_size)
-            return (t + scale * fn(obj) @ R.T, fn(nocs) / d, model_d / d, scale * d, new_size / d)
+    cat = class_id - 1
+    sym = categories.SYMMETRY_TYPES.index(categories.symmetry_type(class_id, handle))
+    if aug is not None:
+        points, nocs, model, R, t, scale, nocs_size = augment_geometry(
+            rng, aug, points, nocs, model, R, t, scale, nocs_size,
+            tie_xz=categories.SYMMETRY_TYPES[sym] == "rotational",
+            cage=categories.NAMES[cat] in aug.cage_categories)
 
-        if aug.box_cage and cage and apply[0]:
-            y_lo, y_hi = model[:, 1].min(), model[:, 1].max()
+    residual = np.linalg.norm(points - (scale * nocs @ R.T + t), axis=1)
+    inlier = nocs_valid & (residual <= lambda_pt)
+    return Sample(**{
+        "points": points.astype(np.float32),
+        "nocs": nocs.astype(np.float32),
+        "nocs_valid": nocs_valid,
+        "inlier": inlier.astype(np.float32),
+        "R": R.astype(np.float32),
+        "t": t.astype(np.float32),
+        "scale": np.asarray(scale, dtype=np.float32),
+        "size": (scale * nocs_size).astype(np.float32),
+        "nocs_size": nocs_size.astype(np.float32),
+        "class_id": np.asarray(class_id, dtype=np.int64),
+        "category": np.asarray(cat, dtype=np.int64),
+        "sym_type": np.asarray(sym, dtype=np.int64),
+        "handle_visible": np.asarray(handle),
+        "prior": prior[cat],
+        "model": model.astype(np.float32),
+        "mean_size": categories.MEAN_SIZES_M[cat].astype(np.float32),
+        "instance_id": np.asarray(inst_id, dtype=np.int64),
+        "frame": frame,
+    })
 
-            def cage_fn(c):
-                u = np.clip((c[:, 1] - y_lo) / max(y_hi - y_lo, 1e-9), 0.0, 1.0)
-                f = f_cage[0] + u * (f_cage[1] - f_cage[0])
-                return c * np.stack([f, np.ones_like(f), f], axis=1)
+def augment_geometry(rng, aug: AugmentConfig, points, nocs, model, R, t, scale, nocs_size,
+                     tie_xz: bool = False, cage: bool = False):
+    """Box cage, box scaling, translation, rotation about the camera, jitter (each with
+    probability ``aug.prob``); keeps p = s R c + t for inliers. ``tie_xz``: the sample is
+    rotationally symmetric; ``cage``: its category takes the box-cage deformation."""
+    # Fixed number of draws whatever is switched on, so ablations keep the other draws.
+    apply = rng.random(5) < aug.prob
+    f_cage = rng.uniform(*aug.cage_range, size=2)  # factor at the bottom, at the top
+    k = rng.uniform(*aug.scale_range, size=3)
+    dt = rng.uniform(-aug.translation_m, aug.translation_m, size=3)
+    dR = _rotation_matrix(rng, aug.rotation_deg)
+    noise = np.clip(rng.normal(0.0, aug.jitter_std_m, size=points.shape),
+                    -aug.jitter_clip_m, aug.jitter_clip_m)
+    if aug.roll_deg > 0:  # drawn after the others: with roll off, the draws are as before
+        roll = rng.random() < aug.prob
+        angle = np.deg2rad(rng.uniform(-aug.roll_deg, aug.roll_deg))
+        dRz = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
+    else:
+        roll, dRz = False, None
+    if tie_xz:
+        k[0] = k[2] = 0.5 * (k[0] + k[2])
 
-            points, nocs, model, scale, nocs_size = deform(cage_fn, points, nocs, model, scale, nocs_size)
-        if aug.box_scaling and apply[1]:
-            points, nocs, model, scale, nocs_size = deform(lambda c: c * k, points, nocs, model, scale,
-                                                           nocs_size)
-        if aug.translation and apply[2]:
-            points = points + dt
-            t = t + dt
-        if aug.rotation and apply[3]:
-            points = points @ dR.T
-            R = dR @ R
-            t = dR @ t
-        if roll:
-            points = points @ dRz.T
-            R = dRz @ R
-            t = dRz @ t
-        if aug.jitter and apply[4]:
-            points = points + noise
-        return points, nocs, model, R, t, scale, nocs_size
+    def deform(fn, points, nocs, model, scale, nocs_size):
+        # fn maps object-frame NOCS coordinates (M, 3) to deformed ones; points follow through
+        # their own object coordinates, then everything is renormalised to the NOCS size's norm.
+        extent = np.ptp(model, axis=0)
+        obj = ((points - t) @ R) / scale
+        model_d = fn(model)
+        new_size = nocs_size * np.ptp(model_d, axis=0) / np.where(extent > 0, extent, 1.0)
+        d = np.linalg.norm(new_size) / np.linalg.norm(nocs_size)
+        return (t + scale * fn(obj) @ R.T, fn(nocs) / d, model_d / d, scale * d, new_size / d)
+
+    if aug.box_cage and cage and apply[0]:
+        y_lo, y_hi = model[:, 1].min(), model[:, 1].max()
+
+        def cage_fn(c):
+            u = np.clip((c[:, 1] - y_lo) / max(y_hi - y_lo, 1e-9), 0.0, 1.0)
+            f = f_cage[0] + u * (f_cage[1] - f_cage[0])
+            return c * np.stack([f, np.ones_like(f), f], axis=1)
+
+        points, nocs, model, scale, nocs_size = deform(cage_fn, points, nocs, model, scale, nocs_size)
+    if aug.box_scaling and apply[1]:
+        points, nocs, model, scale, nocs_size = deform(lambda c: c * k, points, nocs, model, scale,
+                                                       nocs_size)
+    if aug.translation and apply[2]:
+        points = points + dt
+        t = t + dt
+    if aug.rotation and apply[3]:
+        points = points @ dR.T
+        R = dR @ R
+        t = dR @ t
+    if roll:
+        points = points @ dRz.T
+        R = dRz @ R
+        t = dRz @ t
+    if aug.jitter and apply[4]:
+        points = points + noise
+    return points, nocs, model, R, t, scale, nocs_size
+
+
 
 
 class MixedSampler(Sampler[int]):

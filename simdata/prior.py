@@ -22,7 +22,6 @@ import os
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from simdata import categories
 from simdata.utils.atomic import atomic_save
@@ -45,6 +44,8 @@ def load_prior(path: str | os.PathLike | None = None) -> np.ndarray:
 
 def instance_points(inst, n_points: int, seed: int) -> np.ndarray:
     """(n_points, 3) surface samples of ``inst`` in the network's NOCS frame (mugs body-centred)."""
+    import trimesh  # here, not at the top: training and inference load priors on machines without it
+
     logger = logging.getLogger("trimesh")
     level = logger.level
     logger.setLevel(logging.ERROR)  # sample_surface_even warns whenever it returns fewer points
