@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", required=True, help="config YAML (configs/*.yaml)")
     ap.add_argument("--data", action="append", required=True, metavar="DIR",
-                    help="dataset root; give twice for synthetic + public (mixed at --ratio)")
+                    help="dataset root or training pack (scripts/pack_data.py); give twice for synthetic + public (mixed at --ratio)")
     ap.add_argument("--ratio", default=None, help="samples per block of each --data, e.g. 3:1 (default 3:1)")
     ap.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder")
     ap.add_argument("--max-steps", type=int, default=None,

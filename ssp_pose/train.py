@@ -11,6 +11,9 @@ Ranger (RAdam + Lookahead) from ``pytorch_optimizer``. Gradient-norm clipping at
 Data: every instance of every frame of ``ROOT/CAMERA/train`` (our generator's output or the public
 SPD-prepared CAMERA25), optionally mixed with a second root (public REAL275, source ``"Real"``)
 at a fixed ratio by :class:`simdata.dataset.MixedSampler` (GPV-Pose: CAMERA : Real = 3 : 1).
+A root may also be a training pack (:mod:`simdata.pack`, ``scripts/pack_data.py``: the same samples
+without the images, for a machine that cannot hold or make the frames): GT masks and sensor depth
+only, no mask morphology.
 
 Reproducibility: the data of step ``s`` is a pure function of ``(seed, s)`` - the epoch
 ``s // steps_per_epoch`` fixes the sampler's order and the augmentation draws
@@ -44,6 +47,7 @@ schedule, epoch batches, one step); :mod:`ssp_pose.train_log` the logging helper
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
@@ -61,6 +65,7 @@ import torch
 import torch.distributed as dist
 
 from simdata.dataset import DEPTH_MODES, SOURCES, AugmentConfig, MixedSampler, PoseDataset
+from simdata.pack import PackDataset, is_pack
 from simdata.prior import load_prior, subsample_prior
 from simdata.utils.atomic import atomic_write_text
 from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_diff, init_weights,
@@ -90,8 +95,9 @@ class TrainOptions:
     """How to run a training (everything that is not a hyper-parameter of :class:`Config`).
 
     Args:
-        data: dataset roots. The first is read as source ``"CAMERA"`` (our generator's output or
-            an SPD-prepared CAMERA25 root), a second one as ``real_source`` (public REAL275).
+        data: dataset roots or training packs. The first is read as source ``"CAMERA"`` (our
+            generator's output or an SPD-prepared CAMERA25 root), a second one as
+            ``real_source`` (public REAL275).
         out: run folder.
         ratio: samples of each root per block (:class:`MixedSampler`); default 3 : 1 with two
             roots; must be None or ``(1,)`` with one.
@@ -251,8 +257,9 @@ class TrainOptions:
 
 # --------------------------------------------------------------------------------------------
 # Data
-def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset]:
-    """One :class:`PoseDataset` (train split) per ``options.data`` root."""
+def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset | PackDataset]:
+    """One :class:`PoseDataset` (train split) per ``options.data`` root, or a
+    :class:`simdata.pack.PackDataset` where the root is a training pack."""
     try:
         prior = load_prior(options.prior)
     except FileNotFoundError as e:
@@ -261,6 +268,9 @@ def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset]:
     augment = AugmentConfig(roll_deg=options.roll_deg, rotation_deg=options.rotation_deg) if options.augment else None
     datasets = []
     for k, (root, source) in enumerate(zip(options.data, options.sources)):
+        if is_pack(root):
+            datasets.append(_pack_dataset(cfg, options, root, source, augment, prior, seed=cfg.train.seed + 7919 * k))
+            continue
         list_file = Path(root) / source / "train_list.txt"
         if not list_file.is_file():
             raise ValueError(f"--data {root}: no {source}/train_list.txt (expected an SPD-prepared "
@@ -275,7 +285,29 @@ def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset]:
     return datasets
 
 
-def topple_weights(dataset: PoseDataset, weight: float, tilt_deg: float = TOPPLED_DEG,
+def _pack_dataset(cfg: Config, options: TrainOptions, root: str, source: str,
+                  augment: AugmentConfig | None, prior: np.ndarray, seed: int) -> PackDataset:
+    """A training pack (``scripts/pack_data.py``) as a ``--data`` root: sensor depth and GT masks
+    only, and no mask morphology (the pack holds no mask images)."""
+    ds = PackDataset(root, n_points=cfg.model.n_points, prior=prior, seed=seed,
+                     augment=None if augment is None else dataclasses.replace(augment, mask_morph=False))
+    if ds.source != source:
+        raise ValueError(f"--data {root}: a pack of {ds.source} frames where {source} is expected")
+    if options.mask_mode != "gt":
+        raise ValueError(f"--data {root}: a pack holds ground-truth masks only; --mask-mode "
+                         f"{options.mask_mode} needs the frames")
+    if options.depth != "noisy" and source != "Real":
+        raise ValueError(f"--data {root}: a pack holds the sensor depth only; --depth {options.depth} "
+                         f"needs the frames")
+    if ds.manifest["pool"] < cfg.model.n_points:
+        print(f"warning: --data {root}: pools of {ds.manifest['pool']} pixels for {cfg.model.n_points} "
+              f"points a sample: every draw repeats pixels", file=sys.stderr)
+    if len(ds) == 0:
+        raise ValueError(f"--data {root}: the pack has no object instances")
+    return ds
+
+
+def topple_weights(dataset: PoseDataset | PackDataset, weight: float, tilt_deg: float = TOPPLED_DEG,
                    min_objects: int = SUPPORT_MIN_OBJECTS) -> np.ndarray:
     """(len(dataset),) draw weights: ``weight`` for an instance whose ground-truth up axis (NOCS y)
     is tilted more than ``tilt_deg`` from its frame's support normal
