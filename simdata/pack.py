@@ -8,7 +8,8 @@ A pack keeps exactly that, as the images store it:
 
 * for every object instance of the packed frames, a **pool** of ``pool`` pixels of its ground-truth
   mask with sensor depth > 0 (all of them, in row-major order, when the mask has no more; else a
-  random subset drawn once with ``default_rng([seed, frame])``, kept in row-major order): the
+  random subset drawn once with ``default_rng([seed, f])``, ``f`` the frame's index in the
+  split's list, kept in row-major order): the
   pixel's row-major index, the ``_depth.png`` value (uint16 mm) and the ``_coord.png`` value (uint8
   RGB, as stored); pixels beyond an instance's ``count`` are padding. Each of the three is stored
   as its differences along the pool (wrapping in its integer type, so decoding is exact) and
@@ -167,18 +168,23 @@ def write_pack(root, out, source: str = "CAMERA", split: str = "train", pool: in
     Frames are taken in list order (the first ``frames_per_scene`` of each scene: fewer views of
     more shapes), ``frames_per_shard`` a shard, until ``max_frames`` or until the next shard would
     take the folder past ``max_mib`` MiB (estimated from the shard before, its new shapes and the
-    validation frames). Returns the manifest (also ``out/pack.json``). ``out`` must be empty or
-    absent, or a pack (replaced once the new one is whole): nothing else is overwritten.
+    validation frames; the first shard is always written, and ``log`` says when the pack ends up
+    larger). Returns the manifest (also ``out/pack.json``). ``out`` must be absent, empty or a
+    pack: the new pack is built in ``.{out}.partial`` beside it and swapped in once whole, so an
+    interrupted or failed run leaves the old pack as it was.
     """
     root, out = Path(root), Path(out)
-    if isinstance(pool, bool) or not isinstance(pool, (int, np.integer)) or not 1 <= pool <= 65535:
-        raise ValueError(f"--pool: expected an integer in [1, 65535], got {pool!r}")
-    if max_frames is not None and max_frames < 1:
-        raise ValueError(f"--frames: expected a positive integer, got {max_frames}")
+    for name, value, low in (("--pool", pool, 1), ("--frames", max_frames, 1), ("--val-frames", val_frames, 0),
+                             ("--seed", seed, 0), ("frames_per_shard", frames_per_shard, 1)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer))
+                                  or value < low):
+            raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
+    if pool > 65535:
+        raise ValueError(f"--pool: at most 65535 pixels an instance, got {pool}")
     if max_mib is not None and not max_mib > 0:
         raise ValueError(f"--max-mib: expected a positive size, got {max_mib}")
-    if frames_per_shard < 1:
-        raise ValueError(f"frames_per_shard: expected a positive integer, got {frames_per_shard}")
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not is_pack(out):
         raise ValueError(f"--out {out}: exists, is not empty and is not a pack; refusing to overwrite")
     log = log or (lambda msg: None)
@@ -186,55 +192,78 @@ def write_pack(root, out, source: str = "CAMERA", split: str = "train", pool: in
     picked = select_frames(ds.frames, max_frames, frames_per_scene)
     if not picked:
         raise ValueError(f"{root}: {source}/{split}_list.txt lists no frame")
-    # Built beside ``out`` and renamed at the end: an interrupted run leaves the old pack whole.
-    final, out = out, out.parent / f".{out.name}.partial"
+    partial = out.parent / f".{out.name}.partial"
+    if partial.exists():
+        shutil.rmtree(partial)
+    partial.mkdir(parents=True)
+    try:
+        manifest = _write_pack_into(partial, ds, picked, pool, seed, frames_per_shard, max_mib,
+                                    frames_per_scene, val_frames, val_split, log)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    old = out.parent / f".{out.name}.old"
+    if old.exists():
+        shutil.rmtree(old)
     if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
-    n_val = write_val_frames(root, out / "val", val_split, val_frames, source) if val_frames else 0
+        out.rename(old)
+    partial.rename(out)
+    shutil.rmtree(old, ignore_errors=True)
+    return manifest
+
+
+def _write_pack_into(out: Path, ds: PoseDataset, picked: list[int], pool: int, seed: int,
+                     frames_per_shard: int, max_mib, frames_per_scene, val_frames: int, val_split: str,
+                     log) -> dict:
+    n_val = write_val_frames(ds.root, out / "val", val_split, val_frames, ds.source) if val_frames else 0
     budget = None if max_mib is None else max_mib * 2**20
     frame_starts = np.searchsorted(ds.instances["frame"], np.arange(len(ds.frames) + 1))
     shape = nocs_io.read_mask(f"{ds.root / ds.frames[picked[0]]}_mask.png").shape  # every frame's
     model_bytes = 6 * len(next(iter(ds.models.values()))) + 200 if ds.models else 0  # float16 + header
     used_models: dict[int, int] = {}  # dataset model index -> pack model index
-    shards, next_bytes = [], 0
+    shards, next_bytes, n_packed = [], 0, 0
     for start in range(0, len(picked), frames_per_shard):
         if budget is not None and shards and _folder_bytes(out) + next_bytes + model_bytes * len(used_models) > budget:
             break
         chunk = picked[start:start + frames_per_shard]
+        n_packed = start + len(chunk)
         n_models = len(used_models)
         arrays = _pack_frames(ds, chunk, start, frame_starts, pool, seed, used_models, shape)
+        if arrays is None:  # no instance in these frames
+            continue
         name = f"shard_{len(shards):03d}.npz"
         atomic_save(out / name, lambda fh, a=arrays: np.savez(fh, **a))
         size = (out / name).stat().st_size
         next_bytes = size + model_bytes * (len(used_models) - n_models)
-        shards.append({"file": name, "frames": [start, start + len(chunk)],
-                       "instances": int(len(arrays["count"])), "bytes": size})
-        log(f"{name}: frames {start}-{start + len(chunk) - 1}, {len(arrays['count'])} instances, "
+        shards.append({"file": name, "frames": [start, n_packed], "instances": int(len(arrays["count"])),
+                       "bytes": size})
+        log(f"{name}: frames {start}-{n_packed - 1}, {len(arrays['count'])} instances, "
             f"{len(used_models) - n_models} new shapes, {size / 2**20:.1f} MiB")
-    n_packed = shards[-1]["frames"][1]
+    if not shards:
+        raise ValueError(f"{ds.root}: the packed frames of {ds.source}/{ds.split} hold no object instance")
     model_ids = [ds.model_ids[i] for i in sorted(used_models, key=used_models.get)]
     _write_models(out / MODELS, ds, model_ids)
     atomic_write_text(out / "frames.txt", "".join(f"{ds.frames[f]}\n" for f in picked[:n_packed]))
     manifest = {
-        "version": PACK_VERSION, "source": source, "split": split, "pool": int(pool), "seed": int(seed),
+        "version": PACK_VERSION, "source": ds.source, "split": ds.split, "pool": int(pool), "seed": int(seed),
         "image_size": [int(shape[0]), int(shape[1])], "depth": "noisy",
-        "intrinsics": np.asarray(ds.K).tolist(), "root": str(root.resolve()),
+        "intrinsics": np.asarray(ds.K).tolist(), "root": str(ds.root.resolve()),
         "frames": int(n_packed), "frames_per_scene": frames_per_scene, "frames_in_split": len(ds.frames),
         "instances": int(sum(s["instances"] for s in shards)), "models": len(model_ids),
         "shards": shards, "val": {"split": val_split, "frames": n_val} if n_val else None,
     }
     manifest["bytes"] = _folder_bytes(out) + 2048  # and the manifest itself
+    if budget is not None and manifest["bytes"] > budget:
+        log(f"note: the pack is {manifest['bytes'] / 2**20:.1f} MiB, over --max-mib {max_mib} "
+            f"(its first shard alone)")
     atomic_write_json(out / MANIFEST, manifest)
-    if final.exists():
-        shutil.rmtree(final)
-    out.rename(final)
     return manifest
 
 
 def _pack_frames(ds: PoseDataset, frames: list[int], first: int, frame_starts, pool: int, seed: int,
                  used_models: dict, shape: tuple[int, int]) -> dict:
-    """The shard of dataset frames ``frames``, which are pack frames ``first``, ``first + 1``, ..."""
+    """The shard of dataset frames ``frames``, which are pack frames ``first``, ``first + 1``, ...
+    (None when they hold no instance)."""
     cols_ = {k: [] for k in ("index", "depth", "coord", "count") + LABEL_KEYS}
     for packed, f in enumerate(frames, start=first):
         lo, hi = frame_starts[f], frame_starts[f + 1]
@@ -268,6 +297,8 @@ def _pack_frames(ds: PoseDataset, frames: list[int], first: int, frame_starts, p
                 elif k == "frame":
                     v = packed
                 cols_[k].append(v)
+    if not cols_["count"]:
+        return None
     out = {k: np.asarray(v) for k, v in cols_.items()}
     for k in POOL_DTYPES:
         out[f"{k}_lz"] = _encode_pool(out.pop(k))
@@ -303,6 +334,9 @@ def read_manifest(root) -> dict:
     for key in ("source", "pool", "intrinsics", "shards", "depth", "image_size"):
         if key not in manifest:
             raise ValueError(f"{path}: no {key!r} entry")
+    shards = manifest["shards"]
+    if not isinstance(shards, list) or not shards or not all(isinstance(s, dict) and "file" in s for s in shards):
+        raise ValueError(f"{path}: 'shards' must be a non-empty list of {{'file': ...}} entries")
     return manifest
 
 
@@ -324,7 +358,8 @@ class PackDataset(Dataset):
         self.root = Path(root)
         self.manifest = read_manifest(self.root)
         if not n_points >= 1 or not lambda_pt > 0:
-            raise ValueError(f"need n_points >= 1 and lambda_pt > 0, got {n_points}, {lambda_pt}")
+            raise ValueError(f"PackDataset: need n_points >= 1 and lambda_pt > 0, got n_points={n_points}, "
+                             f"lambda_pt={lambda_pt}")
         if augment is not None and not isinstance(augment, AugmentConfig):
             raise ValueError(f"augment must be an AugmentConfig or None, got {type(augment).__name__}")
         if augment is not None and augment.mask_morph:
@@ -358,9 +393,10 @@ class PackDataset(Dataset):
         if np.any(self.count < 1) or np.any(self.count > pool):
             raise ValueError(f"{self.root}: pool counts outside [1, {pool}]")
         self.instances = {k: cat[k] for k in LABEL_KEYS}
-        if self.instances["model"].size and self.instances["model"].max() >= len(self.models):
-            raise ValueError(f"{self.root}: a shard names model {self.instances['model'].max()}, "
-                             f"{MODELS} holds {len(self.models)}")
+        for shard, part in zip(self.manifest["shards"], parts):
+            if part["model"].size and part["model"].max() >= len(self.models):
+                raise ValueError(f"{self.root / shard['file']}: names model {part['model'].max()}, "
+                                 f"{MODELS} holds {len(self.models)}")
         names = self.root / "frames.txt"
         self.frames = names.read_text().split() if names.is_file() else []
         # Labels that PoseDataset reads from the shapes: checked once, here.
@@ -373,13 +409,15 @@ class PackDataset(Dataset):
         path = self.root / name
         try:
             with np.load(path, allow_pickle=False) as z:
+                if not isinstance(z, np.lib.npyio.NpzFile):
+                    raise ValueError("not an .npz archive")
                 missing = [k for k in keys if k not in z.files]
                 if missing:
-                    raise ValueError(f"{path}: missing arrays {missing}")
+                    raise ValueError(f"missing arrays {missing}")
                 return {k: z[k] for k in keys}
         except FileNotFoundError:
             raise ValueError(f"{path}: listed in the pack but missing") from None
-        except (OSError, EOFError, zipfile.BadZipFile) as e:  # truncated or not a zip
+        except (OSError, EOFError, ValueError, TypeError, AttributeError, zipfile.BadZipFile) as e:
             raise ValueError(f"{path}: unreadable ({e})") from None
 
     def set_epoch(self, epoch: int) -> None:

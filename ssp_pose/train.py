@@ -65,7 +65,7 @@ import torch
 import torch.distributed as dist
 
 from simdata.dataset import DEPTH_MODES, SOURCES, AugmentConfig, MixedSampler, PoseDataset
-from simdata.pack import PackDataset, is_pack
+from simdata.pack import PackDataset, is_pack, read_manifest
 from simdata.prior import load_prior, subsample_prior
 from simdata.utils.atomic import atomic_write_text
 from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_diff, init_weights,
@@ -240,6 +240,10 @@ class TrainOptions:
     def data_options(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in _DATA_OPTIONS}
         d["data"] = [str(Path(p).resolve()) for p in self.data]
+        packs = {i: read_manifest(p) for i, p in enumerate(self.data) if is_pack(p)}
+        if packs:  # absent without packs: older runs resume as before; a pack rewritten in place differs
+            d["packs"] = {str(i): {k: m.get(k) for k in ("instances", "frames", "pool", "seed", "bytes")}
+                          for i, m in packs.items()}
         d["ratio"] = list(self.ratio)
         d["prior"] = None if self.prior is None else str(Path(self.prior).resolve())
         if self.init is not None:  # absent without --init: older runs resume as before
@@ -289,19 +293,20 @@ def _pack_dataset(cfg: Config, options: TrainOptions, root: str, source: str,
                   augment: AugmentConfig | None, prior: np.ndarray, seed: int) -> PackDataset:
     """A training pack (``scripts/pack_data.py``) as a ``--data`` root: sensor depth and GT masks
     only, and no mask morphology (the pack holds no mask images)."""
-    ds = PackDataset(root, n_points=cfg.model.n_points, prior=prior, seed=seed,
-                     augment=None if augment is None else dataclasses.replace(augment, mask_morph=False))
-    if ds.source != source:
-        raise ValueError(f"--data {root}: a pack of {ds.source} frames where {source} is expected")
+    manifest = read_manifest(root)  # checked before the shards are decoded
+    if manifest["source"] != source:
+        raise ValueError(f"--data {root}: a pack of {manifest['source']} frames where {source} is expected")
     if options.mask_mode != "gt":
         raise ValueError(f"--data {root}: a pack holds ground-truth masks only; --mask-mode "
                          f"{options.mask_mode} needs the frames")
     if options.depth != "noisy" and source != "Real":
         raise ValueError(f"--data {root}: a pack holds the sensor depth only; --depth {options.depth} "
                          f"needs the frames")
-    if ds.manifest["pool"] < cfg.model.n_points:
-        print(f"warning: --data {root}: pools of {ds.manifest['pool']} pixels for {cfg.model.n_points} "
+    if manifest["pool"] < cfg.model.n_points:
+        print(f"warning: --data {root}: pools of {manifest['pool']} pixels for {cfg.model.n_points} "
               f"points a sample: every draw repeats pixels", file=sys.stderr)
+    ds = PackDataset(root, n_points=cfg.model.n_points, prior=prior, seed=seed,
+                     augment=None if augment is None else dataclasses.replace(augment, mask_morph=False))
     if len(ds) == 0:
         raise ValueError(f"--data {root}: the pack has no object instances")
     return ds

@@ -24,7 +24,7 @@ NO_MORPH = AugmentConfig(mask_morph=False, prob=1.0)
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("pack")
-    generate_frames(root, "train", scenes=3, frames=3, seed=41)
+    generate_frames(root, "train", scenes=3, frames=3, seed=43)  # mugs with and without a visible handle
     return generate_frames(root, "val", scenes=1, frames=2, seed=42)
 
 
@@ -33,7 +33,7 @@ def _max_mask(root: Path) -> int:
     best = 0
     for rel in ds.frames:
         mask = nocs_io.read_mask(root / f"{rel}_mask.png")
-        best = max(best, *(np.count_nonzero(mask == i) for i in np.unique(mask) if i not in (0, 255)))
+        best = max([best] + [np.count_nonzero(mask == i) for i in np.unique(mask) if i not in (0, 255)])
     return best
 
 
@@ -43,6 +43,8 @@ def test_whole_pools_give_the_frames_samples(data, tmp_path, augment):
     frames = PoseDataset(data, n_points=64, augment=augment, seed=7)
     pack = PackDataset(tmp_path / "pk", n_points=64, augment=augment, seed=7)
     assert len(pack) == len(frames) > 0
+    mugs = pack.instances["class_id"] == nocs_io.MUG_CLASS_ID
+    assert mugs.any() and not pack.instances["handle"][mugs].all()  # the mug frame and both symmetries
     for epoch in (0, 2):
         frames.set_epoch(epoch)
         pack.set_epoch(epoch)
@@ -112,8 +114,13 @@ def test_bad_packs_are_named(data, tmp_path):
     with pytest.raises(ValueError, match="not a pack; refusing"):
         write_pack(data, tmp_path / "other")
     assert (tmp_path / "other" / "keep.txt").read_text() == "x"
-    with pytest.raises(ValueError, match="--pool"):
-        write_pack(data, tmp_path / "pk", pool=0)
+    for bad, match in ((dict(pool=0), "--pool"), (dict(val_frames=-1), "--val-frames"), (dict(seed=-1), "--seed")):
+        with pytest.raises(ValueError, match=match):
+            write_pack(data, tmp_path / "pk", **bad)
+    assert not (tmp_path / ".pk.partial").exists() and not (tmp_path / "pk").exists()
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(ValueError, match="not a folder"):
+        write_pack(data, tmp_path / "afile")
     with pytest.raises(ValueError, match="not a pack"):
         PackDataset(tmp_path / "other")
     m = write_pack(data, tmp_path / "pk", pool=16)
@@ -161,33 +168,85 @@ def test_training_on_a_pack_needs_no_generator(data, tmp_path):
     assert bad.returncode == 2 and "ground-truth masks only" in bad.stderr
 
 
+def _python_without_the_install(tmp_path: Path) -> dict:
+    """Environment for a child Python that cannot import the project from its editable install
+    (as on the device, where it is not installed): only what the script puts on PYTHONPATH."""
+    site = tmp_path / "site_noinstall"
+    site.mkdir(exist_ok=True)
+    (site / "sitecustomize.py").write_text(
+        "import sys\n"
+        "sys.meta_path[:] = [f for f in sys.meta_path if 'editable' not in getattr(f, '__module__', '')]\n"
+        "sys.path_hooks[:] = [h for h in sys.path_hooks if 'editable' not in getattr(h, '__module__', '')]\n")
+    return {"PYTHONPATH": str(site)}
+
+
+def _device_train(tmp_path: Path, dev: Path, out: Path, minutes: str, **env) -> subprocess.CompletedProcess:
+    env = {**os.environ, "DEVICE": "cpu", "CONFIG": "configs/tiny.yaml", "PY": sys.executable, "OUT": str(out),
+           "DEVICE_DIR": str(dev), "VAL_FRAMES": "2", "EMA": "0.9", "WARMUP": "2", "PROBE_STEPS": "30",
+           **_python_without_the_install(tmp_path), **env}
+    return subprocess.run(["bash", str(ROOT / "scripts" / "device_train.sh"), "train", minutes], env=env,
+                          capture_output=True, text=True, timeout=400, cwd=tmp_path)
+
+
+def test_the_sandbox_hides_the_install(tmp_path):
+    env = {**os.environ, **_python_without_the_install(tmp_path)}
+    run = subprocess.run([sys.executable, "-c", "import simdata"], env=env, capture_output=True, text=True,
+                         cwd=tmp_path)
+    assert run.returncode != 0 and "simdata" in run.stderr
+
+
 def test_device_script_dry_run(data, tmp_path):
-    """scripts/device_train.sh train (on CPU, tiny config) then collect: the joined checkpoint
-    loads for inference."""
+    """scripts/device_train.sh train (on CPU, tiny config, the project not installed) then collect:
+    the joined checkpoint predicts; a bad checksum and a bad MINUTES are refused."""
     if shutil.which("split") is None or shutil.which("sha256sum") is None:
         pytest.skip("coreutils split / sha256sum missing")
     dev = tmp_path / "dev"
-    write_pack(data, dev / "pack", pool=64, val_frames=2)
+    write_pack(data, dev / "pack", pool=128, val_frames=2)
     out = tmp_path / "out"
-    out.mkdir()
-    env = {**os.environ, "DEVICE": "cpu", "CONFIG": "configs/tiny.yaml", "PY": sys.executable,
-           "OUT": str(out), "DEVICE_DIR": str(dev), "VAL_FRAMES": "2", "EMA": "0.9"}
-    run = subprocess.run(["bash", str(ROOT / "scripts" / "device_train.sh"), "train", "0.4"], env=env,
-                         capture_output=True, text=True, timeout=400, cwd=tmp_path)
+    run = _device_train(tmp_path, dev, out, "0.4")
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     names = sorted(p.name for p in out.iterdir())
     assert names[:2] == ["SHA256SUMS", "curves.png"] and "final_fp16.pt.part-aa" in names and len(names) <= 8
     assert all(p.stat().st_size <= 15 * 2**20 for p in out.iterdir())
-    got = subprocess.run(["bash", str(ROOT / "scripts" / "device_train.sh"), "collect", str(out),
-                          str(tmp_path / "run")], capture_output=True, text=True, timeout=60)
+    assert "training" in run.stdout and "timeout" not in (out / "train.log").read_text()
+    got = subprocess.run(["bash", str(ROOT / "scripts" / "device_train.sh"), "collect", "out", "run"],
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path)  # relative to the caller
     assert got.returncode == 0, got.stderr
     from ssp_pose.infer import Predictor
 
     predictor = Predictor.from_checkpoint(tmp_path / "run" / "final.pt")
-    assert predictor is not None
+    from ssp_pose.config import load_config
+
+    assert predictor.config.model == load_config(ROOT / "configs" / "tiny.yaml").model  # what the device trained
+    frame = data / "CAMERA" / "val" / "00000" / "0000"
+    label = nocs_io.read_label(f"{frame}_label.pkl")
+    mask = nocs_io.read_mask(f"{frame}_mask.png")
+    masks = np.stack([mask == int(i) for i in label["instance_ids"]])
+    depth = nocs_io.read_depth(f"{frame}_depth.png")
+    preds = predictor.predict(np.zeros(depth.shape + (3,), np.uint8), depth, masks, label["class_ids"],
+                              PoseDataset(data, split="val", n_points=1).K)
+    assert len(preds) == len(masks) and all(p["valid"] and np.isfinite(p["R"]).all() for p in preds)
     (out / "SHA256SUMS").write_text("0" * 64 + "  final_fp16.pt\n")
     bad = subprocess.run(["bash", str(ROOT / "scripts" / "device_train.sh"), "collect", str(out),
                           str(tmp_path / "run3")], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "sha256" in bad.stderr
     assert not (tmp_path / "run3" / "final.pt").exists()
+    for minutes in ("abc", "9"):
+        wrong = _device_train(tmp_path, dev, tmp_path / "out2", minutes)
+        assert wrong.returncode == 2 and "MINUTES" in wrong.stderr
 
+
+def test_device_script_closes_a_stopped_run(data, tmp_path):
+    """The training's hard stop (the timeout of a long run) cuts it mid-schedule: the script closes
+    the run at the step reached and still brings the checkpoint back."""
+    dev = tmp_path / "dev"
+    write_pack(data, dev / "pack", pool=128, val_frames=2)
+    out = tmp_path / "out"
+    run = _device_train(tmp_path, dev, out, "0.6", STOP_AFTER_S="14")
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    log = (out / "train.log").read_text()
+    assert "stopped by the timeout at step" in log
+    reached = int(log.split("stopped by the timeout at step ")[1].split()[0])
+    planned = int(log.split("stopped by the timeout at step ")[1].split()[2].rstrip(":"))
+    assert 0 < reached < planned
+    assert (out / "final_fp16.pt.part-aa").is_file() and (out / "SHA256SUMS").is_file()
