@@ -176,6 +176,9 @@ class TrainOptions:
         for root in self.data:
             if not Path(root).is_dir():
                 raise ValueError(f"--data {root}: not a directory")
+        # Each pack's fingerprint, read once: run.json and every checkpoint record what was loaded.
+        self._packs = {str(i): {k: m.get(k) for k in ("instances", "frames", "pool", "seed", "bytes")}
+                       for i, m in ((i, read_manifest(p)) for i, p in enumerate(self.data) if is_pack(p))}
         if self.init is not None and not Path(self.init).is_file():
             raise ValueError(f"--init {self.init}: no such checkpoint file")
         if self.ratio is None:
@@ -240,10 +243,8 @@ class TrainOptions:
     def data_options(self) -> dict[str, Any]:
         d = {k: getattr(self, k) for k in _DATA_OPTIONS}
         d["data"] = [str(Path(p).resolve()) for p in self.data]
-        packs = {i: read_manifest(p) for i, p in enumerate(self.data) if is_pack(p)}
-        if packs:  # absent without packs: older runs resume as before; a pack rewritten in place differs
-            d["packs"] = {str(i): {k: m.get(k) for k in ("instances", "frames", "pool", "seed", "bytes")}
-                          for i, m in packs.items()}
+        if self._packs:  # absent without packs: older runs resume as before; a pack rewritten in place differs
+            d["packs"] = self._packs
         d["ratio"] = list(self.ratio)
         d["prior"] = None if self.prior is None else str(Path(self.prior).resolve())
         if self.init is not None:  # absent without --init: older runs resume as before
