@@ -124,6 +124,7 @@ EOF
     "$PY" - "$tmp/run" "$out/final_fp16.pt" <<'EOF'
 import csv, sys, torch
 from pathlib import Path
+from ssp_pose.checkpoint import half_weights
 run = Path(sys.argv[1])
 # The averaged weights when their last validation scored higher at 10deg5cm, else the trained ones
 # (after a timeout that validation may be from a step before the last).
@@ -134,7 +135,7 @@ if (run / "final_ema.pt").is_file() and rows and score(rows[-1], "ema_val_10deg5
     pick = "final_ema.pt"
 print(f"returning {pick}" + (f" (last validation at step {rows[-1]['step']})" if rows else ""))
 ckpt = torch.load(run / pick, map_location="cpu", weights_only=False)
-ckpt["model"] = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
+ckpt["model"] = half_weights(ckpt["model"])
 ckpt.pop("ema", None)
 torch.save(ckpt, sys.argv[2])
 EOF

@@ -39,6 +39,7 @@ import torch
 
 from simdata import nocs_io
 from simdata.utils.atomic import atomic_save, atomic_write_text
+from ssp_pose.checkpoint import half_weights
 
 METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
 
@@ -136,7 +137,7 @@ def main(argv=None) -> None:
         if not path.exists():
             raise SystemExit(f"error: {path} is missing")
     ckpt = torch.load(source, map_location="cpu", weights_only=True)
-    ckpt["model"] = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
+    ckpt["model"] = half_weights(ckpt["model"])
     cfg = ckpt["config"]
     if run is not None:
         chain, history = run_chain(run)

@@ -30,6 +30,12 @@ def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
     return atomic_save(path, lambda f: torch.save(obj, f), fsync=True)
 
 
+def half_weights(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A state dict with its floating-point tensors in fp16 (how shipped and device-trained
+    checkpoints are stored; :func:`init_weights` and the inference loader read them back)."""
+    return {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
+
+
 def rng_state() -> dict[str, Any]:
     """This process's torch (CPU and CUDA), numpy-global and Python RNG states."""
     return {"torch": torch.get_rng_state(),
