@@ -26,6 +26,7 @@
 # 5e-4: the paper's 1e-4 is for 150,000 steps; our choice for a few thousand, not measured at this
 # width), WARMUP (100), ANNEAL (0.5), SEED (0), EMA (0.999; 0 = off), VAL_FRAMES (120), DEVICE
 # (cuda; cpu for a dry run, as tests/test_pack.py does), DEVICE_DIR (.device), PROBE_STEPS (60),
+# MAX_STEPS (at most this many training steps, whatever the probe says fits, in 5 equal epochs; a dry run),
 # STOP_AFTER_S (the training's hard stop, default the time left + 60 s), OUT (the tool's; required),
 # PY (python3).
 set -euo pipefail
@@ -70,6 +71,8 @@ train() {
     mkdir -p "$out"
     awk -v m="$minutes" 'BEGIN {exit !(m ~ /^[0-9]+(\.[0-9]+)?$/ && m > 0 && m <= 8)}' \
         || die "train MINUTES: expected a number in (0, 8] (the tool stops a command at 10 minutes), got '$minutes'"
+    [ -z "${MAX_STEPS:-}" ] || [[ "$MAX_STEPS" =~ ^[1-9][0-9]*$ ]] \
+        || die "MAX_STEPS: expected a positive integer, got '$MAX_STEPS'"
     export PYTHONUNBUFFERED=1 TORCH_ALLOW_TF32_CUBLAS_OVERRIDE=1
     if ! "$PY" -c "import pytorch_optimizer" 2>/dev/null; then
         "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$DEV"/whl/*.whl
@@ -99,6 +102,7 @@ batch = yaml.safe_load(open(f"{probe}/config.yaml"))["train"]["batch_size"]
 print(max(20, int(0.85 * left * sps / batch)))
 EOF
 )
+    if [ -n "${MAX_STEPS:-}" ] && [ "$steps" -gt "$MAX_STEPS" ]; then steps=$MAX_STEPS; fi
     per_epoch=$(( steps / 5 > 0 ? steps / 5 : 1 ))
     steps=$(( per_epoch * 5 ))
     echo "probe: $(tail -1 "$tmp/probe/log.csv" | cut -d, -f4) samples/s; training $steps steps in ${left} s"

@@ -203,7 +203,9 @@ def test_device_script_dry_run(data, tmp_path):
     dev = tmp_path / "dev"
     write_pack(data, dev / "pack", pool=128, val_frames=2)
     out = tmp_path / "out"
-    run = _device_train(tmp_path, dev, out, "0.4")
+    # Eight minutes and a step cap: the schedule does not depend on how fast this machine is
+    # (a loaded CI machine took 36 s for the probe alone, over a budget of 0.4 minutes).
+    run = _device_train(tmp_path, dev, out, "8", MAX_STEPS="20")
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     names = sorted(p.name for p in out.iterdir())
     assert names[:2] == ["SHA256SUMS", "curves.png"] and "final_fp16.pt.part-aa" in names and len(names) <= 8
@@ -234,6 +236,8 @@ def test_device_script_dry_run(data, tmp_path):
     for minutes in ("abc", "9"):
         wrong = _device_train(tmp_path, dev, tmp_path / "out2", minutes)
         assert wrong.returncode == 2 and "MINUTES" in wrong.stderr
+    capped = _device_train(tmp_path, dev, tmp_path / "out3", "8", MAX_STEPS="0", PROBE_STEPS="2")
+    assert capped.returncode == 2 and "MAX_STEPS" in capped.stderr
 
 
 def test_device_script_closes_a_stopped_run(data, tmp_path):
@@ -242,7 +246,9 @@ def test_device_script_closes_a_stopped_run(data, tmp_path):
     dev = tmp_path / "dev"
     write_pack(data, dev / "pack", pool=128, val_frames=2)
     out = tmp_path / "out"
-    run = _device_train(tmp_path, dev, out, "0.6", STOP_AFTER_S="14")
+    # The probe fits thousands of steps into eight minutes; the hard stop comes long before, and late
+    # enough that a loaded machine has started the training loop (and its SIGTERM handler).
+    run = _device_train(tmp_path, dev, out, "8", STOP_AFTER_S="40")
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     log = (out / "train.log").read_text()
     assert "stopped by the timeout at step" in log
