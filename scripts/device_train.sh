@@ -26,7 +26,7 @@
 # 5e-4: the paper's 1e-4 is for 150,000 steps; our choice for a few thousand, not measured at this
 # width), WARMUP (100), ANNEAL (0.5), SEED (0), EMA (0.999; 0 = off), VAL_FRAMES (120), DEVICE
 # (cuda; cpu for a dry run, as tests/test_pack.py does), DEVICE_DIR (.device), PROBE_STEPS (60),
-# MAX_STEPS (at most this many training steps, whatever the probe says fits, in 5 equal epochs; a dry run),
+# MAX_STEPS (at most this many training steps, >= 5, whatever the probe says fits; a dry run),
 # STOP_AFTER_S (the training's hard stop, default the time left + 60 s), OUT (the tool's; required),
 # PY (python3).
 set -euo pipefail
@@ -71,8 +71,9 @@ train() {
     mkdir -p "$out"
     awk -v m="$minutes" 'BEGIN {exit !(m ~ /^[0-9]+(\.[0-9]+)?$/ && m > 0 && m <= 8)}' \
         || die "train MINUTES: expected a number in (0, 8] (the tool stops a command at 10 minutes), got '$minutes'"
-    [ -z "${MAX_STEPS:-}" ] || [[ "$MAX_STEPS" =~ ^[1-9][0-9]*$ ]] \
-        || die "MAX_STEPS: expected a positive integer, got '$MAX_STEPS'"
+    # At least one step in each of the 5 epochs, so that the cap is never exceeded by the rounding below.
+    [ -z "${MAX_STEPS:-}" ] || { [[ "$MAX_STEPS" =~ ^[1-9][0-9]*$ ]] && [ "$MAX_STEPS" -ge 5 ]; } \
+        || die "MAX_STEPS: expected an integer >= 5 (5 epochs of at least one step), got '$MAX_STEPS'"
     export PYTHONUNBUFFERED=1 TORCH_ALLOW_TF32_CUBLAS_OVERRIDE=1
     if ! "$PY" -c "import pytorch_optimizer" 2>/dev/null; then
         "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site "$DEV"/whl/*.whl
