@@ -10,7 +10,6 @@ objects (target: 0). ``grasp_env.benchmark.soak`` does the work.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -22,17 +21,20 @@ import gymnasium as gym  # noqa: E402
 import grasp_env  # noqa: E402
 from grasp_env.benchmark import soak  # noqa: E402
 from grasp_env.policies import GroundTruthPolicy  # noqa: E402
+from simdata.utils.cli import OneLineParser, image_size  # noqa: E402
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = OneLineParser(description=__doc__.split("\n\n")[0], error_prefix="env_soak.py: ")
     ap.add_argument("--episodes", type=int, default=500)
     ap.add_argument("--warmup", type=int, default=20)
     ap.add_argument("--category", default="can")
-    ap.add_argument("--image-size", default="160x120")
+    ap.add_argument("--image-size", type=image_size, default="160x120", help="WxH")
     ap.add_argument("--seed", type=int, default=5000)
     a = ap.parse_args(argv)
-    w, h = (int(v) for v in a.image_size.split("x"))
+    if a.episodes < 1 or a.warmup < 0:
+        ap.error(f"--episodes must be >= 1 and --warmup >= 0, got {a.episodes} and {a.warmup}")
+    w, h = a.image_size
     env = gym.make(grasp_env.ENV_ID, categories=(a.category,), num_objects=(1, 3), image_width=w, image_height=h)
     policy = GroundTruthPolicy()
     try:

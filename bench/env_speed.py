@@ -11,7 +11,6 @@ The median over every category is the figure the benchmark's target (<= 1.0 s) i
 """
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -26,21 +25,31 @@ import grasp_env  # noqa: E402
 from grasp_env.benchmark import run_episode  # noqa: E402
 from grasp_env.policies import GroundTruthPolicy  # noqa: E402
 from simdata import categories  # noqa: E402
+from simdata.utils.cli import OneLineParser, image_size  # noqa: E402
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--episodes", type=int, default=4, help="timed episodes per category")
+    ap = OneLineParser(description=__doc__.split("\n\n")[0], error_prefix="env_speed.py: ")
+    ap.add_argument("--episodes", type=int, default=4, help="timed episodes per category (>= 1)")
     ap.add_argument("--categories", default=",".join(categories.NAMES))
-    ap.add_argument("--image-size", default="640x480")
-    ap.add_argument("--seed", type=int, default=100)
+    ap.add_argument("--image-size", type=image_size, default="640x480", help="WxH")
+    ap.add_argument("--seed", type=int, default=100, help=">= 1 (the cold start uses SEED - 1)")
     a = ap.parse_args(argv)
-    w, h = (int(v) for v in a.image_size.split("x"))
+    if a.episodes < 1:
+        ap.error(f"--episodes must be >= 1, got {a.episodes}")
+    if a.seed < 1:
+        ap.error(f"--seed must be >= 1, got {a.seed}")
+    w, h = a.image_size
+    cats = [c for c in a.categories.split(",") if c]
+    for c in cats:
+        if c not in categories.NAMES:
+            ap.error(f"--categories: unknown category {c!r}; known: {list(categories.NAMES)}")
     all_times = []
-    policy = GroundTruthPolicy()
-    for cat in a.categories.split(","):
-        env = gym.make(grasp_env.ENV_ID, categories=(cat,), num_objects=(1, 3), image_width=w, image_height=h,
-                       render_mode="rgb_array")
+    for cat in cats:
+        # as `scripts/rollout.py --failure-images 0` runs the gt policy: no visual meshes (render_mode
+        # None, which pybullet would never free), a planner built for this environment
+        env = gym.make(grasp_env.ENV_ID, categories=(cat,), num_objects=(1, 3), image_width=w, image_height=h)
+        policy = GroundTruthPolicy()
         t0 = time.perf_counter()
         run_episode(env, policy, cat, a.seed - 1)
         cold = time.perf_counter() - t0
@@ -57,7 +66,7 @@ def main(argv=None):
               f"median episode {np.median(times):5.2f} s ({w}x{h}, gt policy, "
               f"{sum(r['success'] for r in recs)}/{a.episodes} succeeded), cold first episode {cold:.1f} s")
         env.close()
-    policy.close()
+        policy.close()
     print(f"median gt episode time over {len(all_times)} episodes: {np.median(all_times):.2f} s (target <= 1.0 s)")
 
 

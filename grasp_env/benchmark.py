@@ -3,7 +3,9 @@ intervals, failure tables and plots (``scripts/rollout.py`` is its command line)
 
 An episode is fixed by its (category, seed): one environment per category, ``reset(seed=seed)``,
 the policy re-seeded from the same seed (:meth:`reset` of the policies), one grasp. So a run gives
-the same records for any number of worker processes (``run_episodes(..., workers=N)``).
+the same records for any number of worker processes (``run_episodes(..., workers=N)``). The noisy
+policy's errors are drawn from (the run's ``seed``, the episode's seed): its episodes also depend on
+the run's first seed.
 
 Records (one dict per episode) hold the seed, success, failure reason, planner verdict, grasp
 template, the wall time and, for pose-driven policies, the errors of the pose the planner used
@@ -16,6 +18,7 @@ import collections
 import dataclasses
 import io
 import multiprocessing
+import re
 import time
 from pathlib import Path
 
@@ -376,6 +379,22 @@ def plot_sweep(sweep: dict, path: Path, title: str) -> None:
     fig.suptitle(title)
     atomic_savefig(fig, path)
     plt.close(fig)
+
+
+#: How :func:`write_failure_images` names a picture: ``<category>_seed<N>_<reason>.png``.
+FAILURE_IMAGE_RE = re.compile(r"^[a-z]+_seed\d+_[a-z]+\.png$")
+
+
+def remove_failure_images(folder: Path) -> list[str]:
+    """Remove the failure pictures an earlier run wrote into ``folder`` (only files named as
+    :func:`write_failure_images` names them); returns their names."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    gone = sorted(f.name for f in folder.iterdir() if f.is_file() and FAILURE_IMAGE_RE.match(f.name))
+    for name in gone:
+        (folder / name).unlink()
+    return gone
 
 
 def write_failure_images(records: list[dict], folder: Path, per_category: int) -> list[str]:

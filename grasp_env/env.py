@@ -57,7 +57,7 @@ from simdata.camera import CAMERA25_K, scale_intrinsics
 from simdata.noise import add_depth_noise
 from simdata.physics import PhysicsWorld, sample_hemisphere_pose
 from simdata.scene import MAX_INSTANCES, Scene, SceneConfig, SceneObject, sample_scene
-from simdata.utils.checks import check_bool
+from simdata.utils.checks import check_bool, check_integer, check_number, check_pair
 
 CONTROL_MODES = ("grasp", "ee_delta")
 FAILURE_REASONS = ("missed", "slipped", "collision", "unreachable", "physics")
@@ -87,7 +87,12 @@ class CategoryGraspEnv(gym.Env):
             1,400-face can per episode): watch with it, run long soaks and benchmarks without.
         control_mode: ``"grasp"`` or ``"ee_delta"``.
         max_attempts: grasp mode: grasps per episode before it is truncated.
-        max_episode_steps: ee_delta mode: steps before the episode is truncated.
+        max_episode_steps: ee_delta mode: steps before the episode is truncated, when the class
+            is built directly. ``gymnasium.make(..., max_episode_steps=N)`` takes the keyword for
+            gymnasium's own ``TimeLimit`` wrapper (truncation after N steps; this limit stays 200).
+            With either limit a truncated episode reads why it failed: in ee_delta mode every step's
+            ``info["failure_reason"]`` is what the episode has failed by if it ends there
+            (``"slipped"`` once the object rose above 1 cm, else ``"missed"``; ``None`` on success).
         placement_radius_m: objects are released within this distance of the table centre.
         p_upright: probability that an object is dropped upright (else a random orientation).
         camera_distance_m, camera_elevation_deg, camera_azimuth_deg: camera placement ranges
@@ -172,6 +177,11 @@ class CategoryGraspEnv(gym.Env):
             raise ValueError(f"min_target_fraction must be in [0, 1), got {min_target_fraction!r}")
         self.depth_noise = check_bool(depth_noise, "depth_noise")
         self.target_in_view = check_bool(target_in_view, "target_in_view")
+        shadows = check_bool(shadows, "shadows")
+        graspable_targets = check_bool(graspable_targets, "graspable_targets")
+        # the image size is checked (an integer >= 1 each) before anything is computed from it
+        image_width = check_integer(image_width, "image_width", 1)
+        image_height = check_integer(image_height, "image_height", 1)
         self.render_mode = render_mode
         self.min_target_pixels = int(np.ceil(min_target_fraction * image_width * image_height))
         self.control_mode = control_mode
@@ -190,11 +200,12 @@ class CategoryGraspEnv(gym.Env):
             raise ValueError(f"split must be train, val or test, got {split!r}")
         self.split = split
         self.K = self.scene_config.K
-        self.width, self.height = int(image_width), int(image_height)
-        self.camera_distance_m = tuple(float(v) for v in camera_distance_m)
-        self.camera_elevation_deg = tuple(float(v) for v in camera_elevation_deg)
-        self.camera_azimuth_deg = tuple(float(v) for v in camera_azimuth_deg)
-        self.dt = float(time_step_s)
+        self.width, self.height = image_width, image_height
+        # a camera above the table, looking down at the objects from in front of them
+        self.camera_distance_m = check_pair(camera_distance_m, "camera_distance_m", 0.1, 5.0)
+        self.camera_elevation_deg = check_pair(camera_elevation_deg, "camera_elevation_deg", 1.0, 90.0)
+        self.camera_azimuth_deg = check_pair(camera_azimuth_deg, "camera_azimuth_deg", -180.0, 180.0)
+        self.dt = check_number(time_step_s, "time_step_s", 0.0, 0.05, lo_open=True)
         self.ee_step_m = 0.02
         self.ee_rot_step_rad = 0.1
         self.robot_base_position = np.array(robot_mod.DEFAULT_BASE_POSITION, dtype=np.float64)
@@ -226,7 +237,7 @@ class CategoryGraspEnv(gym.Env):
         self._scene: Scene | None = None
         self.robot: Panda | None = None
         self._planner = None  # ground-truth feasibility of targets (graspable_targets)
-        self.graspable_targets = bool(graspable_targets)
+        self.graspable_targets = graspable_targets
 
     # ---------------------------------------------------------------------------------------
     # Episode
@@ -722,7 +733,9 @@ class CategoryGraspEnv(gym.Env):
             out["failure_reason"] = "physics"
         terminated = bool(success or err == "physics")
         truncated = bool(not terminated and self._steps >= self.max_episode_steps)
-        if truncated:
+        if not success and not err:
+            # What the episode has failed by if it ends here: at its own step limit, or at the
+            # limit of a wrapper (gymnasium.make's max_episode_steps is its TimeLimit's, not ours).
             out["failure_reason"] = "slipped" if self._max_lift > 0.01 else "missed"
         obs = self._observe() if err != "physics" else self._safe_observation()
         return obs, float(success), terminated, truncated, self._info(out)

@@ -41,17 +41,17 @@ from grasp_env import benchmark  # noqa: E402
 from grasp_env.policies import MASK_SOURCES, NOISE_AXES, POLICIES, REFINE_MODES  # noqa: E402
 from simdata import categories  # noqa: E402
 from simdata.utils.atomic import atomic_write_json, atomic_write_text  # noqa: E402
-from simdata.utils.cli import OneLineParser, fail  # noqa: E402
+from simdata.utils.cli import OneLineParser, fail, image_size  # noqa: E402
 
 
-def _positive_int(name):
+def _positive_int(name, lo=1):
     def parse(v):
         try:
             n = int(v)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be an integer, got {v!r}") from None
-        if n < 1:
-            raise argparse.ArgumentTypeError(f"{name} must be >= 1, got {n}")
+        if n < lo:
+            raise argparse.ArgumentTypeError(f"{name} must be >= {lo}, got {n}")
         return n
     return parse
 
@@ -69,24 +69,44 @@ def _finite(name, lo=0.0):
 
 
 def _check_out(ap, out: str) -> None:
-    """--out must be a writable folder (created if missing); checked before any episode runs."""
+    """--out must be a writable folder, or one that can be made (its nearest existing parent a
+    writable folder); checked before any episode runs, and nothing is created yet."""
     path = Path(out)
     if path.exists() and not path.is_dir():
         ap.error(f"--out {out}: exists and is not a folder")
+    probe_dir = path
+    while not probe_dir.exists():
+        probe_dir = probe_dir.parent
+    if not probe_dir.is_dir():
+        ap.error(f"--out {out}: {probe_dir} is not a folder")
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=path, prefix=".probe_")
+        fd, probe = tempfile.mkstemp(dir=probe_dir, prefix=".probe_")
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
         ap.error(f"--out {out}: not writable ({e.strerror or e})")
 
 
+def _check_device(ap, device: str) -> None:
+    """--device must name a torch device this machine has."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError) as e:
+        ap.error(f"--device {device!r}: not a torch device ({str(e).splitlines()[0]})")
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        ap.error(f"--device {device}: CUDA is not available on this machine (torch {torch.__version__})")
+    if dev.type not in ("cpu", "cuda"):
+        ap.error(f"--device {device}: expected cpu or cuda[:N]")
+
+
 def parse_args(argv=None) -> benchmark.RolloutConfig:
     ap = OneLineParser(description=__doc__.split("\n\n")[0], error_prefix="rollout.py: ", hint="")
     ap.add_argument("--policy", required=True, choices=POLICIES)
     ap.add_argument("--episodes", type=_positive_int("--episodes"), default=10, help="episodes per category")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=_positive_int("--seed", lo=0), default=0,
+                    help="episode i of a category uses seed SEED + i (>= 0)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--checkpoint", default=None, help="ssp policy: checkpoint (default: the shipped one)")
     ap.add_argument("--categories", default=",".join(categories.NAMES))
@@ -104,7 +124,7 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
     ap.add_argument("--sweep-trans", default=",".join(f"{v:g}" for v in benchmark.SWEEP_TRANS_CM),
                     help="sweep: translation errors (cm)")
     ap.add_argument("--num-objects", default="1,3", help="min,max objects per scene")
-    ap.add_argument("--image-size", default="640x480", help="WxH")
+    ap.add_argument("--image-size", type=image_size, default="640x480", help="WxH")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--failure-images", type=int, default=3, help="failure pictures saved per category")
     ap.add_argument("--rotation-search", action="store_true",
@@ -128,6 +148,9 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
     for c in cats:
         if c not in categories.NAMES:
             ap.error(f"--categories: unknown category {c!r}; known: {list(categories.NAMES)}")
+    if len(set(cats)) != len(cats):
+        twice = sorted({c for c in cats if cats.count(c) > 1})
+        ap.error(f"--categories: {', '.join(twice)} given twice (its episodes would be counted twice)")
     if a.sweep and a.policy != "noisy":
         ap.error("--sweep needs --policy noisy")
     if a.refine != "none" and a.policy != "ssp":
@@ -159,12 +182,7 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
         ap.error(f"--num-objects must be MIN,MAX, got {a.num_objects!r}")
     if not 1 <= lo <= hi <= 6:
         ap.error(f"--num-objects must be MIN,MAX with 1 <= MIN <= MAX <= 6, got {a.num_objects!r}")
-    try:
-        w, h = (int(v) for v in a.image_size.lower().split("x"))
-    except ValueError:
-        ap.error(f"--image-size must be WxH, got {a.image_size!r}")
-    if not (32 <= w <= 4096 and 32 <= h <= 4096):
-        ap.error(f"--image-size must be between 32x32 and 4096x4096, got {a.image_size!r}")
+    w, h = a.image_size
     if a.policy == "ssp":
         if a.checkpoint is None:
             from ssp_pose.infer import SHIPPED_CHECKPOINT
@@ -172,6 +190,8 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
             a.checkpoint = str(SHIPPED_CHECKPOINT)
         if not Path(a.checkpoint).is_file():
             ap.error(f"--checkpoint {a.checkpoint}: no such file")
+    if a.policy == "ssp":
+        _check_device(ap, a.device)
     _check_out(ap, a.out)
     return benchmark.RolloutConfig(
         a.policy, a.episodes, a.seed, a.out, cats, a.checkpoint, a.noise_rot, a.noise_trans, a.noise_size, a.sweep,
@@ -196,6 +216,7 @@ def main(argv=None) -> dict:
     print("config:", json.dumps(dataclasses.asdict(cfg)))
     if cfg.policy == "ssp":
         _check_policy(cfg)
+    out.mkdir(parents=True, exist_ok=True)  # after every check: a refused run leaves nothing behind
     if cfg.sweep:
         sweep, records = benchmark.run_sweep(cfg)
         summary = {"config": dataclasses.asdict(cfg), "sweep": sweep, **benchmark.summarise(records)}
@@ -204,11 +225,13 @@ def main(argv=None) -> dict:
               "noise_axis": cfg.noise_axis} if cfg.policy == "noisy" else {}
         records = benchmark.run_episodes(cfg, kw)
         summary = {"config": dataclasses.asdict(cfg), **benchmark.summarise(records)}
+    benchmark.remove_failure_images(out / "failures")  # an earlier run's, which this summary would not list
     if cfg.failure_images:
         (out / "failures").mkdir(exist_ok=True)
     summary["failure_images"] = benchmark.write_failure_images(records, out / "failures", cfg.failure_images)
     atomic_write_text(out / "episodes.jsonl", "".join(json.dumps(r) + "\n" for r in records))
     atomic_write_text(out / "failures.md", benchmark.failure_table_markdown(summary["failure_table"]))
+    (out / ("success.png" if cfg.sweep else "sweep.png")).unlink(missing_ok=True)  # the other mode's plot
     if cfg.sweep:
         benchmark.plot_sweep(summary["sweep"], out / "sweep.png",
                              f"noisy GT poses ({cfg.noise_axis} axis), {', '.join(cfg.categories)}")

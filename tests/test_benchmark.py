@@ -106,6 +106,10 @@ def test_target_in_view_reaches_the_environment(tmp_path):
     (["--policy", "gt", "--resamples", "4"], "--resamples"),
     (["--policy", "ssp", "--resamples", "0"], "--resamples"),
     (["--policy", "ssp", "--checkpoint", "/nonexistent/model.pt"], "--checkpoint"),
+    (["--policy", "gt", "--seed", "-1"], "--seed"),
+    (["--policy", "gt", "--categories", "can,mug,can"], "can given twice"),
+    (["--policy", "ssp", "--device", "foo"], "--device"),
+    (["--policy", "ssp", "--device", "cuda"], "--device"),
 ])
 def test_bad_arguments_one_line_exit_2(tmp_path, capsys, args, needle):
     rollout = _rollout_module()
@@ -115,7 +119,7 @@ def test_bad_arguments_one_line_exit_2(tmp_path, capsys, args, needle):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0] and "Traceback" not in err[0], err
-    assert not out.exists() or not any(out.iterdir())
+    assert not out.exists()  # a refused run creates nothing
 
 
 def test_unwritable_out_and_broken_checkpoint(tmp_path, capsys):
@@ -135,4 +139,20 @@ def test_unwritable_out_and_broken_checkpoint(tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(broken) in err[0]
-    assert not any(out.iterdir())
+    assert not out.exists()
+
+
+def test_a_rerun_into_the_same_folder_leaves_no_stale_output(tmp_path):
+    rollout = _rollout_module()
+    out = tmp_path / "out"
+    (out / "failures").mkdir(parents=True)
+    stale = out / "failures" / "can_seed99_missed.png"
+    stale.write_bytes(b"an earlier run's picture")
+    mine = out / "failures" / "notes.txt"  # not the benchmark's: kept
+    mine.write_text("x")
+    (out / "sweep.png").write_bytes(b"an earlier sweep")
+    summary = rollout.main(["--policy", "gt", "--episodes", "1", "--categories", "can", "--num-objects", "1,1",
+                            "--image-size", "96x72", "--out", str(out)])
+    assert not stale.exists() and mine.exists() and not (out / "sweep.png").exists()
+    assert (out / "success.png").is_file()
+    assert sorted(f.name for f in (out / "failures").glob("*.png")) == sorted(summary["failure_images"])

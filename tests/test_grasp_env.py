@@ -193,6 +193,36 @@ def test_constructor_validates():
         grasp_env.env.CategoryGraspEnv(render_mode="human")
 
 
+@pytest.mark.parametrize("kwargs, needle", [
+    ({"image_width": 0}, "image_width"),
+    ({"image_height": "120"}, "image_height"),
+    ({"camera_distance_m": (-1.0, -0.5)}, "camera_distance_m"),
+    ({"camera_distance_m": (0.9, 0.6)}, "camera_distance_m"),
+    ({"camera_elevation_deg": (40.0, 120.0)}, "camera_elevation_deg"),
+    ({"camera_azimuth_deg": (float("nan"), 0.0)}, "camera_azimuth_deg"),
+    ({"time_step_s": 0.0}, "time_step_s"),
+    ({"time_step_s": float("nan")}, "time_step_s"),
+    ({"graspable_targets": "no"}, "graspable_targets"),
+    ({"shadows": "no"}, "shadows"),
+])
+def test_constructor_names_the_bad_argument(kwargs, needle):
+    with pytest.raises(ValueError, match=needle):
+        grasp_env.env.CategoryGraspEnv(**{**SMALL, **kwargs})
+
+
+def test_ee_delta_truncation_by_gymnasiums_time_limit_reads_a_failure_reason():
+    # gymnasium.make takes max_episode_steps for its own TimeLimit wrapper: the env must still say why
+    e = gym.make(grasp_env.ENV_ID, categories=("can",), control_mode="ee_delta", max_episode_steps=2, **SMALL)
+    try:
+        e.reset(seed=0)
+        _, _, term, trunc, info = e.step(np.zeros(7, np.float32))
+        assert not term and not trunc and info["failure_reason"] == "missed"
+        _, _, term, trunc, info = e.step(np.zeros(7, np.float32))
+        assert trunc and not term and info["failure_reason"] == "missed"
+    finally:
+        e.close()
+
+
 class _OraclePredictor:
     """ssp_pose.Predictor's interface answering with the true camera-frame pose, mugs in SPD's
     body-centred convention, as the real estimator does."""

@@ -12,7 +12,7 @@ import argparse
 import re
 import sys
 
-__all__ = ["OneLineParser", "fail"]
+__all__ = ["OneLineParser", "fail", "image_size"]
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -33,3 +33,14 @@ def fail(error: object, prefix: str = "") -> int:
     2, for ``return fail(e)`` in a ``main``."""
     print(f"{prefix}error: " + re.sub(r"\s*\n\s*", " ", str(error).strip()), file=sys.stderr)
     return 2
+
+
+def image_size(text: str, lo: int = 32, hi: int = 4096) -> tuple[int, int]:
+    """An ``argparse`` type: ``"WxH"`` (e.g. ``640x480``) -> (W, H), each within [lo, hi]."""
+    try:
+        w, h = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be WxH, got {text!r}") from None
+    if not (lo <= w <= hi and lo <= h <= hi):
+        raise argparse.ArgumentTypeError(f"must be between {lo}x{lo} and {hi}x{hi}, got {text!r}")
+    return w, h
