@@ -30,7 +30,8 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from simdata.generate import GenerateConfig, run  # noqa: E402
+from simdata.generate import MAX_FRAMES_PER_SCENE, GenerateConfig, run  # noqa: E402
+from simdata.utils.cli import OneLineParser  # noqa: E402
 
 PROBE_CATEGORIES = ("bottle", "bowl", "can", "mug", "camera")
 STAGES = ("physics", "render", "noise", "write")
@@ -154,12 +155,17 @@ def _stages(b: dict) -> str:
     total = sum(b.values()) or 1.0
     return ", ".join(f"{k} {v:.1f} s ({100 * v / total:.0f}%)" for k, v in b.items())
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", type=int, default=16)
-    ap.add_argument("--frames", type=int, default=10)
-    ap.add_argument("--probe-frames", type=int, default=40)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                       error_prefix="generate.py: ")
+    ap.add_argument("--scenes", type=int, default=16, help=">= 1")
+    ap.add_argument("--frames", type=int, default=10, help=f"frames a scene, 1..{MAX_FRAMES_PER_SCENE}")
+    ap.add_argument("--probe-frames", type=int, default=40, help=">= 1")
     ap.add_argument("--shadows", action="store_true", help="render shadow maps (off by default)")
     args = ap.parse_args()
+    for name, v, hi in (("--scenes", args.scenes, None), ("--frames", args.frames, MAX_FRAMES_PER_SCENE),
+                        ("--probe-frames", args.probe_frames, None)):
+        if v < 1 or (hi is not None and v > hi):
+            ap.error(f"{name} must be in 1..{hi}, got {v}" if hi else f"{name} must be >= 1, got {v}")
     config = GenerateConfig.from_dict({"scene": {"shadows": args.shadows}})
     print(f"{args.scenes} scenes x {args.frames} frames, 640x480, shadows={'on' if args.shadows else 'off'}")
     gen, probe, stages = interleaved_share(args.scenes, args.frames, config)

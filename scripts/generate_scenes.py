@@ -57,6 +57,10 @@ def main(argv=None) -> int:
                      progress=not args.quiet)
     except ValueError as e:
         return fail(e)  # one line, even for YAML errors
+    except RuntimeError as e:  # a scene the config cannot make (no object settles, no camera sees one)
+        return fail(f"{e}: the scene settings cannot make this scene (a table too small for the objects? a "
+                    f"camera too far for the image?): change them in --config and write to a new --out "
+                    f"(--resume keeps a run's config)")
     print(json.dumps(result, indent=1))
     print(f"wrote {result['frames']} frames ({result['models']} models) to {args.out}")
     return 0

@@ -17,7 +17,9 @@ Output layout of a root ``DIR`` (the SPD-prepared CAMERA25 layout)::
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import json
 import os
 import subprocess
@@ -267,6 +269,72 @@ def code_version() -> str:
     return f"{v}+{rev}" if rev else v
 
 
+@contextlib.contextmanager
+def root_lock(root: Path):
+    """Hold an exclusive lock on the dataset root while its shared files (``meta.json``,
+    ``obj_models/mug_meta.pkl``) are read, merged and written: two runs writing other splits
+    into one root at once (a train and a test generation side by side) keep each other's records.
+    The lock is the root folder's own (``flock`` on its descriptor): no lock file in the dataset."""
+    fd = os.open(root, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _first_difference(old: Any, new: Any, path: str = "") -> str | None:
+    """The first key path (``scene.image_width``) where two JSON values differ; None if equal."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        for k in sorted(set(old) | set(new)):
+            if k not in old or k not in new:
+                return f"{path}{k}"
+            d = _first_difference(old[k], new[k], f"{path}{k}.")
+            if d is not None:
+                return d
+        return None
+    return None if old == new else path.rstrip(".") or "(value)"
+
+
+def check_run_matches(root: Path, split: str, run: dict[str, Any], resume: bool) -> None:
+    """Refuse a run that would mix with what ``root/meta.json`` records: ``--resume`` of ``split``
+    with another seed, frame count or config than the run it completes (``num_scenes`` may grow),
+    and any split rendered with another camera (image size, intrinsics) than the root's other
+    splits (one root holds one camera: :class:`simdata.dataset.PoseDataset` reads it once)."""
+    path = root / "meta.json"
+    if not path.exists():
+        return
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path} is unreadable ({e}): repair or remove it, or choose another --out") from e
+    new = json.loads(json.dumps(run))  # tuples -> lists, as stored
+    old = meta.get("splits", {}).get(split)
+    if resume and old is not None:
+        for key in ("seed", "frames_per_scene"):
+            if old.get(key) != new[key]:
+                raise ValueError(
+                    f"--resume: {path} records the {split} run with {key} {old.get(key)!r}, this run has "
+                    f"{new[key]!r}: resume with the arguments of that run, or choose another --out")
+        diff = _first_difference(old.get("config"), new["config"])
+        if diff is not None:
+            raise ValueError(
+                f"--resume: {path} records the {split} run with another config (first difference: {diff}): "
+                f"resume with the --config / --meshes / --mix of that run, or choose another --out")
+    scene = new["config"]["scene"]
+    camera = {"image_size": [scene["image_width"], scene["image_height"]], "intrinsics": scene["intrinsics"]}
+    for other, rec in sorted(meta.get("splits", {}).items()):
+        if other == split:
+            continue
+        o = rec.get("config", {}).get("scene", {})
+        theirs = {"image_size": [o.get("image_width"), o.get("image_height")], "intrinsics": o.get("intrinsics")}
+        for key in ("image_size", "intrinsics"):
+            if theirs[key] != camera[key]:
+                raise ValueError(
+                    f"{path}: the {other} split was rendered with {key} {theirs[key]}, this {split} run asks "
+                    f"for {camera[key]}; one dataset root holds one camera: choose another --out")
+
+
 def check_output_dir(root: Path, split: str, resume: bool) -> None:
     """Refuse an unwritable folder, or one that already has frames of ``split`` unless resuming."""
     if root.exists() and not root.is_dir():
@@ -282,7 +350,8 @@ def check_output_dir(root: Path, split: str, resume: bool) -> None:
     except OSError as e:
         raise ValueError(f"--out {root}: the folder is not writable: {e.strerror}") from e
     split_dir = root / "CAMERA" / split
-    if not resume and split_dir.exists() and any(split_dir.iterdir()):
+    # a file, not an empty scene folder a run refused mid-way left behind
+    if not resume and split_dir.exists() and any(f.is_file() for f in split_dir.rglob("*")):
         raise ValueError(f"{split_dir} already holds scenes: pass --resume to complete the run, or choose another --out")
     meta_path = root / "meta.json"
     if resume and meta_path.exists():
@@ -295,15 +364,16 @@ def check_output_dir(root: Path, split: str, resume: bool) -> None:
 def write_dataset_meta(root: Path, split: str, run: dict[str, Any]) -> None:
     """Merge this split's run description into ``meta.json`` (atomic)."""
     path = root / "meta.json"
-    meta = json.loads(path.read_text()) if path.exists() else {}
-    meta.setdefault("format", "NOCS CAMERA25 layout with SPD labels (simdata)")
-    meta["code_version"] = code_version()
-    meta.setdefault("splits", {})[split] = run
-    cfg = run["config"]["scene"]
-    fx, fy, cx, cy = cfg["intrinsics"]
-    meta["intrinsics"] = {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
-    meta["image_size"] = [cfg["image_width"], cfg["image_height"]]
-    atomic_write_json(path, meta, indent=1, sort_keys=True)
+    with root_lock(root):
+        meta = json.loads(path.read_text()) if path.exists() else {}
+        meta.setdefault("format", "NOCS CAMERA25 layout with SPD labels (simdata)")
+        meta["code_version"] = code_version()
+        meta.setdefault("splits", {})[split] = run
+        cfg = run["config"]["scene"]
+        fx, fy, cx, cy = cfg["intrinsics"]
+        meta["intrinsics"] = {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
+        meta["image_size"] = [cfg["image_width"], cfg["image_height"]]
+        atomic_write_json(path, meta, indent=1, sort_keys=True)
 
 
 def finalize(root: Path, split: str, num_scenes: int, frames: int,
@@ -337,7 +407,8 @@ def finalize(root: Path, split: str, num_scenes: int, frames: int,
     mug_meta = {k: found[k][1] for k in sorted(found) if found[k][1] is not None}
     nocs_io.write_model_points(root / "obj_models" / f"camera_{split}.pkl", points)
     if mug_meta:
-        nocs_io.write_mug_meta(root / "obj_models" / "mug_meta.pkl", mug_meta)
+        with root_lock(root):  # shared by the splits: merged
+            nocs_io.write_mug_meta(root / "obj_models" / "mug_meta.pkl", mug_meta)
     # The list last: a reader of a set still being extended (--resume) never sees a frame whose
     # models the pickle does not hold yet.
     nocs_io.write_list(root / "CAMERA" / f"{split}_list.txt", entries)
@@ -391,10 +462,13 @@ def run(
         raise ValueError(f"--seed must be non-negative, got {seed}")
     config = config or GenerateConfig()
     mesh_pool(config.scene, split)  # a bad meshes folder fails here, before anything is written
+    if not str(out).strip():
+        raise ValueError("--out: an empty path (name the dataset root folder)")
     root = Path(out)
     check_output_dir(root, split, resume)
     run_info = {"seed": seed, "num_scenes": num_scenes, "frames_per_scene": frames_per_scene,
                 "config": config.to_dict(), "status": "running"}
+    check_run_matches(root, split, run_info, resume)
     write_dataset_meta(root, split, run_info)
     todo = [i for i in range(num_scenes) if not (resume and scene_complete(root, split, i, frames_per_scene))]
     tasks = [(str(root), split, i, seed, frames_per_scene, config.to_dict()) for i in todo]
@@ -439,8 +513,12 @@ def _execute_ray(tasks, address: str, bar):
 
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(address=None if address == "local" else address, include_dashboard=False,
-                 log_to_driver=False, ignore_reinit_error=True)
+        try:
+            ray.init(address=None if address == "local" else address, include_dashboard=False,
+                     log_to_driver=False, ignore_reinit_error=True)
+        except Exception as e:  # whatever Ray raises for a bad address: one line naming it
+            first = (str(e).strip().splitlines() or [""])[0]
+            raise ValueError(f"--ray {address}: cannot start or reach Ray ({type(e).__name__}: {first})") from None
     try:
         remote = ray.remote(_worker_task)
         pending = [remote.remote(t) for t in tasks]

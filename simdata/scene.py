@@ -40,6 +40,7 @@ from scipy.spatial.transform import Rotation
 
 from simdata import categories
 from simdata.utils.config import bounded, check_bounds, from_dict
+from simdata.utils.checks import check_bool
 from simdata import shapes as shapes_mod
 from simdata.camera import check_intrinsics
 # The physics names are re-exported: scene.py held them before simdata.physics existed.
@@ -163,7 +164,7 @@ class SceneConfig:
                 f"num_distractors: at most {MAX_INSTANCES} instances per scene, "
                 f"got up to {self.num_objects[1]} objects + {self.num_distractors[1]} distractors"
             )
-        self.allow_stacking = bool(self.allow_stacking)
+        self.allow_stacking = check_bool(self.allow_stacking, "allow_stacking")
         if self.max_settle_time_s < self.settle_time_s:
             raise ValueError(
                 f"max_settle_time_s ({self.max_settle_time_s}) < settle_time_s ({self.settle_time_s})"
@@ -172,7 +173,7 @@ class SceneConfig:
         if not types or any(t not in LIGHT_TYPES for t in types):
             raise ValueError(f"light_types must be a non-empty subset of {LIGHT_TYPES}, got {types!r}")
         self.light_types = types
-        self.shadows = bool(self.shadows)
+        self.shadows = check_bool(self.shadows, "shadows")
         if self.support_type not in SUPPORT_TYPES:
             raise ValueError(f"support_type must be one of {SUPPORT_TYPES}, got {self.support_type!r}")
         tex = self.table_textures
@@ -194,9 +195,10 @@ class SceneConfig:
             fx, fy, cx, cy = (float(v) for v in self.intrinsics)
         except (TypeError, ValueError):
             raise ValueError(f"intrinsics must be (fx, fy, cx, cy), got {self.intrinsics!r}") from None
-        if not (fx > 0 and fy > 0 and 0 <= cx < self.image_width and 0 <= cy < self.image_height):
+        if not all(np.isfinite([fx, fy, cx, cy])) or not (
+                fx > 0 and fy > 0 and 0 <= cx < self.image_width and 0 <= cy < self.image_height):
             raise ValueError(
-                f"intrinsics {self.intrinsics!r} need fx, fy > 0 and the principal point inside the "
+                f"intrinsics {self.intrinsics!r} need finite fx, fy > 0 and the principal point inside the "
                 f"{self.image_width}x{self.image_height} image"
             )
         self.intrinsics = (fx, fy, cx, cy)

@@ -1,6 +1,7 @@
 """simdata.generate / scripts/generate_scenes.py: files agree with labels, determinism, resume, Ray."""
 from __future__ import annotations
 
+import json
 import hashlib
 import os
 import signal
@@ -289,3 +290,40 @@ def test_finalize_takes_models_from_workers_and_earlier_pickles(tmp_path, monkey
     monkeypatch.setattr(generate, "_SHAPE_CACHE", {})
     generate.finalize(grown, "train", 3, 1, _config())
     assert [p.read_bytes() if p.exists() else None for p in pickles] == before
+
+
+def test_resume_refuses_another_run_and_a_root_refuses_another_camera(tmp_path):
+    """--resume completes the run meta.json records, not another one (a different seed, frame count
+    or config would mix two runs' scenes under one description); the number of scenes may grow. A
+    second split must be rendered with the root's camera (PoseDataset reads one per root)."""
+    root = tmp_path / "d"
+    common = dict(frames_per_scene=1, split="val", progress=False)
+    run(root, num_scenes=1, seed=5, config=_config(), **common)
+    with pytest.raises(ValueError, match="seed"):
+        run(root, num_scenes=2, seed=6, config=_config(), resume=True, **common)
+    with pytest.raises(ValueError, match="frames_per_scene"):
+        run(root, num_scenes=2, seed=5, config=_config(), resume=True, **{**common, "frames_per_scene": 2})
+    other = GenerateConfig.from_dict({"scene": {**SMALL["scene"], "num_objects": [1, 2]}})
+    with pytest.raises(ValueError, match="scene.num_objects"):
+        run(root, num_scenes=2, seed=5, config=other, resume=True, **common)
+    assert sorted(p.name for p in (root / "CAMERA" / "val").iterdir()) == ["00000"]  # nothing written
+    run(root, num_scenes=2, seed=5, config=_config(), resume=True, **common)  # growing is resuming
+    assert (root / "CAMERA" / "val_list.txt").read_text().split() == ["val/00000/0000", "val/00001/0000"]
+    with pytest.raises(ValueError, match="one dataset root holds one camera"):
+        run(root, num_scenes=1, seed=7, config=GenerateConfig(), **{**common, "split": "test"})
+    assert not (root / "CAMERA" / "test").exists()
+    run(root, num_scenes=1, seed=7, config=_config(), **{**common, "split": "test"})  # the same camera: fine
+    meta = json.loads((root / "meta.json").read_text())
+    assert sorted(meta["splits"]) == ["test", "val"] and meta["image_size"] == [160, 120]
+
+
+def test_empty_out_and_string_booleans_are_refused(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ValueError, match="--out: an empty path"):
+        run("", num_scenes=1, frames_per_scene=1, seed=0, split="val", config=_config(), progress=False)
+    assert list(tmp_path.iterdir()) == []
+    for key in ("shadows", "allow_stacking"):
+        with pytest.raises(ValueError, match=f"{key} must be true or false"):
+            GenerateConfig.from_dict({"scene": {key: "false"}})
+    with pytest.raises(ValueError, match="finite"):
+        GenerateConfig.from_dict({"scene": {"intrinsics": [float("inf"), 577.5, 319.5, 239.5]}})
