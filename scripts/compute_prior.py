@@ -7,12 +7,15 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 from simdata import prior
+from simdata.utils.cli import OneLineParser
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                       error_prefix="compute_prior.py: ")
     ap.add_argument("--instances", type=int, default=200, help="training-split shapes per category")
     ap.add_argument("--samples", type=int, default=2048, help="surface samples per shape")
     ap.add_argument("--iterations", type=int, default=30, help="barycentre iterations")
@@ -22,6 +25,10 @@ def main(argv=None) -> None:
     for name in ("instances", "samples", "iterations"):
         if getattr(args, name) < 1:
             ap.error(f"--{name} must be at least 1")
+    if args.seed < 0:
+        ap.error(f"--seed must be non-negative, got {args.seed}")
+    if args.out is not None and (Path(args.out).is_dir() or not Path(args.out).parent.is_dir()):
+        ap.error(f"--out {args.out}: name a .npy file in an existing folder")
     start = time.time()
     pri = prior.compute_prior(
         n_instances=args.instances, n_samples=args.samples, iterations=args.iterations, seed=args.seed,

@@ -207,9 +207,25 @@ def finish(results: list[dict], out: Path, iou_mode: str, label: str, extra: dic
     files = dict(files or {})
     files["metrics.json"] = (json.dumps(doc, indent=1, allow_nan=False) + "\n").encode()
     write_files(out, files, "--out")
+    if any(rel.startswith("results/") for rel in files):  # --checkpoint: this run's pickles and overlays
+        _remove_stale(out, files)
     plot_precision_curves(metrics, out / "precision.png", title=label)
     print(format_table(metrics, label))
     return doc
+
+
+def _remove_stale(out: Path, files: dict[str, bytes]) -> list[str]:
+    """Remove the result pickles and overlays an earlier run left in ``out`` that this run did not
+    write (another --limit, --split or --overlays), so that ``OUT/results`` scores as ``metrics.json``
+    says; other files are left alone. Returns what was removed."""
+    gone = []
+    for sub, pattern in (("results", "results_*.pkl"), ("overlays", "*.png")):
+        for f in sorted((out / sub).glob(pattern)) if (out / sub).is_dir() else []:
+            rel = f"{sub}/{f.name}"
+            if rel not in files:
+                f.unlink()
+                gone.append(rel)
+    return gone
 
 
 # --------------------------------------------------------------------------------------------

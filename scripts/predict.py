@@ -77,8 +77,11 @@ CAMERA_FRAME = ("camera_opencv: x right, y down, z forward (OpenCV), metres; R a
                 "object coordinates (NOCS canonical frame, y up, metres) to camera coordinates")
 #: Mask values that mean "no object" in an instance-id PNG.
 MASK_BACKGROUND = (0, 255)
-#: Float depth beyond this many metres is taken for millimetres by mistake.
+#: A median depth beyond this many metres is taken for other units by mistake (millimetres in a
+#: .npy of metres, a colour image or 0.1 mm steps in a depth PNG) ...
 MAX_DEPTH_M = 20.0
+#: ... and one below this many (5 cm, nearer than any RGB-D sensor sees) for metres in a PNG of mm.
+MIN_DEPTH_M = 0.05
 SEGMENT = "segment"
 
 
@@ -120,9 +123,17 @@ def read_depth_mm(path: Path) -> np.ndarray:
         raise ValueError(f"--depth {path}: file not found")
     if path.suffix.lower() != ".npy":
         try:
-            return nocs_io.read_depth(path)
+            mm = nocs_io.read_depth(path)
         except ValueError as e:  # names the file
             raise ValueError(f"--depth {e}") from None
+        valid = mm > 0
+        median = float(np.median(mm[valid])) if valid.any() else 0.0
+        if valid.any() and not MIN_DEPTH_M * 1000 <= median <= MAX_DEPTH_M * 1000:
+            raise ValueError(
+                f"--depth {path}: median depth {median:.0f} (as millimetres: {median / 1000:.3g} m), outside "
+                f"{MIN_DEPTH_M:g}-{MAX_DEPTH_M:g} m: a depth PNG holds millimetres (a uint16 image, or "
+                "CAMERA's 3-channel encoding); is it a colour image, or depth in other units?")
+        return mm
     try:
         depth = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as e:

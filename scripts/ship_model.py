@@ -105,6 +105,23 @@ def run_chain(run: Path) -> tuple[list[Path], list[dict]]:
         chain.append(parent)
 
 
+def read_metrics(folder: Path, flag: str, keys=("data", "split", "n_images", "n_gt", "mean", "per_class")) -> dict:
+    """``folder/metrics.json`` as ``scripts/eval.py --data ...`` writes it; SystemExit naming
+    ``flag`` and the file when it is missing, unreadable or lacks what the card reports."""
+    path = Path(folder) / "metrics.json"
+    try:
+        metrics = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SystemExit(f"error: {flag} {folder}: {path} is missing (the folder of a scripts/eval.py run)") from None
+    except (OSError, json.JSONDecodeError) as e:
+        raise SystemExit(f"error: {flag} {folder}: {path} is unreadable ({e})") from None
+    missing = [k for k in keys if not isinstance(metrics, dict) or k not in metrics]
+    if missing:
+        raise SystemExit(f"error: {flag} {folder}: {path} has no {', '.join(missing)} (write it with "
+                         f"scripts/eval.py --data DATA --split test, not --results)")
+    return metrics
+
+
 def _fmt(v) -> str:
     return f"{v:.1f}" if isinstance(v, (int, float)) else str(v)
 
@@ -136,7 +153,18 @@ def main(argv=None) -> None:
     for path in needed:
         if not path.exists():
             raise SystemExit(f"error: {path} is missing")
-    ckpt = torch.load(source, map_location="cpu", weights_only=True)
+    # every input read and checked before anything is written: a refused run leaves the shipped
+    # checkpoint and its card as they were
+    metrics = read_metrics(ev, "--eval")
+    previous = read_metrics(Path(args.previous_eval), "--previous-eval", ("mean", "per_class")) \
+        if args.previous_eval else None
+    try:
+        ckpt = torch.load(source, map_location="cpu", weights_only=True)
+        if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+            raise ValueError("no 'model' and 'config' entries")
+    except Exception as e:  # whatever a broken file raises: one line naming it
+        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise SystemExit(f"error: {source}: not a checkpoint of scripts/train.py ({type(e).__name__}: {first})") from None
     ckpt["model"] = half_weights(ckpt["model"])
     cfg = ckpt["config"]
     if run is not None:
@@ -182,7 +210,6 @@ def main(argv=None) -> None:
     elif (out / "curves.png").exists():
         curves = out / "curves.png"  # re-shipped: the last stage's curves, already there
 
-    metrics = json.loads((ev / "metrics.json").read_text())
     test_meta = Path(metrics["data"]) / "meta.json"  # the set eval.py scored
     test = json.loads(test_meta.read_text())["splits"].get(metrics["split"], {}) if test_meta.exists() else {}
     n_params = sum(v.numel() for v in ckpt["model"].values())
@@ -193,9 +220,6 @@ def main(argv=None) -> None:
                        + (f"roll augmentation up to {h['roll_deg']:g} deg, " if h.get("roll_deg") else "")
                        + (f"turns up to {h['rotation_deg']:g} deg, " if h.get("rotation_deg") is not None else "")
                        + f"{h['hours']:.2f} h" for h in history)
-    previous = None
-    if args.previous_eval:
-        previous = json.loads((Path(args.previous_eval) / "metrics.json").read_text())
     lines = [
         f"# Model card: `{args.name}.pt`", "",
         f"SSP-Pose, config `{cfg['name']}` (row D of the paper's Table II: Direct, Prior, Sym. loss, Sym. recon,"

@@ -37,17 +37,22 @@ def half_weights(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def rng_state() -> dict[str, Any]:
-    """This process's torch (CPU and CUDA), numpy-global and Python RNG states."""
+    """This process's torch (CPU and CUDA), numpy-global and Python RNG states, in plain types and
+    tensors only (numpy's key array as a list), so a ``last.pt`` holding them loads with
+    ``torch.load(weights_only=True)`` as every other checkpoint of the project does."""
+    name, key, pos, has_gauss, cached = np.random.get_state()
     return {"torch": torch.get_rng_state(),
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None,
-            "numpy": np.random.get_state(), "python": random.getstate()}
+            "numpy": (str(name), [int(k) for k in key], int(pos), int(has_gauss), float(cached)),
+            "python": random.getstate()}
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     if state.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-    np.random.set_state(state["numpy"])
+    name, key, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, np.asarray(key, dtype=np.uint32), pos, has_gauss, cached))
     random.setstate(state["python"])
 
 
@@ -64,8 +69,15 @@ def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
 
 
 def load_resume(path: Path, device) -> dict:
-    """This trainer's own ``last.pt`` (it holds RNG states, so not ``weights_only``)."""
-    ckpt = torch.load(path, map_location=device, weights_only=False)
+    """This trainer's own ``last.pt``. Read without ``weights_only``: the files of earlier code
+    hold numpy's RNG state as an array (:func:`rng_state` now writes plain types); an unreadable
+    file raises ValueError naming it."""
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except Exception as e:  # noqa: BLE001 - truncated, corrupt, not a torch file
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise ValueError(f"--resume {path}: not a readable checkpoint ({type(e).__name__}: {first}); "
+                         "remove it to start the run again, or restore it") from None
     if not isinstance(ckpt, dict) or ckpt.get("version") != CHECKPOINT_VERSION:
         got = ckpt.get("version") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"{path}: checkpoint version {got!r}, expected {CHECKPOINT_VERSION}")

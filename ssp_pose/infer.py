@@ -104,6 +104,9 @@ def _check_frame(rgb, depth_mm, masks, class_ids, K, scores):
     if bad:
         raise ValueError(f"class_ids: ids {bad} are not object classes; expected 1..{categories.NUM_CATEGORIES}")
     K = check_intrinsics(K, "K")
+    if not (0 <= K[0, 2] < w and 0 <= K[1, 2] < h):
+        raise ValueError(f"K: the principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies outside the {w}x{h} image "
+                         "(K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels of this image)")
     if scores is None:
         scores = np.ones(n)
     else:
@@ -177,6 +180,12 @@ def load_model(path: str | os.PathLike, trusted: bool = False) -> tuple[dict, Co
         raise ValueError(f"{path}: bad 'config': {e}") from None
     model = SSPPose(config)
     state = _float32_state(ckpt["model"], str(path))
+    shapes = {k: v.shape for k, v in model.state_dict().items()}
+    wrong = [f"{k} {tuple(v.shape)} (config: {tuple(shapes[k])})" for k, v in state.items()
+             if k in shapes and v.shape != shapes[k]]
+    if wrong:
+        raise ValueError(f"{path}: state dict does not fit config {config.name!r}: tensor shapes differ: "
+                         f"{'; '.join(wrong[:3])}{' ...' if len(wrong) > 3 else ''}")
     result = model.load_state_dict(state, strict=False)
     if result.missing_keys or result.unexpected_keys:
         raise ValueError(f"{path}: state dict does not fit config {config.name!r}: missing "
@@ -239,7 +248,12 @@ class Predictor:
                 raise ValueError(f"num_threads: expected a positive integer, got {num_threads!r}")
             torch.set_num_threads(num_threads)
         self.config = config
-        self.device = torch.device(device)
+        try:
+            self.device = torch.device(device)
+        except (RuntimeError, TypeError, ValueError) as e:
+            raise ValueError(f"device: not a torch device: {device!r} ({_one_line(e)})") from None
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"device {device!r}: CUDA is not available on this machine (torch {torch.__version__})")
         self.model = model.to(self.device).eval()
         self.seed = int(seed)
         self.min_points = min_points

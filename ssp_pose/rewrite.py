@@ -22,9 +22,14 @@ from ssp_pose.model import SSPPose
 
 
 def check_rewrite_paths(checkpoint, data, out) -> None:
-    """ValueError unless ``data`` is a directory and ``out`` is not the ``checkpoint`` file."""
+    """ValueError unless ``data`` is a directory and ``out`` is a file path (not a folder, its
+    folder there) other than the ``checkpoint`` file: checked before the work, not after it."""
     if Path(out).resolve() == Path(checkpoint).resolve():
         raise ValueError("--out must differ from --checkpoint (the input is kept as it was)")
+    if Path(out).is_dir():
+        raise ValueError(f"--out {out}: is a folder; name the checkpoint file to write (e.g. {Path(out) / 'model.pt'})")
+    if not Path(out).parent.is_dir():
+        raise ValueError(f"--out {out}: its folder {Path(out).parent} does not exist")
     if not Path(data).is_dir():
         raise ValueError(f"--data {data}: not a directory")
 

@@ -631,6 +631,8 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
             if ema is not None:  # the same record, the averaged weights
                 atomic_torch_save({**final, "model": ema.module.state_dict(), "ema": float(options.ema)},
                                   run_dir / "final_ema.pt")
+            # every run's folder gets its curves (the validation ones too when --val-data scored any)
+            plot_curves(run_dir / "log.csv", run_dir / "curves.png", cfg.name)
             if bar is not None:
                 bar.close()
                 bar = None

@@ -121,7 +121,11 @@ def plot_curves(log_csv: Path, out_png: Path, title: str = "") -> Path | None:
     ax_v.set_xlabel("step")
     ax_v.set_ylabel("%")
     ax_v.set_title("validation subset (NOCS protocol, mean over classes)")
-    ax_v.legend(fontsize=7)
+    if ax_v.lines:
+        ax_v.legend(fontsize=7)
+    else:
+        ax_v.text(0.5, 0.5, "no validation in this run\n(scripts/train.py --val-data DATA)", ha="center",
+                  va="center", transform=ax_v.transAxes, color="0.4")
     if title:
         fig.suptitle(title)
     fig.tight_layout()

@@ -268,6 +268,7 @@ PREDICTOR_CASES = [
     ("K ragged", lambda f: {"K": [[60, 0, 32], [0, 60], [0, 0, 1]]}, "K"),
     ("K zero focal", lambda f: {"K": np.diag([0.0, 60.0, 1.0])}, "K"),
     ("K skew", lambda f: {"K": f["K"] + np.array([[0, 1.0, 0], [0, 0, 0], [0, 0, 0]])}, "K"),
+    ("K principal point outside", lambda f: {"K": f["K"] + np.array([[0, 0, -5000.0], [0, 0, 0], [0, 0, 0]])}, "K"),
     ("scores NaN", lambda f: {"scores": [np.nan, 1.0]}, "scores"),
     ("scores too many", lambda f: {"scores": [1.0, 1.0, 1.0]}, "scores"),
 ]
@@ -310,7 +311,27 @@ CHECKPOINT_CASES = [
     ("state dict of another config", lambda t: (torch.save({"config": Config.from_yaml(ROOT / "configs" / "tiny.yaml").to_dict(),
                                                              "model": {"x": torch.zeros(1)}}, t / "c.pt"), t / "c.pt")[1],
      "does not fit"),
+    ("tensor shapes of another config", lambda t: _reshaped(t / "c.pt"), "tensor shapes differ"),
 ]
+
+
+def _reshaped(path):
+    """The tiny config's state dict with one weight of another shape (a width changed by hand)."""
+    cfg = Config.from_yaml(ROOT / "configs" / "tiny.yaml")
+    state = SSPPose(cfg).state_dict()
+    name = next(k for k, v in state.items() if v.ndim == 2)
+    state[name] = torch.zeros(3, 3)
+    torch.save({"config": cfg.to_dict(), "model": state}, path)
+    return path
+
+
+@pytest.mark.parametrize("device, needle", [("banana", "not a torch device"), ("cuda", "CUDA is not available")])
+def test_predictor_refuses_a_device_it_cannot_use(device, needle):
+    if device == "cuda" and torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    cfg = Config.from_yaml(ROOT / "configs" / "tiny.yaml")
+    with pytest.raises(ValueError, match=needle):
+        Predictor(SSPPose(cfg), cfg, device=device)
 
 
 @pytest.mark.parametrize("case, make, needle", CHECKPOINT_CASES, ids=[c[0] for c in CHECKPOINT_CASES])

@@ -178,6 +178,18 @@ def test_perturbed_masks_are_seeded(data, checkpoint, tmp_path):
     assert doc["iou_mode"] == "per_axis" and doc["label"] != "GT masks"
 
 
+def test_a_reused_out_holds_only_this_runs_results(data, checkpoint, tmp_path):
+    out = tmp_path / "reused"
+    common = ["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out)]
+    assert eval_script.main([*common, "--overlays", "2"]) == 0
+    assert len(list((out / "results").glob("*.pkl"))) == 2 and len(list((out / "overlays").glob("*.png"))) == 2
+    (out / "results" / "notes.txt").write_text("mine")  # not eval.py's: kept
+    assert eval_script.main([*common, "--limit", "1", "--overlays", "0"]) == 0
+    assert sorted(f.name for f in (out / "results").iterdir()) == ["notes.txt", "results_test_00000_0000.pkl"]
+    assert not list((out / "overlays").glob("*.png"))
+    assert json.loads((out / "metrics.json").read_text())["n_images"] == len(load_results(out / "results")) == 1
+
+
 def test_rotation_search_is_recorded(data, checkpoint, tmp_path):
     out = tmp_path / "rs"
     assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),

@@ -198,3 +198,19 @@ def test_inference_options_reach_the_predictor_and_poses_json(default_run, tmp_p
     assert not (tmp_path / "bad").exists()  # refused before anything is read or written
     assert run_predict(tmp_path / "rs", **{"--rotation-search": []}) == 0
     assert json.loads((tmp_path / "rs" / "poses.json").read_text())["rotation_search"] is True
+
+
+@pytest.mark.parametrize("make, needle", [
+    ("colour", "is it a colour image"),  # a colour PNG given as depth: CAMERA's 3-channel decoding, tens of m
+    ("metres", "outside 0.05-20 m"),  # depth in whole metres in a uint16 PNG
+])
+def test_depth_png_in_other_units_is_refused(tmp_path, capsys, make, needle):
+    if make == "colour":
+        depth = FRAME / "color.png"
+    else:
+        mm = cv2.imread(str(FRAME / "depth.png"), cv2.IMREAD_UNCHANGED)
+        depth = tmp_path / "depth_m.png"
+        cv2.imwrite(str(depth), np.rint(mm.astype(np.float64) / 1000.0).astype(np.uint16))
+    assert run_predict(tmp_path / "out", **{"--depth": depth}) == 2
+    err = capsys.readouterr().err
+    assert "--depth" in err and needle in err and err.count("\n") == 1, err

@@ -154,6 +154,24 @@ def test_resume_is_bit_identical(straight_run, tmp_path):
     assert drop(read_log(run_a)) == drop(read_log(run_b))
 
 
+def test_a_runs_files_load_as_documented(straight_run, tmp_path, capsys):
+    """last.pt loads with weights_only (its RNG states in plain types), so --init takes it as the
+    docs say; every run folder has curves.png, validation or not; a corrupt last.pt on --resume
+    is one line naming it."""
+    run_a, args = straight_run
+    assert (run_a / "curves.png").stat().st_size > 0  # no --val-data in this run
+    last = torch.load(run_a / "last.pt", weights_only=True)
+    assert last["step"] == 8
+    assert cli(*args, "--out", tmp_path / "warm", "--init", run_a / "last.pt", "--max-steps", 1) == 0
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "last.pt").write_bytes((run_a / "last.pt").read_bytes()[:100])  # truncated
+    capsys.readouterr()
+    assert cli(*args, "--out", broken, "--max-steps", 8, "--resume") == 2
+    err = capsys.readouterr().err
+    assert f"--resume {broken / 'last.pt'}: not a readable checkpoint" in err and err.count("\n") == 1, err
+
+
 def test_resume_needs_the_rng_state(straight_run, tmp_path):
     """Control for the test above: the same resume with another torch RNG state in the
     checkpoint (dropout, random pooling) does not reproduce the straight run."""
@@ -451,6 +469,19 @@ def test_ship_model_card_covers_warm_restarts(straight_run, data_root, tmp_path)
     assert [h["run"] for h in torch.load(out / "ssp_pose_d_cpu.pt", weights_only=True)["history"]] == \
         [run_a.name, "warm", "from_shipped"]
     assert "in 3 stages" in (out / "MODEL_CARD.md").read_text()
+    # a bad --previous-eval or --eval is refused before anything is written: the shipped file and
+    # its card stay as they were
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    results_only = tmp_path / "results_only"
+    results_only.mkdir()
+    (results_only / "metrics.json").write_text('{"mean": {}}')  # as eval.py --results writes it: no "data"
+    for extra, needle in ((["--previous-eval", str(tmp_path / "nonexistent")], "--previous-eval"),
+                          (["--eval", str(results_only)], "--eval")):
+        args_ = ["--run", str(run_a), "--data", str(data_root), "--eval", str(ev), "--out", str(out), *extra]
+        r = subprocess.run([sys.executable, str(REPO / "scripts" / "ship_model.py"), *args_],
+                           capture_output=True, text=True)
+        assert r.returncode != 0 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert {f.name: f.read_bytes() for f in out.iterdir()} == before
 
 
 def _bn_reference(model: SSPPose, batches: list[dict]) -> dict[tuple[str, bool], tuple[torch.Tensor, torch.Tensor]]:
