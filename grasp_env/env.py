@@ -19,6 +19,8 @@ Control modes:
   axis, straight-line approach, close, lift by ``lift_height_m``, hold ``hold_time_s``. Arm links
   touching the table, a non-target object, or the target with anything but the fingers abort the
   motion ("collision"); an IK residual above tolerance aborts before moving ("unreachable").
+  Success or a physics blow-up terminates the episode; a failed attempt of any kind is followed by
+  the next of ``max_attempts`` (the arm back home), and the last one truncates it.
 * ``"ee_delta"``: ``[dx, dy, dz, rx, ry, rz, grip]`` in [-1, 1]: a grasp-frame translation of up
   to ``ee_step_m`` and rotation (world axis-angle) of up to ``ee_rot_step_rad`` per step, and the
   gripper gap (-1 closed, +1 open 8 cm). The episode succeeds once the target has been held.
@@ -553,7 +555,9 @@ class CategoryGraspEnv(gym.Env):
         self._attempts += 1
         out = self._execute_grasp(a[:3], a[3:7] / np.linalg.norm(a[3:7]), float(a[7]))
         success = out["success"]
-        terminated = bool(success or out["physics_error"] or out["failure_reason"] == "unreachable")
+        # a failed attempt (missed, slipped, collision, unreachable: the arm did not move) ends the
+        # episode only when it was the last one (truncation); success and a blow-up end it
+        terminated = bool(success or out["physics_error"])
         truncated = bool(not terminated and self._attempts >= self.max_attempts)
         if not terminated and not truncated:
             self.robot.reset()  # next attempt starts from home

@@ -118,13 +118,23 @@ def test_grasp_beside_the_object_misses(env):
     assert terminated or truncated
 
 
-def test_unreachable_grasp_ends_the_episode(env):
+def test_unreachable_grasp_is_a_failed_attempt(env):
     env.reset(seed=1)
     # approach from below the table, at the far corner of the workspace
     R = np.array([[1.0, 0, 0], [0, 1, 0], [0, 0, 1]])
     action = np.concatenate([[0.45, 0.45, 0.0], matrix_to_quat(R), [0.08]]).astype(np.float32)
-    _, reward, terminated, _, info = env.step(action)
-    assert terminated and info["failure_reason"] == "unreachable" and reward == 0.0
+    _, reward, terminated, truncated, info = env.step(action)
+    # the last attempt (max_attempts 1): the episode ends as after any other failed attempt
+    assert not terminated and truncated and info["failure_reason"] == "unreachable" and reward == 0.0
+    two = gym.make(grasp_env.ENV_ID, categories=("can",), max_attempts=2, **SMALL)
+    try:
+        two.reset(seed=1)
+        _, _, terminated, truncated, info = two.step(action)
+        assert info["failure_reason"] == "unreachable" and not terminated and not truncated  # one more try
+        _, _, terminated, truncated, info = two.step(action)
+        assert truncated and not terminated
+    finally:
+        two.close()
 
 
 def test_physics_blow_up_ends_the_episode_with_a_flag(env):
