@@ -561,6 +561,9 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
     if options.val_data is not None and dd.rank == 0:
         from ssp_pose.validate import ValidationSet
         validation = ValidationSet(options.val_data, options.val_split, options.val_frames)
+        if len(validation) < options.val_frames:
+            print(f"note: --val-frames {options.val_frames}, but the {options.val_split} split of "
+                  f"{options.val_data} holds {len(validation)} frames: all {len(validation)} are scored", flush=True)
     if dd.rank == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
     model, optimizer = _build_model(cfg, options, dd, device)
@@ -584,6 +587,9 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
     sampler = MixedSampler([len(d) for d in datasets], options.ratio, num_samples=spe * tc.batch_size,
                            seed=tc.seed, weights=weights)
     stop = total if options.max_steps is None else min(int(options.max_steps), total)
+    if options.max_steps is not None and options.max_steps > total and dd.rank == 0:
+        print(f"note: --max-steps {options.max_steps} is beyond the schedule's {total} steps (train.epochs x "
+              f"train.steps_per_epoch): the run stops at {total}; raise those to train longer", flush=True)
     ckpt_every = spe if options.ckpt_every is None else options.ckpt_every
     num_workers = tc.num_workers if options.num_workers is None else options.num_workers
     run = _Run(cfg, options, dd, run_dir, last_path, model, optimizer, step, stop, validation, ema,
