@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Inference speed of SSP-Pose: the direct pose path against the NOCS + Umeyama/RANSAC path.
 
-    python bench/infer_speed.py [--batches 1 32] [--repeats 3] [--threads N] [--devices cpu cuda]
+    python bench/infer_speed.py [--configs D D_cpu tiny] [--batches 1 32] [--repeats 3] [--threads N] [--devices cpu cuda]
         [--profile] [--options] [--search] [--resamples K ...] [--json OUT.json]
 
 Both paths through :meth:`ssp_pose.infer.Predictor.predict_points` (points already sampled, as a

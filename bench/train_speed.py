@@ -2,7 +2,7 @@
 """Training and inference speed of SSP-Pose (default: the full config, configs/D.yaml).
 
     python bench/train_speed.py [--config configs/D.yaml] [--data DIR] [--batch B] [--steps N]
-                                [--threads T] [--device cpu|cuda|all] [--baseline DIR|REV|none]
+                                [--threads T] [--rounds R] [--device cpu|cuda|all] [--baseline DIR|REV|none]
 
 Measures, on every device asked for (CPU always; CUDA when torch.cuda.is_available()):
 

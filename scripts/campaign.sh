@@ -9,8 +9,8 @@
 #    (40 x 5, seed 2026, unseen instances) the model card reports;
 # 2. training: configs/D_cpu.yaml warm-started from the shipped checkpoint (--init), validation every
 #    50 steps (log.csv, curves.png), checkpoints every 50 steps;
-# 3. evaluation on the test split and packaging (scripts/ship_model.py) with the previous model's
-#    figures beside the new ones.
+# 3. evaluation on the test split, the previous model's figures beside the new ones, and the
+#    packaging command (scripts/ship_model.py) printed: run it once the figures are read.
 # Environment: WORKERS (generation processes, default 2), THREADS (torch threads, default 1: on a machine shared with other jobs two OpenMP threads spin-wait on each other and run up to 10x slower),
 # STEPS (training steps of this stage, default 800), STAGE (run folder name, default D_cpu_s1).
 set -euo pipefail

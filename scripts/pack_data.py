@@ -1,8 +1,9 @@
 #!/usr/bin/env python
 """Pack a training split (and a few validation frames) into a folder small enough to carry.
 
-    python scripts/pack_data.py --data DATA --out PACK [--max-mib 52] [--frames-per-scene 4] \
-        [--pool 1024] [--frames N] [--val-frames 120] [--seed 0]
+    python scripts/pack_data.py --data DATA --out PACK [--max-mib MIB] [--frames-per-scene F] \
+        [--pool 1024] [--frames N] [--val-frames N] [--seed 0]      # defaults: no limits, no val frames
+    python scripts/pack_data.py --data DATA --out PACK --max-mib 52 --frames-per-scene 4 --val-frames 120
 
 A pack (``simdata.pack``) keeps, for every object instance of the packed frames, a pool of
 ``--pool`` pixels of its ground-truth mask with depth (row-major index, depth, NOCS value, as the
