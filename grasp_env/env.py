@@ -20,7 +20,8 @@ Control modes:
   touching the table, a non-target object, or the target with anything but the fingers abort the
   motion ("collision"); an IK residual above tolerance aborts before moving ("unreachable").
   Success or a physics blow-up terminates the episode; a failed attempt of any kind is followed by
-  the next of ``max_attempts`` (the arm back home), and the last one truncates it.
+  the next of ``max_attempts`` (the arm back home); the last one ends it (terminated when
+  unreachable, else truncated).
 * ``"ee_delta"``: ``[dx, dy, dz, rx, ry, rz, grip]`` in [-1, 1]: a grasp-frame translation of up
   to ``ee_step_m`` and rotation (world axis-angle) of up to ``ee_rot_step_rad`` per step, and the
   gripper gap (-1 closed, +1 open 8 cm). The episode succeeds once the target has been held.
@@ -555,9 +556,11 @@ class CategoryGraspEnv(gym.Env):
         self._attempts += 1
         out = self._execute_grasp(a[:3], a[3:7] / np.linalg.norm(a[3:7]), float(a[7]))
         success = out["success"]
-        # a failed attempt (missed, slipped, collision, unreachable: the arm did not move) ends the
-        # episode only when it was the last one (truncation); success and a blow-up end it
-        terminated = bool(success or out["physics_error"])
+        # a failed attempt is followed by the next of max_attempts (an unreachable one too: the arm
+        # did not move); the last one ends the episode: terminated when unreachable (as the
+        # environment always did), else truncated; success and a blow-up terminate it
+        last = self._attempts >= self.max_attempts
+        terminated = bool(success or out["physics_error"] or (last and out["failure_reason"] == "unreachable"))
         truncated = bool(not terminated and self._attempts >= self.max_attempts)
         if not terminated and not truncated:
             self.robot.reset()  # next attempt starts from home

@@ -124,15 +124,15 @@ def test_unreachable_grasp_is_a_failed_attempt(env):
     R = np.array([[1.0, 0, 0], [0, 1, 0], [0, 0, 1]])
     action = np.concatenate([[0.45, 0.45, 0.0], matrix_to_quat(R), [0.08]]).astype(np.float32)
     _, reward, terminated, truncated, info = env.step(action)
-    # the last attempt (max_attempts 1): the episode ends as after any other failed attempt
-    assert not terminated and truncated and info["failure_reason"] == "unreachable" and reward == 0.0
+    # the last attempt (max_attempts 1) ends the episode
+    assert terminated and not truncated and info["failure_reason"] == "unreachable" and reward == 0.0
     two = gym.make(grasp_env.ENV_ID, categories=("can",), max_attempts=2, **SMALL)
     try:
         two.reset(seed=1)
         _, _, terminated, truncated, info = two.step(action)
         assert info["failure_reason"] == "unreachable" and not terminated and not truncated  # one more try
         _, _, terminated, truncated, info = two.step(action)
-        assert truncated and not terminated
+        assert terminated and not truncated
     finally:
         two.close()
 
