@@ -46,7 +46,8 @@ def object_rows(results: list[dict], min_objects: int) -> tuple[list[dict], int]
         for i, cid in enumerate(np.asarray(r["gt_class_ids"]).astype(int)):
             same = np.flatnonzero(np.asarray(r["pred_class_ids"]).astype(int) == cid)
             if same.size == 0:
-                rows.append({"class_id": cid, "tilt": np.nan, "deg": np.inf, "cm": np.inf})
+                # missed: counted in its tilt group too (the tilt is the ground truth's)
+                rows.append({"class_id": cid, "tilt": float(tilts[i]), "deg": np.inf, "cm": np.inf})
                 continue
             gt = r["gt_RTs"][i]
             k = same[np.argmin([np.linalg.norm(r["pred_RTs"][j][:3, 3] - gt[:3, 3]) for j in same])]
@@ -85,6 +86,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if not Path(args.results).is_dir():
         print(f"error: --results {args.results}: not a folder", file=sys.stderr)
+        return 2
+    if args.json is not None and (Path(args.json).is_dir() or not Path(args.json).parent.is_dir()):
+        print(f"error: --json {args.json}: name a file in an existing folder", file=sys.stderr)
         return 2
     if args.min_objects < 1 or not 0 < args.tilt_deg < 180:
         print("error: --min-objects must be >= 1 and --tilt-deg in (0, 180)", file=sys.stderr)

@@ -54,3 +54,21 @@ def test_bad_arguments_are_named(tmp_path, capsys):
     assert "--results" in capsys.readouterr().err
     assert pose_by_tilt.main(["--results", str(tmp_path), "--tilt-deg", "0"]) == 2
     assert "--tilt-deg" in capsys.readouterr().err
+    assert pose_by_tilt.main(["--results", str(tmp_path), "--json", str(tmp_path)]) == 2  # a folder
+    assert "--json" in capsys.readouterr().err
+
+
+def test_a_missed_object_counts_in_its_tilt_group(tmp_path):
+    """A ground truth without a prediction of its class is a miss in its own (upright or toppled)
+    group, not only under "all": the groups' counts add up to all."""
+    frame = _frame(3.0)
+    keep = np.array([0, 1])  # the toppled bottle has no prediction
+    for k in ("pred_class_ids", "pred_bboxes", "pred_RTs", "pred_scales", "pred_scores"):
+        frame[k] = frame[k][keep]
+    folder = tmp_path / "results"
+    nocs_io.write_pickle(folder / "results_test_00000_0000.pkl", frame)
+    out = tmp_path / "tilt.json"
+    assert pose_by_tilt.main(["--results", str(folder), "--json", str(out)]) == 0
+    bottle = json.loads(out.read_text())["classes"]["bottle"]
+    assert bottle["toppled"] == {"n": 1, "10deg5cm": 0.0, "5deg5cm": 0.0}
+    assert bottle["upright"]["n"] + bottle["toppled"]["n"] == bottle["all"]["n"] == 1
