@@ -13,15 +13,22 @@
 # Environment: ROWS (default "A1 A2 A3 B2 D"), SEEDS (default "1 2"), STEPS (default 200),
 # POINTS (default 256), THREADS (torch threads, default 1).
 set -euo pipefail
+here="$PWD"
 cd "$(dirname "$0")/.."
-DATA="${1:-data/sim2}"
-RUNS="${2:-runs/ablation}"
+# DATA and RUNS given are relative to the folder it was called from; the defaults to the repository
+abspath() { case "$1" in /*) echo "$1" ;; *) echo "$here/$1" ;; esac; }
+DATA="data/sim2"
+if [ $# -ge 1 ]; then DATA="$(abspath "$1")"; fi
+RUNS="runs/ablation"
+if [ $# -ge 2 ]; then RUNS="$(abspath "$2")"; fi
 PY="${PY:-.venv/bin/python}"
 ROWS="${ROWS:-A1 A2 A3 B2 D}"
 SEEDS="${SEEDS:-1 2}"
 STEPS="${STEPS:-200}"
 POINTS="${POINTS:-256}"
 T="${THREADS:-1}"
+case "$STEPS" in ''|*[!0-9]*) echo "ablation.sh: error: STEPS must be a whole number >= 10, got '$STEPS'" >&2; exit 2 ;; esac
+[ "$STEPS" -ge 10 ] || { echo "ablation.sh: error: STEPS must be >= 10 (warm-up STEPS/10, two epochs), got $STEPS" >&2; exit 2; }
 table=()
 for seed in $SEEDS; do
   for row in $ROWS; do
@@ -43,4 +50,7 @@ for row in $ROWS; do
   dirs=""; for seed in $SEEDS; do dirs="${dirs:+$dirs,}$RUNS/eval_${row}_s$seed"; done
   table+=("$row=$dirs")
 done
-"$PY" scripts/ablation_table.py "${table[@]}" | tee "$RUNS/table.md"
+# the table into a temporary file first: a failing table script leaves an earlier table.md as it was
+"$PY" scripts/ablation_table.py "${table[@]}" > "$RUNS/.table.md.tmp"
+mv "$RUNS/.table.md.tmp" "$RUNS/table.md"
+cat "$RUNS/table.md"

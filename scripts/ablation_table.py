@@ -12,7 +12,6 @@ config, ``configs/<ROW>_cpu.yaml`` or ``configs/<ROW>.yaml``.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
@@ -20,7 +19,13 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from simdata.utils.cli import OneLineParser, fail  # noqa: E402
 from ssp_pose.config import Config  # noqa: E402
+
+
+class UsageError(ValueError):
+    """A bad row spec or evaluation folder: one line on stderr, exit status 2."""
+
 
 KEYS = ("IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg5cm", "10deg10cm")
 HEAD = ("IoU50", "IoU75", "5°2cm", "5°5cm", "10°5cm", "10°10cm")
@@ -43,7 +48,7 @@ def switches(row: str) -> str:
             c = Config.from_yaml(path)
             flags = (c.model.direct, c.model.prior, c.loss.sym_loss, c.model.sym_recon, c.loss.removal)
             return " | ".join("✓" if f else "" for f in flags)
-    raise SystemExit(f"error: no configs/{row}_cpu.yaml or configs/{row}.yaml for row {row!r}")
+    raise UsageError(f"no configs/{row}_cpu.yaml or configs/{row}.yaml for row {row!r}")
 
 
 def read_mean(folder: str) -> dict:
@@ -51,7 +56,7 @@ def read_mean(folder: str) -> dict:
     try:
         return json.loads(path.read_text())["mean"]
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise SystemExit(f"error: {path}: cannot read the mean metrics ({e})")
+        raise UsageError(f"{path}: cannot read the mean metrics ({e})")
 
 
 def cell(values: list[float]) -> str:
@@ -63,23 +68,30 @@ def cell(values: list[float]) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = OneLineParser(description=__doc__.split("\n\n")[0], error_prefix="ablation_table.py: ")
     ap.add_argument("rows", nargs="+", metavar="ROW=DIR[,DIR...]")
     args = ap.parse_args(argv)
+    try:
+        return _table(args.rows)
+    except UsageError as e:
+        return fail(e, prefix="ablation_table.py: ")
+
+
+def _table(rows: list[str]) -> int:
     lines = ["| row | Direct | Prior | Sym. L | Sym. recon | Removal | " + " | ".join(HEAD) + " |",
              "|---" * (6 + len(HEAD)) + "|"]
-    for spec in args.rows:
+    for spec in rows:
         row, sep, folder = spec.partition("=")
         if not sep:
-            raise SystemExit(f"error: {spec!r}: expected ROW=DIR")
+            raise UsageError(f"{spec!r}: expected ROW=DIR")
         folders = [f for f in folder.split(",") if f]
         if not folders:
-            raise SystemExit(f"error: {spec!r}: no evaluation folder after '='")
+            raise UsageError(f"{spec!r}: no evaluation folder after '='")
         means = [read_mean(f) for f in folders]
         try:
             ours = " | ".join(cell([float(m[k]) for m in means]) for k in KEYS)
         except (KeyError, TypeError, ValueError) as e:
-            raise SystemExit(f"error: {spec}: a metrics.json lacks the metric {e}")
+            raise UsageError(f"{spec}: a metrics.json lacks the metric {e}")
         flags = switches(row)
         seeds = f" ({len(folders)} seeds)" if len(folders) > 1 else ""
         lines.append(f"| **{row}** ours{seeds} | {flags} | {ours} |")

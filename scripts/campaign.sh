@@ -14,13 +14,20 @@
 # Environment: WORKERS (generation processes, default 2), THREADS (torch threads, default 1: on a machine shared with other jobs two OpenMP threads spin-wait on each other and run up to 10x slower),
 # STEPS (training steps of this stage, default 800), STAGE (run folder name, default D_cpu_s1).
 set -euo pipefail
+here="$PWD"
 cd "$(dirname "$0")/.."
-DATA="${1:-data/sim2}"
-RUNS="${2:-runs}"
+# DATA and RUNS given are relative to the folder it was called from; the defaults to the repository
+abspath() { case "$1" in /*) echo "$1" ;; *) echo "$here/$1" ;; esac; }
+DATA="data/sim2"
+if [ $# -ge 1 ]; then DATA="$(abspath "$1")"; fi
+RUNS="runs"
+if [ $# -ge 2 ]; then RUNS="$(abspath "$2")"; fi
 PY="${PY:-.venv/bin/python}"
 W="${WORKERS:-2}"
 STAGE="${STAGE:-D_cpu_s1}"
 STEPS="${STEPS:-800}"
+case "$STEPS" in ''|*[!0-9]*) echo "campaign.sh: error: STEPS must be a whole number >= 4, got '$STEPS'" >&2; exit 2 ;; esac
+[ "$STEPS" -ge 4 ] || { echo "campaign.sh: error: STEPS must be >= 4 (four epochs), got $STEPS" >&2; exit 2; }
 gen() { "$PY" scripts/generate_scenes.py --out "$DATA" --frames-per-scene "$2" --num-scenes "$1" --seed "$3" \
         --split "$4" --workers "$W" --quiet --resume; }
 gen 40 5 2026 test

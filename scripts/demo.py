@@ -34,6 +34,7 @@ from simdata import camera, categories, nocs_io, shapes
 from simdata.generate import run
 from simdata.scene import Background, Light, Scene, SceneObject, SupportSurface
 from simdata.utils.atomic import atomic_write_bytes, atomic_write_json, atomic_write_text
+from simdata.utils.cli import OneLineParser
 
 # NOCS y up -> world z up, keeping NOCS +x as world +x (the mug's handle, the camera's lens).
 Y_UP_TO_Z_UP = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
@@ -289,7 +290,8 @@ def write_report(out: Path, metrics: dict | None, rollouts: dict[str, dict], che
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                       error_prefix="demo.py: ")
     ap.add_argument("--out", default="out/demo")
     ap.add_argument("--per-category", type=int, default=6)
     ap.add_argument("--scenes", type=int, default=4)
@@ -298,7 +300,19 @@ def main(argv=None) -> None:
     ap.add_argument("--checkpoint", default=None, help="pose checkpoint (default: the shipped one)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
+    # every argument checked before any work is done or anything written
+    from simdata.generate import MAX_FRAMES_PER_SCENE
+
+    for name, lo, hi in (("per_category", 1, None), ("scenes", 1, None), ("frames", 1, MAX_FRAMES_PER_SCENE),
+                         ("episodes", 1, None), ("seed", 0, None)):
+        v = getattr(args, name)
+        if v < lo or (hi is not None and v > hi):
+            ap.error(f"--{name.replace('_', '-')} must be " + (f"in {lo}..{hi}" if hi else f">= {lo}") + f", got {v}")
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        ap.error(f"--out {out}: exists and is not a folder")
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        ap.error(f"--checkpoint {args.checkpoint}: no such file")
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
     manifest = contact_sheet(out, args.per_category, args.seed)

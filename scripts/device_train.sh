@@ -44,7 +44,8 @@ die() { echo "error: $*" >&2; exit 2; }
 
 prepare() {
     local data ver tree_bytes mib total
-    data=$(abspath "${1:?usage: device_train.sh prepare DATA [MIB]}")
+    [ $# -ge 1 ] || die "usage: device_train.sh prepare DATA [MIB]"
+    data=$(abspath "$1")
     [ -d "$data" ] || die "prepare: $data is not a folder"
     grep -qx '/.device/' .gitignore 2>/dev/null || die ".gitignore must ignore /.device/"
     mkdir -p "$DEV/whl"
@@ -155,8 +156,9 @@ EOF
 
 collect() {
     local from run want got
-    from=$(abspath "${1:?usage: device_train.sh collect FILES_AT RUN}")
-    run=$(abspath "${2:?usage: device_train.sh collect FILES_AT RUN}")
+    [ $# -ge 2 ] || die "usage: device_train.sh collect FILES_AT RUN"
+    from=$(abspath "$1")
+    run=$(abspath "$2")
     [ -f "$from/SHA256SUMS" ] || die "$from: no SHA256SUMS (not the files of a 'train' run)"
     ls "$from"/final_fp16.pt.part-* >/dev/null 2>&1 || die "$from: no final_fp16.pt.part-* files"
     mkdir -p "$run"

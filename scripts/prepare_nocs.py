@@ -398,6 +398,11 @@ def prepare(root, subsets=tuple(SUBSETS), seed: int = 0, strict: bool = False, w
     unknown = [s for s in subsets if s not in SUBSETS]
     if unknown:
         raise ValueError(f"unknown subset(s) {unknown}: expected some of {list(SUBSETS)}")
+    if gts_dir is not None and not Path(gts_dir).is_dir():
+        # named on purpose: a typo must not quietly fall back to RANSAC poses
+        raise ValueError(f"--gts-dir {gts_dir}: not a folder")
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {workers!r}")
     gts_dir = Path(gts_dir) if gts_dir is not None else root / "gts"
     obj_dir = root / "obj_models"
     mug_meta_path = obj_dir / "mug_meta.pkl"

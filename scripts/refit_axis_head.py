@@ -24,6 +24,7 @@ toppled apart. The output is the checkpoint with the new layers (its own dtypes)
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 import numpy as np
@@ -143,8 +144,10 @@ def main(argv=None) -> int:
         from ssp_pose.rewrite import check_positive, check_rewrite_paths
 
         check_positive(frames=args.frames, samples=args.samples, epochs=args.epochs, threads=args.threads)
-        if not args.lr > 0:
-            raise ValueError(f"--lr must be positive, got {args.lr}")
+        if not (math.isfinite(args.lr) and args.lr > 0):
+            raise ValueError(f"--lr must be a positive finite number, got {args.lr}")
+        if args.seed < 0:
+            raise ValueError(f"--seed must be non-negative, got {args.seed}")
         if args.threads is not None:
             torch.set_num_threads(args.threads)
         check_rewrite_paths(args.checkpoint, args.data, args.out)

@@ -254,8 +254,10 @@ def test_ablation_table_prints_ours_beside_the_paper(tmp_path, capsys):
     out = capsys.readouterr().out.splitlines()
     assert out[2] == "| **A2** ours |  | ✓ |  |  |  | " + " | ".join(["12.3"] * 6) + " |"
     assert out[3].startswith("| A2 paper (REAL275) |") and "81.1 | 48.3 | 10.6 | 19.8 | 55.9 | 59.3" in out[3]
-    with pytest.raises(SystemExit, match="metrics.json"):
-        mod.main([f"A1={tmp_path / 'none'}"])
+    assert mod.main([f"A1={tmp_path / 'none'}"]) == 2
+    err = capsys.readouterr().err
+    assert "metrics.json" in err and err.count("\n") == 1
+    assert mod.main(["A1"]) == 2 and "expected ROW=DIR" in capsys.readouterr().err
 
 
 def test_ablation_table_gives_mean_and_spread_over_seeds(tmp_path, capsys):
@@ -267,6 +269,6 @@ def test_ablation_table_gives_mean_and_spread_over_seeds(tmp_path, capsys):
     assert mod.main([f"D={tmp_path / 's1'},{tmp_path / 's2'}"]) == 0
     out = capsys.readouterr().out.splitlines()
     assert out[2] == "| **D** ours (2 seeds) | ✓ | ✓ | ✓ | ✓ | ✓ | " + " | ".join(["11.5 ± 1.5"] * 6) + " |"
-    with pytest.raises(SystemExit, match="lacks the metric"):
-        (tmp_path / "s2" / "metrics.json").write_text(json.dumps({"mean": {"IoU50": 1.0}}))
-        mod.main([f"D={tmp_path / 's1'},{tmp_path / 's2'}"])
+    (tmp_path / "s2" / "metrics.json").write_text(json.dumps({"mean": {"IoU50": 1.0}}))
+    assert mod.main([f"D={tmp_path / 's1'},{tmp_path / 's2'}"]) == 2
+    assert "lacks the metric" in capsys.readouterr().err

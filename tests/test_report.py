@@ -160,3 +160,19 @@ def test_the_chromium_check_sees_a_broken_image(tmp_path):
                     'iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAYAAAAfFcSJAAAADUlEQVR42mNk+M9QDwADhgGAWjR9awAAAABJRU5ErkJggg=="></body></html>')
     state = render_in_chromium(page, tmp_path)
     assert [w > 0 for _, w, _ in state["images"]] == [False, True]
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--scenes", "0"], "--scenes"),
+    (["--frames", "11"], "--frames"),
+    (["--episodes", "0"], "--episodes"),
+    (["--seed", "-1"], "--seed"),
+    (["--checkpoint", "nonexistent.pt"], "--checkpoint"),
+])
+def test_demo_refuses_bad_arguments_before_any_work(tmp_path, capsys, args, needle):
+    out = tmp_path / "demo"
+    with pytest.raises(SystemExit) as e:
+        demo.main(["--out", str(out), *args])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and needle in err and err.count("\n") == 1, err
+    assert not out.exists()
