@@ -32,7 +32,9 @@ scene costs one forward as before):
    estimate and its half-turns (about x; for the categories without rotational symmetry also
    about z) the one whose implied NOCS ``R^T (p - t) / ||size||`` (Eq. 2) is nearest ``C`` on
    average wins - for the symmetric categories compared by height and radius only, as their
-   NOCS are defined up to a turn about y.
+   NOCS are defined up to a turn about y; for mugs after the turn about y that fits the two best
+   (a hidden handle leaves both branches' turn about y free, and a disagreement of more than about
+   150 degrees there made a half-turn look nearer than the right answer).
 
 Cameras are not searched: a camera is a box with a lens, no axis, and its confident turns were
 as often the box upside down or back to front; with the search the shipped file's camera 10°5cm fell
@@ -57,6 +59,8 @@ CONF_BELOW = 0.5
 N_LINES = 24
 #: Categories whose unsure estimates are searched (module docstring: not the camera).
 SEARCHED_CATEGORIES = ("bottle", "bowl", "can", "laptop", "mug")
+#: The mug's category index (0..5, as ``category`` tensors hold it): its end is chosen yaw-free.
+_MUG_INDEX = categories.get("mug").class_id - 1
 _SEARCHED = torch.tensor([c.name in SEARCHED_CATEGORIES for c in categories.CATEGORIES])
 #: Lower quantile of the points' extent along the axis used to re-centre (upper: 1 - it).
 EXTENT_QUANTILE = 0.02
@@ -104,13 +108,25 @@ def _recentre_on_axis(points: torch.Tensor, t: torch.Tensor, axis: torch.Tensor,
     return t + 0.5 * (q[0] + q[1])[:, None] * axis
 
 
-def _nocs_discrepancy(points, R, t, size, nocs, rotational) -> torch.Tensor:
+def _turned_about_y_onto(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a`` (B, N, 3) turned about y by the angle that brings its (x, z) nearest ``b``'s in the
+    least-squares sense (the closed-form 2D Procrustes angle, per batch element)."""
+    ax, az, bx, bz = a[..., 0], a[..., 2], b[..., 0], b[..., 2]
+    # the angle th that makes (cos th ax + sin th az, -sin th ax + cos th az) nearest (bx, bz)
+    th = torch.atan2((az * bx - ax * bz).sum(-1), (ax * bx + az * bz).sum(-1))[:, None]
+    c, s_ = torch.cos(th), torch.sin(th)
+    return torch.stack([c * ax + s_ * az, a[..., 1], -s_ * ax + c * az], dim=-1)
+
+
+def _nocs_discrepancy(points, R, t, size, nocs, rotational, yaw_free=None) -> torch.Tensor:
     """(B,) mean distance between the NOCS a pose implies (Eq. 2) and predicted ``nocs``.
 
     points (B, N, 3) m, R (B, 3, 3), t (B, 3) m, size (B, 3) m, nocs (B, N, 3), rotational (B,) bool
-    (compared by height and radius only)."""
+    (compared by height and radius only), yaw_free (B,) bool (compared after the best turn about y)."""
     implied = (points - t[:, None]) @ R / size.norm(dim=-1)[:, None, None]
     full = (implied - nocs).norm(dim=-1)
+    if yaw_free is not None and bool(yaw_free.any()):
+        full = torch.where(yaw_free[:, None], (_turned_about_y_onto(implied, nocs) - nocs).norm(dim=-1), full)
     height_radius = (implied[..., 1] - nocs[..., 1]).abs() + \
         (implied[..., [0, 2]].norm(dim=-1) - nocs[..., [0, 2]].norm(dim=-1)).abs()
     return torch.where(rotational[:, None], height_radius, full).mean(dim=1)
@@ -122,7 +138,8 @@ def _choose_end(model, points, category, R, t, size, prior, rotational) -> torch
     points (B, N, 3), category (B,), t (B, 3), size (B, 3), prior (6, M, 3), rotational (B,) bool."""
     nocs = model.forward_nocs(points, category, prior[category])["nocs"]
     turns = torch.stack([torch.eye(3), _HALF_TURN_X, _HALF_TURN_Z]).to(R)
-    cost = torch.stack([_nocs_discrepancy(points, R @ h, t, size, nocs, rotational) for h in turns])
+    yaw_free = category == _MUG_INDEX
+    cost = torch.stack([_nocs_discrepancy(points, R @ h, t, size, nocs, rotational, yaw_free) for h in turns])
     cost[2, rotational] = math.inf  # about z is the same line as about x for a symmetric body
     return R @ turns[cost.argmin(dim=0)]
 

@@ -174,3 +174,27 @@ def test_the_matching_branch_chooses_the_end(category):
         out = search_uncertain(model, pts, cat, first, prior=torch.zeros(6, 16, 3))
         y = out["R"][0][:, 1]
         assert float(torch.dot(y, torch.tensor(axis, dtype=torch.float32))) > math.cos(math.radians(2))
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 90.0, 150.0, 180.0])
+def test_a_mugs_end_survives_a_turn_about_y_of_its_nocs(yaw_deg):
+    """With the handle hidden both branches' turn about y is free: matching-branch NOCS turned
+    about y (by up to a half-turn) against the exact pose must not make a half-turn about x or z
+    look nearer (it did beyond about 150 degrees when mugs were compared in full)."""
+    from simdata.prior import load_prior
+    from ssp_pose.search import _choose_end
+
+    C = load_prior()[5].astype(np.float64)  # the mug prior, as NOCS
+    R_true = Rotation.random(random_state=4).as_matrix()
+    t, size = np.array([0.0, 0.0, 0.6]), np.array([0.146, 0.083, 0.114])
+    points = np.linalg.norm(size) * C @ R_true.T + t
+    turned = C @ Rotation.from_euler("y", yaw_deg, degrees=True).as_matrix().T
+
+    class Matching:
+        def forward_nocs(self, pts, cat, prior):
+            return {"nocs": torch.tensor(turned[None])}
+
+    R = _choose_end(Matching(), torch.tensor(points[None]), torch.tensor([5]), torch.tensor(R_true[None]),
+                    torch.tensor(t[None]), torch.tensor(size[None]), torch.zeros(6, 8, 3, dtype=torch.float64),
+                    torch.tensor([False]))
+    assert np.allclose(R[0].numpy(), R_true, atol=1e-9)  # the estimate kept, not a half-turn
