@@ -20,7 +20,8 @@ K = 1 is the plain prediction), runs all of them in one batched forward, and
    axes; ``t``, ``size`` and every other floating output the mean over the kept draws (on the
    no-Direct path ``size`` is then ``scale * nocs_size`` of the means, as the model defines it);
    boolean outputs (the no-Direct path's ``success``) true only if true for every kept draw.
-   A draw with a non-finite rotation keeps the medoid alone (the plain path's NaN passes through).
+   Draws with a non-finite rotation are left out, of the medoid's choice too (when every draw is
+   non-finite, the first one's NaN passes through, as on the plain path).
 
 The inlier angle (15°) was set on the first try, not tuned; the robust mean and the plain mean of
 all draws scored alike (README).
@@ -86,9 +87,14 @@ def average_draws(out: dict[str, np.ndarray], class_ids, k: int,
         rotational = bool(CATEGORY_IS_ROTATIONAL[ids[i] - 1])
         R = rows["R"][i].astype(np.float64)
         dist = draw_distances(R, rotational)
-        medoid = int(np.argmin(dist.sum(axis=1)))
-        keep = dist[medoid] <= inlier_deg
-        keep[medoid] = True  # also when its own distance is NaN
+        finite = np.isfinite(R).all(axis=(1, 2))
+        if finite.any():  # the medoid of the finite draws; a NaN draw is never kept
+            sums = np.where(finite, np.where(finite[None, :], dist, 0.0).sum(axis=1), np.inf)
+            medoid = int(np.argmin(sums))
+        else:
+            medoid = 0
+        keep = finite & (dist[medoid] <= inlier_deg)
+        keep[medoid] = True  # also when every draw is non-finite
         kept_medoid = int(keep[:medoid].sum())
         for key, value in rows.items():
             if key == "R":

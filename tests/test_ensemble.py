@@ -89,6 +89,16 @@ def test_a_non_finite_draw_passes_through_and_flags_need_every_kept_draw():
     assert average_draws(out, [MUG], 3)["success"][0]
 
 
+def test_a_non_finite_draw_is_left_out_and_the_medoid_is_the_finite_draws():
+    nan = np.full((3, 3), np.nan)
+    out = _draws([_rot("y", 0), nan, _rot("y", 4)], ts=np.arange(9.0).reshape(3, 3))
+    got = average_draws(out, [MUG], 3)
+    np.testing.assert_allclose(got["t"][0], [3.0, 4.0, 5.0])  # draws 0 and 2, never the NaN one
+    np.testing.assert_allclose(got["R"][0], _rot("y", 2), atol=1e-9)
+    out = _draws([nan, _rot("y", 0), _rot("y", 4)], ts=np.arange(9.0).reshape(3, 3))  # NaN first
+    np.testing.assert_allclose(average_draws(out, [MUG], 3)["t"][0], [4.5, 5.5, 6.5])
+
+
 def test_the_nocs_path_keeps_size_equal_to_scale_times_nocs_size():
     out = _draws([_rot("y", 0), _rot("y", 3), _rot("y", 5)])
     out["scale"] = np.array([1.0, 2.0, 3.0])
