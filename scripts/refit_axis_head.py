@@ -145,7 +145,7 @@ def main(argv=None) -> int:
 
         check_positive(frames=args.frames, samples=args.samples, epochs=args.epochs, threads=args.threads)
         if not (math.isfinite(args.lr) and args.lr > 0):
-            raise ValueError(f"--lr must be a positive finite number, got {args.lr}")
+            raise ValueError(f"--lr must be positive and finite, got {args.lr}")
         if args.seed < 0:
             raise ValueError(f"--seed must be non-negative, got {args.seed}")
         if args.threads is not None:

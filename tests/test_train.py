@@ -648,6 +648,8 @@ def test_refit_axis_head_changes_only_the_r_y_branchs_global_layers(straight_run
     for extra, want in [(["--out", str(run_a / "final.pt")], "--out must differ"),
                         (["--samples", "0"], "--samples must be at least 1"),
                         (["--lr", "0"], "--lr must be positive"),
+                        (["--lr", "inf"], "--lr must be positive and finite"),
+                        (["--seed", "-1"], "--seed must be non-negative"),
                         (["--frames", "99"], "--frames 99: the train split")]:
         argv = ["--checkpoint", str(run_a / "final.pt"), "--data", str(data_root), "--out", str(tmp_path / "x.pt")]
         if extra[0] == "--out":
