@@ -326,8 +326,10 @@ def check_run_matches(root: Path, split: str, run: dict[str, Any], resume: bool)
     for other, rec in sorted(meta.get("splits", {}).items()):
         if other == split:
             continue
-        o = rec.get("config", {}).get("scene", {})
-        theirs = {"image_size": [o.get("image_width"), o.get("image_height")], "intrinsics": o.get("intrinsics")}
+        o = (rec.get("config") or {}).get("scene") or {}
+        if not {"image_width", "image_height", "intrinsics"} <= set(o):
+            continue  # a record without its camera (not written by this generator): nothing to compare
+        theirs = {"image_size": [o["image_width"], o["image_height"]], "intrinsics": o["intrinsics"]}
         for key in ("image_size", "intrinsics"):
             if theirs[key] != camera[key]:
                 raise ValueError(
