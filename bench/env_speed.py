@@ -40,10 +40,10 @@ def main(argv=None):
     if a.seed < 1:
         ap.error(f"--seed must be >= 1, got {a.seed}")
     w, h = a.image_size
-    cats = [c for c in a.categories.split(",") if c]
-    for c in cats:
-        if c not in categories.NAMES:
-            ap.error(f"--categories: unknown category {c!r}; known: {list(categories.NAMES)}")
+    try:
+        cats = [categories.get(c).name for c in a.categories.split(",") if c]
+    except ValueError as e:
+        ap.error(f"--categories: {e}")
     all_times = []
     for cat in cats:
         # as `scripts/rollout.py --failure-images 0` runs the gt policy: no visual meshes (render_mode

@@ -31,6 +31,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from simdata.generate import MAX_FRAMES_PER_SCENE, GenerateConfig, run  # noqa: E402
+from simdata.utils.checks import check_integer  # noqa: E402
 from simdata.utils.cli import OneLineParser  # noqa: E402
 
 PROBE_CATEGORIES = ("bottle", "bowl", "can", "mug", "camera")
@@ -162,10 +163,12 @@ def main() -> None:
     ap.add_argument("--probe-frames", type=int, default=40, help=">= 1")
     ap.add_argument("--shadows", action="store_true", help="render shadow maps (off by default)")
     args = ap.parse_args()
-    for name, v, hi in (("--scenes", args.scenes, None), ("--frames", args.frames, MAX_FRAMES_PER_SCENE),
-                        ("--probe-frames", args.probe_frames, None)):
-        if v < 1 or (hi is not None and v > hi):
-            ap.error(f"{name} must be in 1..{hi}, got {v}" if hi else f"{name} must be >= 1, got {v}")
+    try:
+        for name, v, hi in (("--scenes", args.scenes, None), ("--frames", args.frames, MAX_FRAMES_PER_SCENE),
+                            ("--probe-frames", args.probe_frames, None)):
+            check_integer(v, name, 1, hi)
+    except ValueError as e:
+        ap.error(str(e))
     config = GenerateConfig.from_dict({"scene": {"shadows": args.shadows}})
     print(f"{args.scenes} scenes x {args.frames} frames, 640x480, shadows={'on' if args.shadows else 'off'}")
     gen, probe, stages = interleaved_share(args.scenes, args.frames, config)

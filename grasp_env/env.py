@@ -561,7 +561,7 @@ class CategoryGraspEnv(gym.Env):
         # environment always did), else truncated; success and a blow-up terminate it
         last = self._attempts >= self.max_attempts
         terminated = bool(success or out["physics_error"] or (last and out["failure_reason"] == "unreachable"))
-        truncated = bool(not terminated and self._attempts >= self.max_attempts)
+        truncated = bool(not terminated and last)
         if not terminated and not truncated:
             self.robot.reset()  # next attempt starts from home
         obs = self._observe() if not out["physics_error"] else self._safe_observation()

@@ -7,10 +7,10 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 from simdata import prior
 from simdata.utils.cli import OneLineParser
+from simdata.utils.outputs import check_output_file
 
 
 def main(argv=None) -> None:
@@ -27,8 +27,11 @@ def main(argv=None) -> None:
             ap.error(f"--{name} must be at least 1")
     if args.seed < 0:
         ap.error(f"--seed must be non-negative, got {args.seed}")
-    if args.out is not None and (Path(args.out).is_dir() or not Path(args.out).parent.is_dir()):
-        ap.error(f"--out {args.out}: name a .npy file in an existing folder")
+    if args.out is not None:
+        try:
+            check_output_file(args.out, "--out")
+        except ValueError as e:
+            ap.error(str(e))
     start = time.time()
     pri = prior.compute_prior(
         n_instances=args.instances, n_samples=args.samples, iterations=args.iterations, seed=args.seed,

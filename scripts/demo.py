@@ -302,12 +302,14 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     # every argument checked before any work is done or anything written
     from simdata.generate import MAX_FRAMES_PER_SCENE
+    from simdata.utils.checks import check_integer
 
-    for name, lo, hi in (("per_category", 1, None), ("scenes", 1, None), ("frames", 1, MAX_FRAMES_PER_SCENE),
-                         ("episodes", 1, None), ("seed", 0, None)):
-        v = getattr(args, name)
-        if v < lo or (hi is not None and v > hi):
-            ap.error(f"--{name.replace('_', '-')} must be " + (f"in {lo}..{hi}" if hi else f">= {lo}") + f", got {v}")
+    try:
+        for name, lo, hi in (("per_category", 1, None), ("scenes", 1, None), ("frames", 1, MAX_FRAMES_PER_SCENE),
+                             ("episodes", 1, None), ("seed", 0, None)):
+            check_integer(getattr(args, name), f"--{name.replace('_', '-')}", lo, hi)
+    except ValueError as e:
+        ap.error(str(e))
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         ap.error(f"--out {out}: exists and is not a folder")

@@ -25,6 +25,7 @@ import numpy as np
 
 from simdata import categories
 from simdata.utils.atomic import atomic_write_json
+from simdata.utils.outputs import check_output_file
 from ssp_pose.evaluate import SUPPORT_MIN_OBJECTS, TOPPLED_DEG, load_results, rotation_translation_error, support_tilts
 
 
@@ -87,8 +88,11 @@ def main(argv=None) -> int:
     if not Path(args.results).is_dir():
         print(f"error: --results {args.results}: not a folder", file=sys.stderr)
         return 2
-    if args.json is not None and (Path(args.json).is_dir() or not Path(args.json).parent.is_dir()):
-        print(f"error: --json {args.json}: name a file in an existing folder", file=sys.stderr)
+    try:
+        if args.json is not None:
+            check_output_file(args.json, "--json")
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     if args.min_objects < 1 or not 0 < args.tilt_deg < 180:
         print("error: --min-objects must be >= 1 and --tilt-deg in (0, 180)", file=sys.stderr)

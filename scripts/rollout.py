@@ -41,7 +41,7 @@ from grasp_env import benchmark  # noqa: E402
 from grasp_env.policies import MASK_SOURCES, NOISE_AXES, POLICIES, REFINE_MODES  # noqa: E402
 from simdata import categories  # noqa: E402
 from simdata.utils.atomic import atomic_write_json, atomic_write_text  # noqa: E402
-from simdata.utils.cli import OneLineParser, fail, image_size  # noqa: E402
+from simdata.utils.cli import OneLineParser, fail, first_line, image_size  # noqa: E402
 
 
 def _positive_int(name, lo=1):
@@ -88,15 +88,13 @@ def _check_out(ap, out: str) -> None:
 
 
 def _check_device(ap, device: str) -> None:
-    """--device must name a torch device this machine has."""
-    import torch
+    """--device must name a torch device this machine has (the Predictor's own check), cpu or cuda."""
+    from ssp_pose.infer import check_device
 
     try:
-        dev = torch.device(device)
-    except (RuntimeError, ValueError) as e:
-        ap.error(f"--device {device!r}: not a torch device ({str(e).splitlines()[0]})")
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        ap.error(f"--device {device}: CUDA is not available on this machine (torch {torch.__version__})")
+        dev = check_device(device)
+    except ValueError as e:
+        ap.error(f"--{e}")
     if dev.type not in ("cpu", "cuda"):
         ap.error(f"--device {device}: expected cpu or cuda[:N]")
 
@@ -206,8 +204,7 @@ def _check_policy(cfg: benchmark.RolloutConfig) -> None:
         benchmark.build_policy(cfg, {}).close()
     except Exception as e:  # whatever a broken checkpoint raises, the user gets one line
         what = f"--checkpoint {cfg.checkpoint}" if cfg.checkpoint else f"--policy {cfg.policy}"
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        sys.exit(fail(f"{what}: cannot load ({type(e).__name__}: {first})", prefix="rollout.py: "))
+        sys.exit(fail(f"{what}: cannot load ({type(e).__name__}: {first_line(e)})", prefix="rollout.py: "))
 
 
 def main(argv=None) -> dict:

@@ -38,6 +38,7 @@ from pathlib import Path
 import torch
 
 from simdata import nocs_io
+from simdata.utils.cli import first_line
 from simdata.utils.atomic import atomic_save, atomic_write_text
 from ssp_pose.checkpoint import half_weights
 
@@ -163,8 +164,8 @@ def main(argv=None) -> None:
         if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
             raise ValueError("no 'model' and 'config' entries")
     except Exception as e:  # whatever a broken file raises: one line naming it
-        first = (str(e).strip().splitlines() or [type(e).__name__])[0]
-        raise SystemExit(f"error: {source}: not a checkpoint of scripts/train.py ({type(e).__name__}: {first})") from None
+        raise SystemExit(f"error: {source}: not a checkpoint of scripts/train.py "
+                         f"({type(e).__name__}: {first_line(e)})") from None
     ckpt["model"] = half_weights(ckpt["model"])
     cfg = ckpt["config"]
     if run is not None:

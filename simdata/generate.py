@@ -34,6 +34,7 @@ import numpy as np
 
 from simdata import categories, nocs_io, shapes
 from simdata.utils.atomic import atomic_write_json
+from simdata.utils.cli import first_line
 from simdata.noise import DepthNoiseConfig, add_depth_noise
 from simdata.scene import SceneConfig, mesh_pool, sample_camera_poses, sample_scene
 
@@ -519,8 +520,7 @@ def _execute_ray(tasks, address: str, bar):
             ray.init(address=None if address == "local" else address, include_dashboard=False,
                      log_to_driver=False, ignore_reinit_error=True)
         except Exception as e:  # whatever Ray raises for a bad address: one line naming it
-            first = (str(e).strip().splitlines() or [""])[0]
-            raise ValueError(f"--ray {address}: cannot start or reach Ray ({type(e).__name__}: {first})") from None
+            raise ValueError(f"--ray {address}: cannot start or reach Ray ({type(e).__name__}: {first_line(e)})") from None
     try:
         remote = ray.remote(_worker_task)
         pending = [remote.remote(t) for t in tasks]

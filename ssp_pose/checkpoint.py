@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from simdata.utils.atomic import atomic_save
+from simdata.utils.cli import first_line
 from ssp_pose.config import Config
 
 CHECKPOINT_VERSION = 1
@@ -75,8 +76,7 @@ def load_resume(path: Path, device) -> dict:
     try:
         ckpt = torch.load(path, map_location=device, weights_only=False)
     except Exception as e:  # noqa: BLE001 - truncated, corrupt, not a torch file
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise ValueError(f"--resume {path}: not a readable checkpoint ({type(e).__name__}: {first}); "
+        raise ValueError(f"--resume {path}: not a readable checkpoint ({type(e).__name__}: {first_line(e)}); "
                          "remove it to start the run again, or restore it") from None
     if not isinstance(ckpt, dict) or ckpt.get("version") != CHECKPOINT_VERSION:
         got = ckpt.get("version") if isinstance(ckpt, dict) else type(ckpt).__name__
@@ -95,9 +95,8 @@ def init_weights(path, cfg: Config, model: torch.nn.Module, device) -> dict:
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unreadable or unsafe file
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
         raise ValueError(f"--init {path}: not a readable checkpoint or not weights only "
-                         f"({type(e).__name__}: {first})") from None
+                         f"({type(e).__name__}: {first_line(e)})") from None
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         raise ValueError(f"--init {path}: not an ssp_pose checkpoint (no 'model' and 'config')")
     mine = {k: v for k, v in cfg.to_dict()["model"].items() if k not in _FREE_MODEL_KEYS}

@@ -194,6 +194,18 @@ def load_model(path: str | os.PathLike, trusted: bool = False) -> tuple[dict, Co
     return ckpt, config, model
 
 
+def check_device(device) -> torch.device:
+    """``device`` as a torch.device this machine can run on; ValueError otherwise (not a device
+    name, or CUDA asked for without CUDA)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError) as e:
+        raise ValueError(f"device: not a torch device: {device!r} ({_one_line(e)})") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: CUDA is not available on this machine (torch {torch.__version__})")
+    return dev
+
+
 # --------------------------------------------------------------------------------------------
 # The predictor
 # --------------------------------------------------------------------------------------------
@@ -248,12 +260,7 @@ class Predictor:
                 raise ValueError(f"num_threads: expected a positive integer, got {num_threads!r}")
             torch.set_num_threads(num_threads)
         self.config = config
-        try:
-            self.device = torch.device(device)
-        except (RuntimeError, TypeError, ValueError) as e:
-            raise ValueError(f"device: not a torch device: {device!r} ({_one_line(e)})") from None
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"device {device!r}: CUDA is not available on this machine (torch {torch.__version__})")
+        self.device = check_device(device)
         self.model = model.to(self.device).eval()
         self.seed = int(seed)
         self.min_points = min_points

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from simdata.utils.outputs import check_output_file
 from ssp_pose.checkpoint import atomic_torch_save
 from ssp_pose.config import Config
 from ssp_pose.model import SSPPose
@@ -26,10 +27,7 @@ def check_rewrite_paths(checkpoint, data, out) -> None:
     folder there) other than the ``checkpoint`` file: checked before the work, not after it."""
     if Path(out).resolve() == Path(checkpoint).resolve():
         raise ValueError("--out must differ from --checkpoint (the input is kept as it was)")
-    if Path(out).is_dir():
-        raise ValueError(f"--out {out}: is a folder; name the checkpoint file to write (e.g. {Path(out) / 'model.pt'})")
-    if not Path(out).parent.is_dir():
-        raise ValueError(f"--out {out}: its folder {Path(out).parent} does not exist")
+    check_output_file(out, "--out")
     if not Path(data).is_dir():
         raise ValueError(f"--data {data}: not a directory")
 

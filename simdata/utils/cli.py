@@ -12,7 +12,7 @@ import argparse
 import re
 import sys
 
-__all__ = ["OneLineParser", "fail", "image_size"]
+__all__ = ["OneLineParser", "fail", "first_line", "image_size"]
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -33,6 +33,12 @@ def fail(error: object, prefix: str = "") -> int:
     2, for ``return fail(e)`` in a ``main``."""
     print(f"{prefix}error: " + re.sub(r"\s*\n\s*", " ", str(error).strip()), file=sys.stderr)
     return 2
+
+
+def first_line(error: BaseException) -> str:
+    """The first line of an exception's message (its type's name when the message is empty), for
+    the one-line errors that wrap what a library raised."""
+    return (str(error).strip().splitlines() or [type(error).__name__])[0]
 
 
 def image_size(text: str, lo: int = 32, hi: int = 4096) -> tuple[int, int]:

@@ -19,7 +19,18 @@ from pathlib import Path
 
 from simdata.utils.atomic import PathLike, atomic_write_bytes
 
-__all__ = ["prepare_output_dir", "write_files"]
+__all__ = ["check_output_file", "prepare_output_dir", "write_files"]
+
+
+def check_output_file(path: PathLike, name: str = "--out") -> Path:
+    """``path`` names a file to write later: not a folder, and its folder exists (one-line
+    ``ValueError`` starting with ``name`` otherwise); checked before the work, not after it."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{name} {path}: is a folder; name the file to write (e.g. {path / 'out'})")
+    if not path.parent.is_dir():
+        raise ValueError(f"{name} {path}: its folder {path.parent} does not exist")
+    return path
 
 
 def prepare_output_dir(path: PathLike, name: str = "--out") -> Path:
