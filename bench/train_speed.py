@@ -47,7 +47,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from simdata.dataset import AugmentConfig, PoseDataset, collate  # noqa: E402
+from ssp_pose.data.dataset import AugmentConfig, PoseDataset, collate  # noqa: E402
 from ssp_pose.config import LossConfig, ModelConfig  # noqa: E402
 from ssp_pose.losses import ssp_pose_loss  # noqa: E402
 from ssp_pose.model import SSPPose  # noqa: E402

@@ -33,7 +33,7 @@ from simdata.utils.cli import OneLineParser, fail
 def calibrate(checkpoint: Path, data: Path, out: Path, batches: int = 64, seed: int = 0,
               frames: int | None = None) -> dict:
     """Load ``checkpoint``, recalibrate on ``data``'s train split, write ``out``; the record."""
-    from simdata.dataset import PoseDataset, collate
+    from ssp_pose.data.dataset import PoseDataset, collate
     from simdata.prior import load_prior, subsample_prior
     from ssp_pose.engine import recalibrate_batch_norm
     from ssp_pose.rewrite import first_frames_pool, load_for_rewrite, save_rewritten

@@ -4,7 +4,7 @@
 # A lent machine (the workplace's `device` tool: one H100 or H200, 16 cores, Python 3.12 with CUDA
 # PyTorch, numpy, scipy, OpenCV, PyYAML, matplotlib; no pyrender, trimesh or pybullet, no network,
 # 64 MiB carried in, 15 minutes of device time a session, 10 a command) cannot generate scenes and
-# cannot take our frames (19 GB). So the data travels as a training pack (simdata/pack.py), the one
+# cannot take our frames (19 GB). So the data travels as a training pack (ssp_pose/data/pack.py), the one
 # missing package (pytorch-optimizer, pure Python) as a wheel, and the checkpoint comes back in
 # parts of at most 15 MiB (the tool returns 8 files of 16 MiB at most).
 #

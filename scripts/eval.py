@@ -20,7 +20,7 @@ Writes
   OUT/overlays/*.png GT (green) and predicted (red) 3D boxes and axes on the first N colour images.
 
 Masks (``--masks``): ``gt`` the dataset's instance masks (pred_scores 1, "GT masks");
-``perturbed`` those masks degraded by ``simdata.noise.perturb_mask`` (seeded per frame and
+``perturbed`` those masks degraded by ``ssp_pose.data.masks.perturb_mask`` (seeded per frame and
 instance; detector-like shapes, scores 1); or a detection FILE / DIR in the format SPD reads in its
 ``evaluate.py`` (``results/mrcnn_results/{val,real_test}/results_{val,test}_{scene}_{frame}.pkl``:
 ``masks`` (H, W, K) bool, ``class_ids`` (K,), ``scores`` (K,), ``rois`` (K, 4) [y1, x1, y2, x2]);
@@ -131,7 +131,7 @@ def frame_masks(mode: str, masks_arg: Path | None, entry: str, n_frames: int, ma
         ids = [int(i) for i in label["instance_ids"]]
         masks = np.stack([mask_img == i for i in ids]) if ids else np.zeros((0,) + mask_img.shape, bool)
         if mode == "perturbed":
-            from simdata.noise import perturb_mask
+            from ssp_pose.data.masks import perturb_mask
             masks = np.stack([perturb_mask(m, np.random.default_rng([seed, frame_index, i]))
                               for m, i in zip(masks, ids)]) if ids else masks
         n = len(ids)
@@ -233,7 +233,7 @@ def _remove_stale(out: Path, files: dict[str, bytes]) -> list[str]:
 # --------------------------------------------------------------------------------------------
 
 def run_checkpoint(args) -> dict:
-    from simdata.dataset import load_intrinsics
+    from ssp_pose.data.dataset import load_intrinsics
     from ssp_pose.evaluate import ground_truth_from_label
     from ssp_pose.infer import Predictor, predictions_to_nocs
     from ssp_pose.plots import draw_pose_overlay

@@ -5,7 +5,7 @@
         [--pool 1024] [--frames N] [--val-frames N] [--seed 0]      # defaults: no limits, no val frames
     python scripts/pack_data.py --data DATA --out PACK --max-mib 52 --frames-per-scene 4 --val-frames 120
 
-A pack (``simdata.pack``) keeps, for every object instance of the packed frames, a pool of
+A pack (``ssp_pose.data.pack``) keeps, for every object instance of the packed frames, a pool of
 ``--pool`` pixels of its ground-truth mask with depth (row-major index, depth, NOCS value, as the
 images store them), its label and the model points of its shape, and drops the images:
 about 3.4 KB an instance at ``--pool 1024`` instead of ~600 KB a frame. ``scripts/train.py --data
@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="which pixels a pool keeps when the mask has more")
     ap.add_argument("--quiet", action="store_true", help="no line per shard")
     args = ap.parse_args(argv)
-    from simdata.pack import write_pack
+    from ssp_pose.data.pack import write_pack
 
     t0 = time.perf_counter()
     try:

@@ -443,7 +443,7 @@ def prepare(root, subsets=tuple(SUBSETS), seed: int = 0, strict: bool = False, w
         list_path = src / f"{sub.split}_list.txt"
         nocs_io.write_list(list_path, valid)
         if src.name != sub.source[0]:
-            log(f"[labels] note: simdata.dataset reads {root / sub.source[0]}; rename or link {src} to it")
+            log(f"[labels] note: ssp_pose.data.dataset reads {root / sub.source[0]}; rename or link {src} to it")
         log(f"[labels] {name}: {len(valid)} of {len(entries)} frames labelled -> {list_path}"
             + (f"; {len(skipped)} skipped, e.g. {next(iter(skipped.items()))}" if skipped else ""))
         report[name] = {"labelled": len(valid), "skipped": skipped, "list": str(list_path)}

@@ -34,7 +34,7 @@ from simdata.utils.cli import OneLineParser, fail
 
 
 def _pooled_features(model, ds, idx, batch: int = 64):
-    from simdata.dataset import collate
+    from ssp_pose.data.dataset import collate
 
     feats, axes = [], []
     with torch.no_grad():
@@ -61,7 +61,7 @@ def refit(checkpoint: Path, data: Path, out: Path, frames: int | None = None, sa
     """Load ``checkpoint``, re-fit its r_y branch's global layers on ``data``, write ``out``."""
     import dataclasses
 
-    from simdata.dataset import AugmentConfig, PoseDataset
+    from ssp_pose.data.dataset import AugmentConfig, PoseDataset
     from simdata.prior import load_prior, subsample_prior
     from ssp_pose.evaluate import TOPPLED_DEG, frame_tilts
     from ssp_pose.heads import PoseHead

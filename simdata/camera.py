@@ -87,7 +87,7 @@ def sample_points(depth_mm: np.ndarray, mask: np.ndarray, K: np.ndarray, n_point
                   dtype=np.float32, return_pixels: bool = False):
     """The observed points of one instance: the one sampling rule of training and inference.
 
-    ``simdata.dataset.PoseDataset`` (training) and ``ssp_pose.infer.Predictor`` (inference) both
+    ``ssp_pose.data.dataset.PoseDataset`` (training) and ``ssp_pose.infer.Predictor`` (inference) both
     draw through this function, so a network sees the same kind of cloud in both.
 
     Args:

@@ -301,7 +301,7 @@ def check_run_matches(root: Path, split: str, run: dict[str, Any], resume: bool)
     """Refuse a run that would mix with what ``root/meta.json`` records: ``--resume`` of ``split``
     with another seed, frame count or config than the run it completes (``num_scenes`` may grow),
     and any split rendered with another camera (image size, intrinsics) than the root's other
-    splits (one root holds one camera: :class:`simdata.dataset.PoseDataset` reads it once)."""
+    splits (one root holds one camera: :class:`ssp_pose.data.dataset.PoseDataset` reads it once)."""
     path = root / "meta.json"
     if not path.exists():
         return

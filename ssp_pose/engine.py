@@ -17,7 +17,7 @@ from collections.abc import Iterator
 import torch
 from torch.utils.data import ConcatDataset, DataLoader, Sampler
 
-from simdata.dataset import MixedSampler, collate
+from ssp_pose.data.dataset import MixedSampler, collate
 from ssp_pose.config import Config, TrainConfig
 from ssp_pose.losses import ssp_pose_loss
 

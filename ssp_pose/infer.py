@@ -16,7 +16,7 @@ head are searched again over turned copies of their points (:mod:`ssp_pose.searc
 ``resamples=K`` (ours too, default 1) each instance's points are drawn K times and the K answers
 averaged (:mod:`ssp_pose.ensemble`), every draw through the same batched forward.
 
-Points are sampled from each mask as the training dataset does (:mod:`simdata.dataset`): the
+Points are sampled from each mask as the training dataset does (:mod:`ssp_pose.data.dataset`): the
 pixels of the mask with depth > 0, in row-major order, ``n_points`` of them drawn by
 ``rng.choice`` (with replacement only when there are fewer), back-projected with
 ``simdata.camera.backproject_pixels`` (depth mm / 1000). Each instance's generator is seeded from

@@ -40,7 +40,7 @@ points with a NOCS value (``nocs_valid``; elsewhere the NOCS target is undefined
 Point-wise L1 terms use the L1 norm of the 3-vector (sum over x, y, z) averaged over points, as
 Eq. 6 and 8 write |p - q|; the pose L1 terms average over components (``nn.L1Loss``, GPV-Pose).
 Every point-wise mean is per sample over its selected points, then over the samples that have any.
-Samples follow :class:`simdata.dataset.Sample`.
+Samples follow :class:`ssp_pose.data.dataset.Sample`.
 """
 from __future__ import annotations
 
@@ -287,7 +287,7 @@ def ssp_pose_loss(outputs: dict, batch: dict, config: Config) -> dict[str, torch
 
     Args:
         outputs: :meth:`ssp_pose.model.SSPPose.forward`'s dict.
-        batch: collated :class:`simdata.dataset.Sample` dicts; used keys: ``points, category, sym_type,
+        batch: collated :class:`ssp_pose.data.dataset.Sample` dicts; used keys: ``points, category, sym_type,
             R, t, size`` (direct), ``nocs, nocs_valid, model, nocs_size`` (prior), ``inlier``
             (removal).
         config: the run's :class:`~ssp_pose.config.Config`.

@@ -82,7 +82,7 @@ def validate_inputs(points, category, prior=None, sym_type=None, n_points=None, 
 class SSPPose(nn.Module):
     """SSP-Pose for one :class:`~ssp_pose.config.Config` (or its ``model`` part).
 
-    forward(batch) -> dict. ``batch`` is a collated :class:`simdata.dataset.Sample` dict; used keys:
+    forward(batch) -> dict. ``batch`` is a collated :class:`ssp_pose.data.dataset.Sample` dict; used keys:
     ``points`` (B, N, 3), ``category`` (B,), ``prior`` (B, M, 3) when ``prior``, ``sym_type``
     (B,) when ``sym_recon`` (else optional: it only selects which samples take R from r_y alone).
     Output keys by switch:

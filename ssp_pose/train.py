@@ -10,8 +10,8 @@ Ranger (RAdam + Lookahead) from ``pytorch_optimizer``. Gradient-norm clipping at
 
 Data: every instance of every frame of ``ROOT/CAMERA/train`` (our generator's output or the public
 SPD-prepared CAMERA25), optionally mixed with a second root (public REAL275, source ``"Real"``)
-at a fixed ratio by :class:`simdata.dataset.MixedSampler` (GPV-Pose: CAMERA : Real = 3 : 1).
-A root may also be a training pack (:mod:`simdata.pack`, ``scripts/pack_data.py``: the same samples
+at a fixed ratio by :class:`ssp_pose.data.dataset.MixedSampler` (GPV-Pose: CAMERA : Real = 3 : 1).
+A root may also be a training pack (:mod:`ssp_pose.data.pack`, ``scripts/pack_data.py``: the same samples
 without the images, for a machine that cannot hold or make the frames): GT masks and sensor depth
 only, no mask morphology.
 
@@ -64,8 +64,8 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from simdata.dataset import DEPTH_MODES, SOURCES, AugmentConfig, MixedSampler, PoseDataset
-from simdata.pack import PackDataset, is_pack, read_manifest
+from ssp_pose.data.dataset import DEPTH_MODES, SOURCES, AugmentConfig, MixedSampler, PoseDataset
+from ssp_pose.data.pack import PackDataset, is_pack, read_manifest
 from simdata.prior import load_prior, subsample_prior
 from simdata.utils.atomic import atomic_write_text
 from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_diff, init_weights,
@@ -112,7 +112,7 @@ class TrainOptions:
         ckpt_every: steps between checkpoints; None = ``train.steps_per_epoch``; 0 = only at the end.
         real_source: source name of the second root (``"Real"``, or ``"CAMERA"`` for a second
             CAMERA25-layout root).
-        augment: FS-Net-style augmentation (:class:`simdata.dataset.AugmentConfig` defaults).
+        augment: FS-Net-style augmentation (:class:`ssp_pose.data.dataset.AugmentConfig` defaults).
         roll_deg: the augmentation's roll about the optical axis, up to this many degrees
             (``AugmentConfig.roll_deg``; 0 = off).
         rotation_deg: the augmentation's turn about the camera origin (random axis), up to this
@@ -264,7 +264,7 @@ class TrainOptions:
 # Data
 def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset | PackDataset]:
     """One :class:`PoseDataset` (train split) per ``options.data`` root, or a
-    :class:`simdata.pack.PackDataset` where the root is a training pack."""
+    :class:`ssp_pose.data.pack.PackDataset` where the root is a training pack."""
     try:
         prior = load_prior(options.prior)
     except FileNotFoundError as e:

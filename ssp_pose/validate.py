@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from simdata import nocs_io
-from simdata.dataset import load_intrinsics
+from ssp_pose.data.dataset import load_intrinsics
 from ssp_pose.config import Config
 from ssp_pose.evaluate import evaluate, ground_truth_from_label
 

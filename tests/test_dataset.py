@@ -1,4 +1,4 @@
-"""simdata.dataset: PoseDataset over a small tree written with simdata.nocs_io (boxes ray-cast at
+"""ssp_pose.data.dataset: PoseDataset over a small tree written with simdata.nocs_io (boxes ray-cast at
 known poses) and over the shared public-layout fixture; augmentation, mixing, bad input."""
 import json
 import shutil
@@ -10,8 +10,8 @@ import torch
 from torch.utils.data import DataLoader
 
 from simdata import categories, nocs_io
-from simdata.dataset import AugmentConfig, MixedSampler, PoseDataset, Sample, collate, mixed_dataset
-from simdata.noise import MaskPerturbConfig
+from ssp_pose.data.dataset import AugmentConfig, MixedSampler, PoseDataset, Sample, collate, mixed_dataset
+from ssp_pose.data.masks import MaskPerturbConfig
 from shared_data import NOCS_FIXTURE, needs_nocs_fixture
 
 H, W = 120, 160

@@ -13,7 +13,7 @@ import torch
 import ssp_pose
 from simdata import categories, nocs_io
 from simdata.camera import backproject
-from simdata.dataset import PoseDataset
+from ssp_pose.data.dataset import PoseDataset
 from simdata.generate import GenerateConfig, run
 from ssp_pose.config import Config
 from ssp_pose.evaluate import get_3d_bbox, transform_coordinates_3d

@@ -36,7 +36,7 @@ def random_rotations(b, gen):
 
 
 def make_batch(b=6, n=N, m=M, seed=0, outlier_rate=0.1):
-    """Collated samples as :class:`simdata.dataset.Sample`: random box-ish instances, posed and observed with noise
+    """Collated samples as :class:`ssp_pose.data.dataset.Sample`: random box-ish instances, posed and observed with noise
     and outliers; NOCS from the instance model; inlier labels by the 0.1 m rule."""
     g = torch.Generator().manual_seed(seed)
     cat = torch.arange(b) % 6

@@ -1,4 +1,4 @@
-"""Training packs (simdata/pack.py, scripts/pack_data.py) and the prepared device script
+"""Training packs (ssp_pose/data/pack.py, scripts/pack_data.py) and the prepared device script
 (scripts/device_train.sh): a pack sample is the frames' sample, labels stay exact, the validation
 copy scores the same, training runs on a pack without the generator's libraries, and the device
 script's train / collect halves run end to end on CPU."""
@@ -15,8 +15,8 @@ import torch
 
 from _scripts import ROOT, generate_frames, load_script
 from simdata import nocs_io
-from simdata.dataset import AugmentConfig, PoseDataset
-from simdata.pack import MANIFEST, PackDataset, is_pack, select_frames, write_pack
+from ssp_pose.data.dataset import AugmentConfig, PoseDataset
+from ssp_pose.data.pack import MANIFEST, PackDataset, is_pack, select_frames, write_pack
 
 NO_MORPH = AugmentConfig(mask_morph=False, prob=1.0)
 

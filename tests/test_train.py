@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 import torch
 
-from simdata.dataset import MixedSampler, PoseDataset, collate
+from ssp_pose.data.dataset import MixedSampler, PoseDataset, collate
 from simdata.prior import load_prior
 from ssp_pose.model import SSPPose
 from ssp_pose.train import EpochBatchSampler, build_optimizer, load_config, subsample_prior

@@ -375,7 +375,8 @@ def _outside(bounds: Bounds) -> list:
 
 
 def test_every_declared_bound_of_the_project_configs_is_enforced():
-    from simdata.noise import DepthNoiseConfig, MaskPerturbConfig
+    from simdata.noise import DepthNoiseConfig
+    from ssp_pose.data.masks import MaskPerturbConfig
     from simdata.scene import SceneConfig
     from ssp_pose.config import LossConfig, ModelConfig, TrainConfig
 
@@ -417,6 +418,28 @@ def test_data_flows_one_way_simdata_ssp_pose_grasp_env():
                     for node in ast.walk(ast.parse(p.read_text())) if isinstance(node, ast.ImportFrom)
                     and node.module)]
     assert not utils, f"simdata.utils must not import the rest of the project: {utils}"
+
+
+CONTRACT = {"simdata.categories", "simdata.camera", "simdata.nocs_io", "simdata.prior",
+            "simdata.utils"}
+
+
+def test_ssp_pose_reads_only_the_contract_of_simdata():
+    """The learner reads the generator's output through the NOCS contract (categories, camera,
+    formats, priors, utilities), never through the generator itself."""
+    wrong = []
+    for p in sorted((ROOT / "ssp_pose").rglob("*.py")):
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = ([f"simdata.{a.name}" for a in node.names] if node.module == "simdata"
+                         else [node.module])
+            else:
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            for name in names:
+                if name.split(".")[0] == "simdata" and not any(
+                        name == c or name.startswith(c + ".") for c in CONTRACT):
+                    wrong.append(f"{p.relative_to(ROOT)}:{node.lineno} {name}")
+    assert not wrong, "ssp_pose imports simdata beyond the contract:\n" + "\n".join(wrong)
 
 
 def test_one_line_cli_errors(capsys):

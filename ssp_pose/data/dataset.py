@@ -209,8 +209,8 @@ class PoseDataset(Dataset):
             ``self.skipped``). Labels already guarantee SPD's 64, so only a larger value makes the
             index read every mask and depth image once.
         augment: an :class:`AugmentConfig`, or None for none.
-        mask_mode: ``"gt"`` or ``"perturbed"`` (detector-like masks from simdata.noise).
-        mask_config: ``simdata.noise.MaskPerturbConfig`` for ``"perturbed"`` (default config).
+        mask_mode: ``"gt"`` or ``"perturbed"`` (detector-like masks from ssp_pose.data.masks).
+        mask_config: ``ssp_pose.data.masks.MaskPerturbConfig`` for ``"perturbed"`` (default config).
         intrinsics: (3, 3) K; default ROOT/meta.json, else CAMERA25 / REAL275 by source.
         prior: (6, 1024, 3) category priors; default ``simdata.prior.load_prior()``.
         seed: base seed; sample ``i`` of epoch ``e`` draws from ``default_rng([seed, e, i])``.
@@ -255,7 +255,7 @@ class PoseDataset(Dataset):
         self.K = load_intrinsics(self.root, source, intrinsics)
 
         if mask_mode == "perturbed":
-            from simdata.noise import MaskPerturbConfig, perturb_mask
+            from ssp_pose.data.masks import MaskPerturbConfig, perturb_mask
             self._perturb = perturb_mask
             self.mask_config = mask_config if mask_config is not None else MaskPerturbConfig()
             if not isinstance(self.mask_config, MaskPerturbConfig):
@@ -405,7 +405,7 @@ def assemble_sample(rng: np.random.Generator, aug: AugmentConfig | None, points:
                     coord: np.ndarray, nocs_valid: np.ndarray, model: np.ndarray, mug, gt: dict,
                     prior: np.ndarray, lambda_pt: float, frame: str, where: str = "") -> Sample:
     """A :class:`Sample` from an instance's drawn pixels: the one rule of :class:`PoseDataset`
-    and :class:`simdata.pack.PackDataset` once each has its points.
+    and :class:`ssp_pose.data.pack.PackDataset` once each has its points.
 
     ``points`` (N, 3) float64 camera-frame points of the drawn pixels; ``coord`` (N, 3) their
     values as :func:`simdata.nocs_io.read_coord` reads them (``c + 0.5``); ``nocs_valid`` (N,) which

@@ -16,7 +16,7 @@ A pack keeps exactly that, as the images store it:
   LZMA-compressed: neighbouring pixels of a mask have close indices, depths and NOCS values, and
   an instance costs about 3.4 KB at ``pool`` 1024 (3.3 bytes a pixel, labels included) instead
   of 9 bytes a pixel;
-* the instance's label row (as :class:`simdata.dataset.PoseDataset` indexes it): instance id,
+* the instance's label row (as :class:`ssp_pose.data.dataset.PoseDataset` indexes it): instance id,
   class id, R, t, scale, NOCS size, handle visibility, model, frame;
 * the model points of the shapes used (float16) and the mugs' ``(T0, s0)``;
 * optionally the first frames of a validation split (``val/``, an SPD-layout root that
@@ -24,11 +24,11 @@ A pack keeps exactly that, as the images store it:
   the instances' masks set to 0, which changes no input of the inference path (it reads the
   masks' pixels only) and makes the PNGs about a quarter of their size.
 
-:class:`PackDataset` reads a pack as :class:`~simdata.dataset.PoseDataset` reads frames and gives
-the same :class:`~simdata.dataset.Sample`: each draw takes ``n_points`` of the instance's pool
+:class:`PackDataset` reads a pack as :class:`~ssp_pose.data.dataset.PoseDataset` reads frames and gives
+the same :class:`~ssp_pose.data.dataset.Sample`: each draw takes ``n_points`` of the instance's pool
 (``rng.choice(count, n_points, replace=count < n_points)``, the rule of
 :func:`simdata.camera.sample_points`), back-projects them with the pack's intrinsics and goes
-through the same :func:`~simdata.dataset.assemble_sample` (NOCS targets, the mug frame, the
+through the same :func:`~ssp_pose.data.dataset.assemble_sample` (NOCS targets, the mug frame, the
 geometric augmentation, inliers). When every pool holds its whole mask (``pool`` at least the
 largest mask), a pack sample is the PoseDataset sample of the same seed, epoch and index
 (``tests/test_pack.py``), up to the float16 rounding of the model points.
@@ -60,7 +60,7 @@ from torch.utils.data import Dataset
 
 from simdata import nocs_io
 from simdata.camera import backproject_pixels, check_intrinsics, observed_pixels
-from simdata.dataset import (AugmentConfig, PoseDataset, Sample, assemble_sample, category_prior,
+from ssp_pose.data.dataset import (AugmentConfig, PoseDataset, Sample, assemble_sample, category_prior,
                              load_intrinsics)
 from simdata.utils.atomic import atomic_save, atomic_write_json, atomic_write_text
 
@@ -138,7 +138,7 @@ def write_val_frames(root, out, split: str = "val", max_frames: int = 120, sourc
         nocs_io.write_label(f"{dst}_label.pkl", label)
     nocs_io.write_list(out / source / f"{split}_list.txt", entries)
     atomic_write_json(out / "meta.json", {"intrinsics": np.asarray(K).tolist(),
-                                          "note": f"validation frames of {root} packed by simdata.pack"})
+                                          "note": f"validation frames of {root} packed by ssp_pose.data.pack"})
     return len(entries)
 
 
@@ -341,11 +341,11 @@ def read_manifest(root) -> dict:
 
 
 class PackDataset(Dataset):
-    """A pack's instances as :class:`~simdata.dataset.Sample` s (see the module docstring).
+    """A pack's instances as :class:`~ssp_pose.data.dataset.Sample` s (see the module docstring).
 
     Args:
         root: the pack folder. n_points: points a sample. lambda_pt: inlier threshold (m).
-        augment: an :class:`~simdata.dataset.AugmentConfig` with ``mask_morph=False``, or None.
+        augment: an :class:`~ssp_pose.data.dataset.AugmentConfig` with ``mask_morph=False``, or None.
         prior: (6, M, 3) category priors; default ``simdata.prior.load_prior()``.
         seed: sample ``i`` of epoch ``e`` draws from ``default_rng([seed, e, i])``, as PoseDataset.
 
