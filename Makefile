@@ -1,4 +1,4 @@
-# The two commands of the README. Each sets up what it needs on a fresh machine first.
+# The two commands of the README (make demo, make test). Each sets up what it needs on a fresh machine first.
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
@@ -16,7 +16,7 @@ demo: $(STAMP)
 	$(PY) scripts/demo.py --out $(OUT)
 
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=15 tests
 
 bench: $(STAMP)
 	for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

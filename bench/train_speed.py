@@ -14,11 +14,11 @@ Measures, on every device asked for (CPU always; CUDA when torch.cuda.is_availab
 * inference: wall time of ``SSPPose.forward_pose`` (encoder + pose head, eval, no grad) at batch
   1 and 32, median over repeats.
 
-The training step is also timed with the code before issue 10 (commit ``PRE_ISSUE_COMMIT``, exported
+The training step is also timed with a baseline tree (default: commit ``BASELINE_COMMIT``, exported
 from this clone's git history into a temporary folder) on the same batch, the two trees alternating
 in fresh processes (``--rounds``), and the ratio of their medians is printed: the figure survives a
 machine shared with other jobs, since both sides see the same load. ``--baseline`` names another
-tree (a folder: a checkout, e.g. ``git worktree add /tmp/base <commit>``) or revision (exported the
+tree (a folder: a checkout, e.g. ``git worktree add ../base <commit>``) or revision (exported the
 same way), or ``none``; when the default commit is not in the clone (a shallow clone, no git) the
 ratio is skipped with a note.
 
@@ -54,8 +54,8 @@ from ssp_pose.model import SSPPose  # noqa: E402
 from ssp_pose.train import build_optimizer, load_config, subsample_prior  # noqa: E402
 from simdata.prior import load_prior  # noqa: E402
 
-#: The last commit before issue 10 (the loss fixes and the training speed-ups): the default baseline.
-PRE_ISSUE_COMMIT = "6142205dd1be7b7378516b637a107fd346283009"
+#: The default baseline: the tree before the loss fixes and the training-step rewrites.
+BASELINE_COMMIT = "6142205dd1be7b7378516b637a107fd346283009"
 
 
 def generate(root: Path) -> None:
@@ -102,16 +102,16 @@ def export_revision(rev: str, dest: Path, repo: Path = REPO) -> Path:
 def resolve_baseline(arg: str | None, tmp: Path) -> tuple[Path | None, str]:
     """The baseline tree for ``--baseline`` ``arg`` and how to name it in the output.
 
-    ``None`` (the default): :data:`PRE_ISSUE_COMMIT` exported under ``tmp``, or no baseline (with
+    ``None`` (the default): :data:`BASELINE_COMMIT` exported under ``tmp``, or no baseline (with
     the reason) when this clone does not hold it; ``"none"``: no baseline; an existing folder: that
     checkout; anything else: a git revision, exported. Raises ValueError for a folder that is not
     a checkout of this repository or a revision that cannot be exported."""
     if arg is not None and arg.lower() == "none":
         return None, "--baseline none"
     if arg is None:
-        name = f"the code before issue 10 ({PRE_ISSUE_COMMIT[:7]})"
+        name = f"the baseline commit ({BASELINE_COMMIT[:7]})"
         try:
-            return export_revision(PRE_ISSUE_COMMIT, tmp / "baseline"), name
+            return export_revision(BASELINE_COMMIT, tmp / "baseline"), name
         except ValueError as e:
             return None, f"{name} is not available: {e}"
     path = Path(arg)
@@ -248,8 +248,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="all", choices=["cpu", "cuda", "all"])
     ap.add_argument("--baseline", default=None, metavar="DIR|REV|none",
                     help="the tree to time the training step against, printing the ratio: a checkout "
-                         f"folder, a git revision, or none (default: the commit before issue 10, "
-                         f"{PRE_ISSUE_COMMIT[:7]})")
+                         f"folder, a git revision, or none (default: the baseline commit, "
+                         f"{BASELINE_COMMIT[:7]})")
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds with --baseline")
     args = ap.parse_args(argv)
     if args.threads:

@@ -2,8 +2,8 @@
 target's observed points.
 
 A category-level estimate is good enough to choose a grasp but often a centimetre or a fifth of
-the size off, and a Panda's finger pads leave about that much room (``README``: success against
-translation error). A robot that has the depth image can do better at grasp time:
+the size off, and a Panda's finger pads leave about that much room (``docs/RESULTS.md``: success
+against translation error). A robot that has the depth image can do better at grasp time:
 :func:`refine_pose` fits the shipped category prior (``simdata.prior``), scaled to the estimated
 box, to the target's observed points by a robust ICP over a small pose correction and a per-axis
 log-scale (x and z tied for y-symmetric categories):

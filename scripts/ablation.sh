@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The ablation of issue 10 (paper Table II rows) at one CPU budget, with two training seeds a row,
+# The ablation (paper Table II rows) at one CPU budget, with two training seeds a row,
 # resumable: run it again after an interruption and each run continues (--resume) or is skipped
 # when its evaluation exists.
 #

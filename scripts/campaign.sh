@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The shipped model's training campaign (issue 10), reproducible and resumable: run it again after
+# The shipped model's training campaign, reproducible and resumable: run it again after
 # an interruption and every step continues where it stopped (generation --resume, training --resume).
 #
 #   bash scripts/campaign.sh [DATA_DIR] [RUNS_DIR]        # defaults: data/sim2, runs

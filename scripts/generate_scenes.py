@@ -7,7 +7,7 @@
 
 Same seed -> identical files. ``--resume`` completes a killed run (partial frames are removed and
 redone, complete ones kept). ``--ray local`` starts a local Ray instance; ``--ray HOST:PORT`` joins
-a cluster. ``--config`` is a YAML file with ``scene:`` and ``noise:`` sections (see README).
+a cluster. ``--config`` is a YAML file with ``scene:`` and ``noise:`` sections (docs/simdata.md).
 ``--meshes DIR`` draws the objects from your own meshes, ``DIR/<category>/<name>.{obj,ply,glb,stl}``
 with optional ``<name>.json`` sidecars (``simdata.meshes``); ``--mix procedural:0.5`` makes half the
 objects procedural. Both override the config file's ``meshes`` / ``mix``.

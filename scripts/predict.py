@@ -25,7 +25,7 @@ Inputs
                       paper's): toppled bottles, cans, mugs.
   --resamples K       draw each instance's points K times and average the K answers
                       (ssp_pose.ensemble; ours, not the paper's): K times the network's work, steadier
-                      rotations (README, *Point resampling*). Default 1.
+                      rotations (docs/RESULTS.md). Default 1.
 
 Writes (each file atomically; on an error none is left half-written)
   OUT/poses.json      {"frame": the camera frame, "instances": [...]}: per instance, in instance-id

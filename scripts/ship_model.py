@@ -45,6 +45,13 @@ from ssp_pose.checkpoint import half_weights
 METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
 
 
+
+def folder_names(paths):
+    """The data roots of a run as their folder names: a card and a checkpoint name no machine's paths."""
+    if paths is None:
+        return None
+    return [Path(p).name for p in ([paths] if isinstance(paths, str) else paths)]
+
 def training_data_stats(root: Path, split: str = "train", instances: int | None = None,
                         max_frames: int | None = None) -> dict:
     """Frames, labelled object observations and distinct shapes of a generated split.
@@ -178,7 +185,7 @@ def main(argv=None) -> None:
                             "batch_size": fin["config"]["train"]["batch_size"],
                             "n_points": fin["config"]["model"]["n_points"],
                             "hours": training_wall_s(r / "log.csv", fin["config"]["train"]["batch_size"]) / 3600,
-                            "data": run_json.get("data"), "roll_deg": float(run_json.get("roll_deg", 0.0)),
+                            "data": folder_names(run_json.get("data")), "roll_deg": float(run_json.get("roll_deg", 0.0)),
                             "rotation_deg": run_json.get("rotation_deg")})  # None: the default
         recorded = json.loads((run / "run.json").read_text()).get("instances")
         stats = training_data_stats(data, instances=recorded[0] if recorded else None)
@@ -257,7 +264,7 @@ def main(argv=None) -> None:
     lines += [
         "",
         "## Held-out test metrics (NOCS protocol, GT masks)", "",
-        f"Test set: `{metrics['data']}` split {metrics['split']}, {metrics['n_images']} images, {sum(metrics['n_gt'].values())}"
+        f"Test set: `{Path(metrics['data']).name}` split {metrics['split']}, {metrics['n_images']} images, {sum(metrics['n_gt'].values())}"
         f" objects ({test.get('num_scenes')} scenes x {test.get('frames_per_scene')} frames, seed {test.get('seed')}),"
         f" unseen test-split instances; {metrics.get('label', '')}; "
         f"mean over {', '.join(metrics.get('classes', []))}.", "",

@@ -3,9 +3,8 @@
 Why. An instance's ``n_points`` are drawn at random from its mask's pixels with depth
 (:mod:`ssp_pose.infer`), and the pose head's answer moves with the draw: a mug's handle or a
 camera's lens is a few percent of the pixels, so whether a draw holds enough of them turns the
-estimate about y (measured, README: a draw lies a median 9.6° from its mug's medoid draw, 4.6° for
-cameras, about 2° for the other classes). Averaging a few draws takes that noise out (README, *Point
-resampling*: the shipped file's test 5°5cm 45.5 → 51.6 with 4 draws, 52.6 with 8). With
+estimate about y. Averaging a few draws takes that noise out (measured effects:
+``docs/RESULTS.md``, *Pose (network)*). With
 ``resamples=K`` the Predictor draws K point sets per instance (the first is the single draw's, so
 K = 1 is the plain prediction), runs all of them in one batched forward, and
 :func:`average_draws` combines them:
@@ -23,8 +22,7 @@ K = 1 is the plain prediction), runs all of them in one batched forward, and
    Draws with a non-finite rotation are left out, of the medoid's choice too (when every draw is
    non-finite, the first one's NaN passes through, as on the plain path).
 
-The inlier angle (15°) was set on the first try, not tuned; the robust mean and the plain mean of
-all draws scored alike (README).
+The inlier angle is :data:`INLIER_DEG` (15°), not tuned.
 """
 from __future__ import annotations
 

@@ -142,7 +142,7 @@ class SSPPose(nn.Module):
         the encoder runs on at most 6 clouds instead of B and the features are gathered back:
         the same function (batch norm's statistics over unique priors equal those over the
         batch whenever the categories are equally represented) at a fraction of the work.
-        Batches whose same-category priors differ are encoded sample by sample, as before."""
+        Batches whose same-category priors differ are encoded sample by sample."""
         cats, inverse = torch.unique(category, return_inverse=True)
         first = torch.full((cats.shape[0],), category.shape[0], dtype=torch.long, device=category.device)
         first = first.scatter_reduce(0, inverse, torch.arange(category.shape[0], device=category.device),

@@ -1,15 +1,14 @@
 """Rotation search for uncertain estimates: an inference option of ours, not the paper's.
 
 Why. The pose head fits objects standing upright and fails on toppled ones (a lying bottle or can:
-``scripts/pose_by_tilt.py``, 0 % within 10°5cm for the shipped model), answering with a direction
-near the table normal and a confidence ``conf_y`` near 0; the same points turned upright about their
-centroid get their axis within a few degrees and a confidence near 1 (README, *Where the errors
-are*). So where the first estimate is unsure, the points are turned so that a candidate direction
+``scripts/pose_by_tilt.py`` splits the two), answering with a direction near the table normal and
+a confidence ``conf_y`` near 0, while the same points turned upright about their centroid get their
+axis and a confidence near 1. So where the first estimate is unsure, the points are turned so that a candidate direction
 becomes the "up" the network expects, and the network itself says which turn it recognises.
 
 What runs, per instance of a searched category (:data:`SEARCHED_CATEGORIES`: all but the camera)
 whose first ``conf_y`` is below ``conf_below`` (the others keep the first estimate, so an upright
-scene costs one forward as before):
+scene costs one forward):
 
 1. *Search*: ``n_lines`` axis lines ``d_k`` spread over the sphere (the upper half of a Fibonacci
    lattice of twice as many directions, about 29° apart for 24); each turn ``Q_k`` (about the
@@ -36,12 +35,9 @@ scene costs one forward as before):
    (a hidden handle leaves both branches' turn about y free, and a disagreement of more than about
    150 degrees there made a half-turn look nearer than the right answer).
 
-Cameras are not searched: a camera is a box with a lens, no axis, and its confident turns were
-as often the box upside down or back to front; with the search the shipped file's camera 10°5cm fell
-on both splits (test 47.3 → 45.6, val 33.4 → 31.3; at 24 lines 44.2 and 31.3). Measured on
-the README's splits (the shipped file, GT masks): the README's *Rotation search* section. The
-defaults (0.5, 0.02) were set on the first splits tried and not tuned further; 24 lines score as the
-48 directions first tried did (within a few objects on both splits) at half the cost.
+Cameras are not searched: a camera is a box with a lens, no axis, and its confident turns are as
+often the box upside down or back to front (searching them lowered the camera's 10°5cm). Measured
+effects: ``docs/RESULTS.md``, *Pose (network)*. The defaults (:data:`CONF_BELOW`, 0.02) are not tuned.
 """
 from __future__ import annotations
 

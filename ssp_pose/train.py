@@ -241,21 +241,23 @@ class TrainOptions:
         return ["CAMERA"] + [self.real_source] * (len(self.data) - 1)
 
     def data_options(self) -> dict[str, Any]:
+        """What a resumed run must match. An option at its default is left out, so that the record
+        of a run that never set it equals that of a run started without it."""
         d = {k: getattr(self, k) for k in _DATA_OPTIONS}
         d["data"] = [str(Path(p).resolve()) for p in self.data]
-        if self._packs:  # absent without packs: older runs resume as before; a pack rewritten in place differs
+        if self._packs:  # a pack rewritten in place differs
             d["packs"] = self._packs
         d["ratio"] = list(self.ratio)
         d["prior"] = None if self.prior is None else str(Path(self.prior).resolve())
-        if self.init is not None:  # absent without --init: older runs resume as before
+        if self.init is not None:
             d["init"] = str(Path(self.init).resolve())
-        if self.roll_deg:  # absent when off: older runs resume as before
+        if self.roll_deg:
             d["roll_deg"] = float(self.roll_deg)
-        if self.rotation_deg != DEFAULT_ROTATION_DEG:  # absent at the default: older runs resume as before
+        if self.rotation_deg != DEFAULT_ROTATION_DEG:
             d["rotation_deg"] = float(self.rotation_deg)
-        if self.topple_weight != 1:  # absent when off: older runs resume as before
+        if self.topple_weight != 1:
             d["topple_weight"], d["topple_deg"] = float(self.topple_weight), float(self.topple_deg)
-        if self.ema:  # absent when off: older runs resume as before
+        if self.ema:
             d["ema"] = float(self.ema)
         return d
 

@@ -1,4 +1,4 @@
-"""bench/train_speed.py prints the training-step ratio to the code before issue 10 by default: the
+"""bench/train_speed.py prints the training-step ratio to the default baseline commit: the
 baseline tree is exported from the clone's git history (or named as a folder or revision)."""
 import subprocess
 import sys
@@ -41,12 +41,12 @@ def test_baseline_argument_resolves_to_a_tree(tmp_path):
     assert bench.resolve_baseline(str(tree), tmp_path) == (tree.resolve(), str(tree))
 
 
-@pytest.mark.skipif(not _has_revision(_bench().PRE_ISSUE_COMMIT),
-                    reason="the commit before issue 10 is not in this clone (shallow, or no git)")
+@pytest.mark.skipif(not _has_revision(_bench().BASELINE_COMMIT),
+                    reason="the baseline commit is not in this clone (shallow, or no git)")
 def test_default_run_prints_the_ratio_to_the_code_before_the_issue(tmp_path):
     bench = _bench()
     tree, name = bench.resolve_baseline(None, tmp_path)
-    assert bench.PRE_ISSUE_COMMIT[:7] in name
+    assert bench.BASELINE_COMMIT[:7] in name
     assert not (tree / "ssp_pose" / "ensemble.py").exists()  # the earlier code, not this tree's
     data = generate_frames(tmp_path, "train", scenes=1, frames=2, seed=0)
     out = subprocess.run([sys.executable, str(BENCH), "--config", str(REPO / "configs" / "tiny.yaml"),
@@ -54,7 +54,7 @@ def test_default_run_prints_the_ratio_to_the_code_before_the_issue(tmp_path):
                           "--device", "cpu", "--threads", "1"], capture_output=True, text=True, cwd=str(tmp_path))
     assert out.returncode == 0, out.stderr
     step = next(line for line in out.stdout.splitlines() if line.startswith("step  :"))
-    assert f"the code before issue 10 ({bench.PRE_ISSUE_COMMIT[:7]})" in step
+    assert f"the baseline commit ({bench.BASELINE_COMMIT[:7]})" in step
     ratio = float(step.split("):")[-1].split("x")[0])
     assert ratio > 0
 

@@ -471,7 +471,7 @@ def augment_geometry(rng, aug: AugmentConfig, points, nocs, model, R, t, scale, 
     dR = _rotation_matrix(rng, aug.rotation_deg)
     noise = np.clip(rng.normal(0.0, aug.jitter_std_m, size=points.shape),
                     -aug.jitter_clip_m, aug.jitter_clip_m)
-    if aug.roll_deg > 0:  # drawn after the others: with roll off, the draws are as before
+    if aug.roll_deg > 0:  # drawn after the others: with roll off, the other draws do not move
         roll = rng.random() < aug.prob
         angle = np.deg2rad(rng.uniform(-aug.roll_deg, aug.roll_deg))
         dRz = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
