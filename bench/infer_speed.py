@@ -104,7 +104,7 @@ def bench_pair(direct_cfg: Config, nocs_cfg: Config, batches, repeats: int, devi
         t_direct = seconds_per_call(lambda: direct.predict_points(pts_t, ids), reps, sync)
         t_umeyama = seconds_per_call(lambda: umeyama.predict_points(pts_t, ids), reps, sync)
         batch = {"points": pts_t, "category": torch.as_tensor(ids - 1, device=dev),
-                 "prior": umeyama._prior[torch.as_tensor(ids - 1, device=dev)]}
+                 "prior": umeyama.prior[torch.as_tensor(ids - 1, device=dev)]}
 
         def nocs_net():
             with torch.inference_mode():

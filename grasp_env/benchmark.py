@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import io
 import multiprocessing
 import re
 import time
@@ -26,7 +25,7 @@ import numpy as np
 
 from grasp_env.env import FAILURE_REASONS
 from grasp_env.policies import MASK_SOURCES, gt_target_and_obstacles, make_policy
-from simdata.utils.atomic import atomic_write_bytes
+from simdata.utils.atomic import atomic_savefig, atomic_write_bytes
 
 SWEEP_ROT_DEG = (0.0, 10.0, 20.0, 40.0)
 SWEEP_TRANS_CM = (0.0, 1.0, 2.0, 4.0)
@@ -325,12 +324,6 @@ def run_sweep(cfg: RolloutConfig, log=print) -> tuple[dict, list[dict]]:
 
 # ---- output -----------------------------------------------------------------------------------
 
-def atomic_savefig(fig, path: Path) -> None:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def plot_success(summary: dict, path: Path, title: str) -> None:
     """Bar chart of success per category and overall, with the 95 % intervals."""
     import matplotlib
@@ -348,7 +341,7 @@ def plot_success(summary: dict, path: Path, title: str) -> None:
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("grasp success (95 % Wilson CI)")
     ax.set_title(title)
-    atomic_savefig(fig, path)
+    atomic_savefig(path, fig, bbox_inches="tight")
     plt.close(fig)
 
 
@@ -377,7 +370,7 @@ def plot_sweep(sweep: dict, path: Path, title: str) -> None:
     axes[0].set_ylabel("grasp success")
     axes[1].legend(fontsize=7, loc="lower left")
     fig.suptitle(title)
-    atomic_savefig(fig, path)
+    atomic_savefig(path, fig, bbox_inches="tight")
     plt.close(fig)
 
 

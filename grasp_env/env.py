@@ -170,8 +170,7 @@ class CategoryGraspEnv(gym.Env):
         if control_mode not in CONTROL_MODES:
             raise ValueError(f"control_mode must be one of {CONTROL_MODES}, got {control_mode!r}")
         for name, v in (("max_attempts", max_attempts), ("max_episode_steps", max_episode_steps)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+            check_integer(v, name, lo=1)
         # validates each parameter (positive, lift >= success height) with a message naming it
         self.execution = ExecutionParams(pregrasp_offset_m=pregrasp_offset_m, lift_height_m=lift_height_m,
                                          success_height_m=success_height_m, hold_time_s=hold_time_s,

@@ -42,13 +42,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from simdata import categories, nocs_io
+from simdata import nocs_io
 from simdata.utils.cli import OneLineParser, fail
 from simdata.utils.outputs import prepare_output_dir, write_files
 
 METRIC_KEYS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
 MASK_MODES = ("gt", "perturbed")
-DETECTION_KEYS = ("masks", "class_ids", "scores", "rois")
 
 
 # --------------------------------------------------------------------------------------------
@@ -93,37 +92,6 @@ def find_detection_file(masks_arg: Path, entry: str, n_frames: int) -> Path:
     return found[0]
 
 
-def read_detections(path: Path, shape: tuple[int, int]) -> dict:
-    """Read and check one SPD / DualPoseNet Mask R-CNN pickle: masks (K, H, W) bool, class_ids
-    (K,), scores (K,), rois (K, 4)."""
-    det = nocs_io.read_pickle(path)
-    if not isinstance(det, dict):
-        raise ValueError(f"{path}: expected a dict of detections, got {type(det).__name__}")
-    missing = [k for k in DETECTION_KEYS if k not in det]
-    if missing:
-        raise ValueError(f"{path}: detection file lacks keys {missing} (expected {list(DETECTION_KEYS)})")
-    ids = np.asarray(det["class_ids"]).reshape(-1)
-    k = len(ids)
-    masks = np.asarray(det["masks"])
-    if masks.size == 0:
-        masks = np.zeros(shape + (0,), dtype=bool)
-    if masks.shape != shape + (k,):
-        raise ValueError(f"{path}: 'masks' must be (H, W, K) = {shape + (k,)}, got {masks.shape}")
-    if masks.dtype != bool:
-        if not np.isin(masks, (0, 1)).all():
-            raise ValueError(f"{path}: 'masks' must be bool or 0/1, got {masks.dtype} values")
-        masks = masks.astype(bool)
-    scores = np.asarray(det["scores"], dtype=np.float64).reshape(-1)
-    rois = np.asarray(det["rois"], dtype=np.int64).reshape(-1, 4) if k else np.zeros((0, 4), np.int64)
-    if scores.shape != (k,) or rois.shape != (k, 4):
-        raise ValueError(f"{path}: {k} class_ids but scores {scores.shape} and rois {rois.shape}")
-    bad = sorted(set(ids.tolist()) - set(categories.BY_ID))
-    if bad:
-        raise ValueError(f"{path}: class ids {bad} are not object classes 1..{categories.NUM_CATEGORIES}")
-    return {"masks": np.ascontiguousarray(np.moveaxis(masks, -1, 0)), "class_ids": ids.astype(np.int64),
-            "scores": scores, "rois": rois}
-
-
 def frame_masks(mode: str, masks_arg: Path | None, entry: str, n_frames: int, mask_img: np.ndarray,
                 label: dict, seed: int, frame_index: int):
     """Masks (K, H, W), class ids (K,), scores (K,), rois (K, 4) or None, for one frame."""
@@ -136,6 +104,7 @@ def frame_masks(mode: str, masks_arg: Path | None, entry: str, n_frames: int, ma
                               for m, i in zip(masks, ids)]) if ids else masks
         n = len(ids)
         return masks, np.asarray(label["class_ids"], np.int64).reshape(n), np.ones(n), None
+    from ssp_pose.results_io import read_detections
     path = find_detection_file(masks_arg, entry, n_frames)
     det = read_detections(path, mask_img.shape)
     return det["masks"], det["class_ids"], det["scores"], det["rois"]
@@ -156,7 +125,7 @@ def read_color(path: Path) -> np.ndarray:
 
 def check_result(result: dict, where: str) -> None:
     """Validate a result dict with the evaluator's own reader (shapes, finite, non-zero boxes)."""
-    from ssp_pose.evaluate import normalise_result
+    from ssp_pose.results_io import normalise_result
     normalise_result(result, where)
 
 
@@ -294,7 +263,7 @@ def run_checkpoint(args) -> dict:
 
 
 def run_results(args) -> dict:
-    from ssp_pose.evaluate import load_results
+    from ssp_pose.results_io import load_results
     results = load_results([Path(p) for p in args.results])
     all_ones = all(np.all(r["pred_scores"] == 1) for r in results)
     label = "GT masks" if all_ones else "detections"

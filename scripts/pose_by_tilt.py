@@ -26,7 +26,9 @@ import numpy as np
 from simdata import categories
 from simdata.utils.atomic import atomic_write_json
 from simdata.utils.outputs import check_output_file
-from ssp_pose.evaluate import SUPPORT_MIN_OBJECTS, TOPPLED_DEG, load_results, rotation_translation_error, support_tilts
+from ssp_pose.evaluate import rotation_translation_error
+from ssp_pose.tilt import SUPPORT_MIN_OBJECTS, TOPPLED_DEG, support_tilts
+from ssp_pose.results_io import load_results
 
 
 def _unit_rotation(rt: np.ndarray) -> np.ndarray:

@@ -313,7 +313,7 @@ def _label_overlay(img: np.ndarray, K: np.ndarray, records: list[dict]) -> None:
 
 def build_outputs(rgb, K, preds: list[dict], ids: list[int], sources: list[str], meta: dict) -> dict:
     """The bytes of poses.json, overlay.png and poses.pkl (nothing written yet)."""
-    from ssp_pose.evaluate import normalise_result
+    from ssp_pose.results_io import normalise_result
     from ssp_pose.infer import predictions_to_nocs
     from ssp_pose.plots import draw_pose_overlay
 

@@ -63,7 +63,7 @@ def refit(checkpoint: Path, data: Path, out: Path, frames: int | None = None, sa
 
     from ssp_pose.data.dataset import AugmentConfig, PoseDataset
     from simdata.prior import load_prior, subsample_prior
-    from ssp_pose.evaluate import TOPPLED_DEG, frame_tilts
+    from ssp_pose.tilt import TOPPLED_DEG, frame_tilts
     from ssp_pose.heads import PoseHead
     from ssp_pose.losses import r_y_terms
     from ssp_pose.model import SSPPose

@@ -25,7 +25,7 @@ import argparse
 import sys
 
 from simdata.utils.cli import OneLineParser, fail
-from ssp_pose.evaluate import TOPPLED_DEG
+from ssp_pose.tilt import TOPPLED_DEG
 from ssp_pose.train import DEFAULT_ROTATION_DEG, TrainOptions, load_config, parse_ratio, train
 
 

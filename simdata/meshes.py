@@ -47,6 +47,7 @@ import trimesh
 
 from simdata import categories, shapes
 from simdata.shapes import Built, ShapeInstance
+from simdata.utils.checks import check_integer
 
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".stl")
 #: Files besides meshes and sidecars that may sit in a category folder (materials, textures).
@@ -150,9 +151,10 @@ def read_sidecar(mesh_path: str | os.PathLike) -> dict[str, Any]:
             raise ValueError(f"{path}: 'scale_m' must be a box diagonal in metres within [0.001, 10], got {v!r}")
     if "handle_faces" in data:
         v = data["handle_faces"]
-        if not isinstance(v, list) or not v or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0
-                                                        for i in v):
+        if not isinstance(v, list) or not v:
             raise ValueError(f"{path}: 'handle_faces' must be a non-empty list of face indices, got {v!r}")
+        for i in v:
+            check_integer(i, f"{path}: 'handle_faces' entry", lo=0)
     return data
 
 

@@ -53,6 +53,7 @@ from simdata import categories
 # atomic_write_bytes is simdata.utils.atomic's, re-exported here for compatibility.
 from simdata.utils.atomic import TMP_SUFFIX, atomic_write_bytes, write_temp  # noqa: F401
 from simdata.utils import pickles
+from simdata.utils.checks import check_integer
 
 PathLike = str | os.PathLike
 
@@ -438,11 +439,8 @@ def frame_prefix(scene_dir: PathLike, frame_index: int) -> Path:
 
 
 def _check_frame_index(frame_index: int) -> int:
-    if isinstance(frame_index, bool) or not isinstance(frame_index, (int, np.integer)) \
-            or not 0 <= frame_index < FRAMES_PER_SCENE:
-        raise ValueError(f"frame_index must be an int in 0..{FRAMES_PER_SCENE - 1} (the NOCS "
-                         f"loader reads {FRAMES_PER_SCENE} frames a scene), got {frame_index!r}")
-    return int(frame_index)
+    # the NOCS loader reads FRAMES_PER_SCENE frames a scene
+    return check_integer(frame_index, "frame_index", 0, FRAMES_PER_SCENE - 1)
 
 
 def _check_record(rec: FrameRecord, where: str) -> list[MetaLine]:

@@ -65,6 +65,7 @@ from simdata.camera import (  # noqa: E402
 )
 from simdata.scene import Background, Light, Scene, SupportSurface  # noqa: E402
 from simdata.shapes import ShapeInstance  # noqa: E402
+from simdata.utils.checks import check_integer
 
 #: Handle visibility threshold: a mug's handle counts as visible when at least
 #: ``HANDLE_MIN_PIXELS`` (at 640 x 480, scaled with the image area) handle pixels are visible and
@@ -382,8 +383,7 @@ class Renderer:
         antialias: str | bool = "edge",
     ):
         for name, v in (("width", width), ("height", height)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 8 <= v <= 8192:
-                raise ValueError(f"{name} must be an integer in [8, 8192], got {v!r}")
+            check_integer(v, name, 8, 8192)
         if not 0 < znear < zfar:
             raise ValueError(f"need 0 < znear < zfar, got znear={znear!r}, zfar={zfar!r}")
         self.width, self.height = int(width), int(height)

@@ -40,7 +40,7 @@ from scipy.spatial.transform import Rotation
 
 from simdata import categories
 from simdata.utils.config import bounded, check_bounds, from_dict
-from simdata.utils.checks import check_bool
+from simdata.utils.checks import check_bool, check_integer
 from simdata import shapes as shapes_mod
 from simdata.camera import check_intrinsics
 # The physics names are re-exported: scene.py held them before simdata.physics existed.
@@ -696,8 +696,7 @@ def sample_camera_poses(
     radius ``lookat_jitter_m``; azimuth is uniform, elevation within ``elevation_deg`` above the
     table plane, distance within ``camera_distance_m``, roll within +-``roll_deg``.
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
+    check_integer(n, "n", lo=1)
     config = SceneConfig() if config is None else config
     lo, hi = scene.objects_bounds()
     centre = (lo + hi) / 2

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from simdata.utils.checks import check_integer
 from ssp_pose.geometry import CATEGORY_IS_ROTATIONAL, rotation_onto
 
 #: Draws farther than this from the medoid (degrees) are left out of the average.
@@ -69,8 +70,7 @@ def average_draws(out: dict[str, np.ndarray], class_ids, k: int,
         k: draws per instance (>= 1); inlier_deg: the inlier angle.
     Returns: the same keys, ``B`` rows.
     """
-    if isinstance(k, bool) or not isinstance(k, int) or k < 1:
-        raise ValueError(f"k: expected a positive integer, got {k!r}")
+    check_integer(k, "k", lo=1)
     ids = np.asarray(class_ids).reshape(-1).astype(np.int64)
     b = ids.shape[0]
     for key, value in out.items():

@@ -56,20 +56,12 @@ Where we deviate (deliberately, and labelled):
 * Inputs with non-finite RTs or scales, or RTs whose last row is not [0, 0, 0, 1], are rejected
   (the published code prints and calls ``exit()`` for the latter).
 
-Result pickles of NOCS (``results_*.pkl``: the same keys plus ``image_id``, ``image_path``), SPD
-and DualPoseNet (the NOCS keys, ``pred_masks`` popped) all use this same convention: scale folded
-into RT, NOCS-unit sizes (NOCS: ``bbox_scales = 2 max|coord - 0.5|`` and ``diag(scales)/1000 @ R``;
-DualPoseNet: ``size / ||size||`` and ``s R``), so :func:`load_results` only coerces types and
-shapes. One real difference cannot be normalised: SPD (and our labels) re-centre mugs on the body
-axis (``mug_meta.pkl``), NOCS's own ground truth is box-centred, so mug numbers from NOCS pickles
-and from SPD-style pickles are not comparable. Missing ``gt_handle_visibility`` defaults to all
-visible, as all three evaluators do (with a warning here).
+Result files (reading, checking and writing the per-image pickles of ours, NOCS, SPD and
+DualPoseNet) are :mod:`ssp_pose.results_io`.
 """
 from __future__ import annotations
 
 import math
-import os
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -77,9 +69,9 @@ from typing import Sequence
 import numpy as np
 
 from simdata import categories
-from simdata.utils import pickles
-from simdata.utils.atomic import atomic_write_bytes, atomic_write_json
+from simdata.utils.atomic import atomic_write_json
 from simdata.utils.checks import check_array, check_choice
+from ssp_pose.results_io import normalise_result
 
 #: Evaluated categories, row order of the AP arrays (row k = class id k + 1; row 6 = mean).
 CLASS_NAMES: tuple[str, ...] = categories.NAMES
@@ -108,11 +100,6 @@ SUMMARY_METRICS: dict[str, tuple] = {
     "10deg5cm": ("pose", 10, 5),
     "10deg10cm": ("pose", 10, 10),
 }
-
-_REQUIRED_KEYS = ("gt_class_ids", "gt_RTs", "gt_scales", "pred_class_ids", "pred_bboxes",
-                  "pred_RTs", "pred_scales", "pred_scores")
-_EXTRA_KEYS = ("image_path", "image_id")
-
 
 # --------------------------------------------------------------------------------------------
 # Boxes and single-pair errors
@@ -208,39 +195,6 @@ def _symmetric_box_iou(RT1, RT2, scales1, scales2, symmetric: bool, mode: str) -
 def _check_last_row(rt: np.ndarray, name: str) -> None:
     if not np.allclose(rt[3], (0.0, 0.0, 0.0, 1.0), rtol=0, atol=1e-6):
         raise ValueError(f"{name}: last row must be [0, 0, 0, 1], got {rt[3].tolist()}")
-
-
-def support_tilts(ups: np.ndarray) -> np.ndarray:
-    """Degrees between each of one frame's (n, 3) unit object up axes (ground-truth NOCS y) and the
-    frame's support normal, estimated as their normalised median (most objects stand upright; use
-    it on frames with several objects). Returns (n,), the arccos clipped to [-1, 1]."""
-    ups = np.asarray(ups, dtype=np.float64)
-    normal = np.median(ups, axis=0)
-    normal /= np.linalg.norm(normal)
-    return np.degrees(np.arccos(np.clip(ups @ normal, -1.0, 1.0)))
-
-
-#: Degrees of tilt from the support normal above which an object counts as toppled (the default of
-#: ``scripts/pose_by_tilt.py``, ``scripts/refit_axis_head.py`` and ``train.py --topple-deg``).
-TOPPLED_DEG = 20.0
-#: The fewest objects of a frame whose median up axis is taken as its support normal (the default of
-#: :func:`frame_tilts`, ``ssp_pose.train.topple_weights`` and ``pose_by_tilt.py --min-objects``).
-SUPPORT_MIN_OBJECTS = 3
-
-
-def frame_tilts(frames: np.ndarray, ups: np.ndarray, min_objects: int = SUPPORT_MIN_OBJECTS) -> np.ndarray:
-    """:func:`support_tilts` of many frames' objects at once: (n,) degrees for the (n,) frame
-    indices and (n, 3) unit up axes; NaN for the objects of a frame with fewer than
-    ``min_objects`` objects (too few for the median to find the support; NaN compares False
-    with any threshold)."""
-    frames, ups = np.asarray(frames), np.asarray(ups, dtype=np.float64)
-    out = np.full(len(frames), np.nan)
-    order = np.argsort(frames, kind="stable")
-    starts = np.flatnonzero(np.r_[True, np.diff(frames[order]) != 0])
-    for members in np.split(order, starts[1:]):
-        if members.size >= min_objects:
-            out[members] = support_tilts(ups[members])
-    return out
 
 
 def rotation_translation_error(RT1, RT2, class_name, handle_visible=True,
@@ -566,7 +520,7 @@ def evaluate(results: Sequence[dict], iou_mode: str = "nocs", nan_error: str = "
              clip_arccos: bool = False) -> Metrics:
     """NOCS-protocol 3D-IoU and degree/cm APs of a list of per-image result dicts.
 
-    ``results``: interchange dicts (see the module docstring; :func:`load_results` reads them).
+    ``results``: interchange dicts (see the module docstring; :func:`ssp_pose.results_io.load_results` reads them).
     ``iou_mode``: ``"nocs"`` (published, default) or ``"per_axis"``. ``nan_error``: ``"pass"``
     (published, default) or ``"fail"``. ``clip_arccos``: False as NOCS, True as SPD.
     """
@@ -636,130 +590,8 @@ def evaluate(results: Sequence[dict], iou_mode: str = "nocs", nan_error: str = "
 
 
 # --------------------------------------------------------------------------------------------
-# Result pickles and metrics JSON
+# Metrics JSON
 # --------------------------------------------------------------------------------------------
-
-def _array(r: dict, key: str, shape_tail: tuple, dtype, source: str) -> np.ndarray:
-    value = r[key]
-    if value is None:
-        raise ValueError(f"{source}: {key} is None (NOCS writes None when its alignment failed)")
-    try:
-        arr = np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{source}: {key} cannot be read as a {np.dtype(dtype).name} array ({e})") from None
-    if arr.size == 0:
-        arr = arr.reshape((0,) + shape_tail)
-    if arr.ndim != 1 + len(shape_tail) or arr.shape[1:] != shape_tail:
-        expected = "(N" + "".join(f", {d}" for d in shape_tail) + ")"
-        raise ValueError(f"{source}: {key} must have shape {expected}, got {arr.shape}")
-    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
-        raise ValueError(f"{source}: {key} contains non-finite values")
-    return arr
-
-
-def normalise_result(r, source: str) -> dict:
-    """Validate one interchange dict and return it with canonical numpy types and shapes."""
-    if not isinstance(r, dict):
-        raise ValueError(f"{source}: expected a dict of result arrays, got {type(r).__name__}")
-    missing = [k for k in _REQUIRED_KEYS if k not in r]
-    if missing:
-        raise ValueError(f"{source}: missing keys {missing}")
-    out = {
-        "gt_class_ids": _array(r, "gt_class_ids", (), np.int64, source),
-        "gt_RTs": _array(r, "gt_RTs", (4, 4), np.float64, source),
-        "gt_scales": _array(r, "gt_scales", (3,), np.float64, source),
-        "pred_class_ids": _array(r, "pred_class_ids", (), np.int64, source),
-        "pred_bboxes": _array(r, "pred_bboxes", (4,), np.float64, source),
-        "pred_RTs": _array(r, "pred_RTs", (4, 4), np.float64, source),
-        "pred_scales": _array(r, "pred_scales", (3,), np.float64, source),
-        "pred_scores": _array(r, "pred_scores", (), np.float64, source),
-    }
-    hv_key = "gt_handle_visibility" if "gt_handle_visibility" in r else (
-        "handle_visibility" if "handle_visibility" in r else None)
-    if hv_key is None:
-        warnings.warn(f"{source}: no gt_handle_visibility; assuming every handle visible "
-                      "(as the NOCS, SPD and DualPoseNet evaluators do)", stacklevel=3)
-        out["gt_handle_visibility"] = np.ones(len(out["gt_class_ids"]), dtype=np.int64)
-    else:
-        out["gt_handle_visibility"] = _array(r, hv_key, (), np.int64, source)
-    if "gt_bboxes" in r and r["gt_bboxes"] is not None:
-        out["gt_bboxes"] = _array(r, "gt_bboxes", (4,), np.float64, source)
-    n_gt, n_pred = len(out["gt_class_ids"]), len(out["pred_class_ids"])
-    for key in ("gt_RTs", "gt_scales", "gt_handle_visibility") + (("gt_bboxes",) if "gt_bboxes" in out else ()):
-        if len(out[key]) != n_gt:
-            raise ValueError(f"{source}: {key} has {len(out[key])} rows, gt_class_ids has {n_gt}")
-    for key in ("pred_bboxes", "pred_RTs", "pred_scales", "pred_scores"):
-        if len(out[key]) != n_pred:
-            raise ValueError(f"{source}: {key} has {len(out[key])} rows, pred_class_ids has {n_pred}")
-    for key in ("gt_class_ids", "pred_class_ids"):
-        bad = sorted(set(out[key].tolist()) - set(range(NUM_CLASSES + 1)))
-        if bad:
-            raise ValueError(f"{source}: {key} has ids {bad} outside 0..{NUM_CLASSES}")
-    zero_rows = np.flatnonzero(np.all(out["pred_bboxes"] == 0, axis=1))
-    if len(zero_rows):
-        raise ValueError(f"{source}: pred_bboxes rows {zero_rows.tolist()} are all zeros (the NOCS "
-                         "code's trim_zeros asserts on them); give each prediction its 2D box")
-    for key in ("gt_RTs", "pred_RTs"):
-        bad = np.flatnonzero(~np.all(np.abs(out[key][:, 3] - (0, 0, 0, 1)) <= 1e-6, axis=1))
-        if len(bad):
-            raise ValueError(f"{source}: {key} rows {bad.tolist()} do not end in [0, 0, 0, 1]")
-    for key in _EXTRA_KEYS:
-        if key in r:
-            out[key] = r[key]
-    return out
-
-
-def save_result(path, result: dict) -> Path:
-    """Validate one per-image result dict and pickle it atomically to ``path``.
-
-    Name files ``results_<anything>.pkl`` so :func:`load_results` finds them in a folder (the NOCS,
-    SPD and DualPoseNet naming). Raises ValueError on a malformed dict."""
-    clean = normalise_result(result, str(path))
-    from simdata.nocs_io import dumps_pickle  # protocol 3, numpy.core names: NumPy 1.x loaders read it
-
-    return atomic_write_bytes(path, dumps_pickle(clean))
-
-
-def _result_files(folder_or_files) -> list[Path]:
-    items = [folder_or_files] if isinstance(folder_or_files, (str, os.PathLike)) else list(folder_or_files)
-    if not items:
-        raise ValueError("folder_or_files: nothing given")
-    files: list[Path] = []
-    for item in items:
-        p = Path(item)
-        if p.is_dir():
-            found = sorted(p.glob("results_*.pkl"))
-            if not found:
-                raise ValueError(f"{p}: folder holds no results_*.pkl files")
-            files += found
-        elif p.is_file():
-            files.append(p)
-        else:
-            raise ValueError(f"{p}: no such result file or folder")
-    return files
-
-
-def load_results(folder_or_files) -> list[dict]:
-    """Read per-image result pickles (ours, NOCS's, SPD's, DualPoseNet's) into interchange dicts.
-
-    ``folder_or_files``: a folder (all its ``results_*.pkl``, sorted), a file, or a list of
-    either. A pickle holds one dict or a list of dicts (both occur publicly). Every dict is
-    validated and coerced (see the module docstring); a missing, unreadable or malformed file
-    raises ValueError naming the file. Files are read with the restricted unpickler of
-    :mod:`simdata.utils.pickles` (NumPy arrays and builtin containers only): a pickle that names
-    any other global, one that could run code, is refused with an error naming the file.
-    """
-    out: list[dict] = []
-    for path in _result_files(folder_or_files):
-        obj = pickles.load(path)
-        if isinstance(obj, dict):
-            out.append(normalise_result(obj, str(path)))
-        elif isinstance(obj, list):
-            out += [normalise_result(r, f"{path}[{k}]") for k, r in enumerate(obj)]
-        else:
-            raise ValueError(f"{path}: expected a dict or a list of dicts, got {type(obj).__name__}")
-    return out
-
 
 def _nan_to_none(x):
     if isinstance(x, list):

@@ -53,6 +53,7 @@ import torch
 
 from simdata import categories
 from simdata.camera import backproject_pixels, check_intrinsics, observed_pixels, sample_points
+from simdata.utils.checks import check_integer
 from ssp_pose.config import Config
 from ssp_pose.ensemble import average_draws
 from ssp_pose.model import SSPPose
@@ -246,19 +247,13 @@ class Predictor:
         if rotation_search and not config.model.direct:
             raise ValueError("rotation_search: needs the pose head (model.direct: true); this "
                              "configuration solves poses from NOCS")
-        if isinstance(resamples, bool) or not isinstance(resamples, int) or resamples < 1:
-            raise ValueError(f"resamples: expected a positive integer, got {resamples!r}")
-        if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 1:
-            raise ValueError(f"min_points: expected a positive integer, got {min_points!r}")
+        check_integer(resamples, "resamples", lo=1)
+        check_integer(min_points, "min_points", lo=1)
         least = max(2 * config.model.pool_rate ** 2, config.model.neighbor_num + 1)
-        if n_points is not None and (isinstance(n_points, bool) or not isinstance(n_points, int)
-                                     or n_points < least):
-            raise ValueError(f"n_points: expected an integer >= {least} (two poolings by "
-                             f"{config.model.pool_rate}) or None, got {n_points!r}")
+        if n_points is not None:  # two poolings by pool_rate, and a full neighbourhood
+            check_integer(n_points, "n_points", lo=least)
         if num_threads is not None:
-            if isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1:
-                raise ValueError(f"num_threads: expected a positive integer, got {num_threads!r}")
-            torch.set_num_threads(num_threads)
+            torch.set_num_threads(check_integer(num_threads, "num_threads", lo=1))
         self.config = config
         self.device = check_device(device)
         self.model = model.to(self.device).eval()
@@ -283,6 +278,12 @@ class Predictor:
                 raise ValueError(f"prior: expected shape ({categories.NUM_CATEGORIES}, {m}, 3) "
                                  f"(model.n_prior_points), got {prior.shape}")
             self._prior = torch.as_tensor(prior, device=self.device)
+
+    @property
+    def prior(self) -> torch.Tensor | None:
+        """The (6, P, 3) category priors the network reads, on the predictor's device; None on the
+        direct path without the rotation search, which reads none."""
+        return self._prior
 
     # ------------------------------------------------------------------------------ building
     @classmethod

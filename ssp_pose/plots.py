@@ -22,7 +22,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from simdata.utils.atomic import atomic_save
+from simdata.utils.atomic import atomic_savefig
 from simdata.utils.checks import check_array, check_shape
 from ssp_pose.evaluate import CLASS_NAMES, MEAN_ROW, Metrics, get_3d_bbox, transform_coordinates_3d
 
@@ -73,7 +73,7 @@ def plot_precision_curves(metrics: Metrics, path, title: str | None = None, dpi:
     suffix = f" [{metrics.iou_mode} IoU]"
     fig.suptitle((title or "NOCS-protocol AP") + suffix, fontsize=11)
     fig.tight_layout()
-    return atomic_save(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
+    return atomic_savefig(path, fig, dpi=dpi)
 
 
 def project_points(points_cam: np.ndarray, K: np.ndarray) -> np.ndarray:

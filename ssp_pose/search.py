@@ -47,6 +47,7 @@ import torch
 import torch.nn.functional as F
 
 from simdata import categories
+from simdata.utils.checks import check_integer
 from ssp_pose.geometry import CATEGORY_IS_ROTATIONAL, rotation_onto
 
 #: First-pass ``conf_y`` below which an instance is searched.
@@ -69,16 +70,14 @@ _HALF_TURN_Z = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))
 def search_lines(n: int) -> torch.Tensor:
     """(n, 3) unit vectors, one per axis line, spread evenly: the z > 0 half of
     ``sphere_directions(2 n)`` (the lattice is symmetric in z, so exactly n)."""
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"n: expected a positive integer, got {n!r}")
+    check_integer(n, "n", lo=1)
     dirs = sphere_directions(2 * n)
     return dirs[dirs[:, 2] > 0]
 
 
 def sphere_directions(n: int) -> torch.Tensor:
     """(n, 3) unit vectors spread evenly over the sphere (Fibonacci lattice), deterministic."""
-    if isinstance(n, bool) or not isinstance(n, int) or n < 2:
-        raise ValueError(f"n: expected an integer >= 2, got {n!r}")
+    check_integer(n, "n", lo=2)
     i = torch.arange(n, dtype=torch.float64) + 0.5
     polar = torch.arccos(1 - 2 * i / n)
     azimuth = math.pi * (1 + 5 ** 0.5) * i

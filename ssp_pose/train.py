@@ -68,12 +68,14 @@ from ssp_pose.data.dataset import DEPTH_MODES, SOURCES, AugmentConfig, MixedSamp
 from ssp_pose.data.pack import PackDataset, is_pack, read_manifest
 from simdata.prior import load_prior, subsample_prior
 from simdata.utils.atomic import atomic_write_text
+from simdata.utils.checks import check_choice, check_integer
+from simdata.utils.config import bounded, check_bounds
 from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_diff, init_weights,
                                  load_resume, rng_state, set_rng_state)
 from ssp_pose.config import Config, load_config, parse_ratio
 from ssp_pose.engine import (EpochBatchSampler, build_ema, build_optimizer, epoch_loader,
                              learning_rate, to_device, train_step)
-from ssp_pose.evaluate import SUPPORT_MIN_OBJECTS, TOPPLED_DEG, frame_tilts
+from ssp_pose.tilt import SUPPORT_MIN_OBJECTS, TOPPLED_DEG, frame_tilts
 from ssp_pose.model import SSPPose
 from ssp_pose.train_log import CsvLog, RunningMean, plot_curves, tensorboard_writer
 
@@ -143,19 +145,19 @@ class TrainOptions:
     data: Sequence[str | os.PathLike]
     out: str | os.PathLike
     ratio: Sequence[int] | None = None
-    max_steps: int | None = None
+    max_steps: int | None = bounded(None, lo=1, integer=True, optional=True)
     resume: bool = False
     init: str | os.PathLike | None = None
-    num_workers: int | None = None
+    num_workers: int | None = bounded(None, lo=0, integer=True, optional=True)
     device: str = "auto"
-    log_every: int = 10
-    ckpt_every: int | None = None
+    log_every: int = bounded(10, lo=1, integer=True)
+    ckpt_every: int | None = bounded(None, lo=0, integer=True, optional=True)
     real_source: str = "Real"
     augment: bool = True
-    roll_deg: float = 0.0
-    rotation_deg: float = DEFAULT_ROTATION_DEG
-    topple_weight: float = 1.0
-    topple_deg: float = TOPPLED_DEG
+    roll_deg: float = bounded(0.0, lo=0.0, hi=180.0)
+    rotation_deg: float = bounded(DEFAULT_ROTATION_DEG, lo=0.0, hi=180.0)
+    topple_weight: float = bounded(1.0, lo=1.0)
+    topple_deg: float = bounded(TOPPLED_DEG, lo=0.0, hi=180.0, lo_open=True, hi_open=True)
     mask_mode: str = "gt"
     depth: str = "noisy"
     prior: str | os.PathLike | None = None
@@ -163,11 +165,12 @@ class TrainOptions:
     sync_bn: bool = False
     val_data: str | os.PathLike | None = None
     val_split: str = "val"
-    val_frames: int = 60
-    val_every: int | None = None
-    ema: float = 0.0
+    val_frames: int = bounded(60, lo=1, integer=True)
+    val_every: int | None = bounded(None, lo=1, integer=True, optional=True)
+    ema: float = bounded(0.0, lo=0.0, hi=1.0, hi_open=True)
 
     def __post_init__(self):
+        check_bounds(self, flags=True)
         if isinstance(self.data, (str, os.PathLike)):
             self.data = [self.data]
         self.data = [str(d) for d in self.data]
@@ -184,40 +187,16 @@ class TrainOptions:
         if self.ratio is None:
             self.ratio = DEFAULT_RATIO if len(self.data) == 2 else (1,)
         self.ratio = tuple(self.ratio)
-        if len(self.ratio) != len(self.data) or any(
-                isinstance(r, bool) or not isinstance(r, (int, np.integer)) or r < 1 for r in self.ratio):
+        if len(self.ratio) != len(self.data):
             raise ValueError(f"--ratio: expected {len(self.data)} positive integer(s), one per --data, "
                              f"got {self.ratio}")
-        self.ratio = tuple(int(r) for r in self.ratio)
-        for name in ("max_steps", "num_workers", "ckpt_every"):
-            v = getattr(self, name)
-            low = 1 if name == "max_steps" else 0
-            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low):
-                raise ValueError(f"--{name.replace('_', '-')}: expected an integer >= {low}, got {v!r}")
-        if isinstance(self.log_every, bool) or not isinstance(self.log_every, int) or self.log_every < 1:
-            raise ValueError(f"--log-every: expected a positive integer, got {self.log_every!r}")
-        if self.device not in ("auto", "cpu", "cuda"):
-            raise ValueError(f"--device: expected 'auto', 'cpu' or 'cuda', got {self.device!r}")
+        self.ratio = tuple(check_integer(r, "--ratio", lo=1) for r in self.ratio)
+        check_choice(self.device, "--device", ("auto", "cpu", "cuda"))
         if self.device == "cuda" and not torch.cuda.is_available():
             raise ValueError("--device cuda: no CUDA device is available")
-        if self.real_source not in SOURCES:
-            raise ValueError(f"--real-source: expected one of {SOURCES}, got {self.real_source!r}")
-        if isinstance(self.roll_deg, bool) or not isinstance(self.roll_deg, (int, float)) \
-                or not 0 <= self.roll_deg <= 180:
-            raise ValueError(f"--roll-deg: expected degrees in [0, 180], got {self.roll_deg!r}")
-        if isinstance(self.rotation_deg, bool) or not isinstance(self.rotation_deg, (int, float)) \
-                or not 0 <= self.rotation_deg <= 180:
-            raise ValueError(f"--rotation-deg: expected degrees in [0, 180], got {self.rotation_deg!r}")
-        if isinstance(self.topple_weight, bool) or not isinstance(self.topple_weight, (int, float)) \
-                or not 1 <= self.topple_weight < float("inf"):
-            raise ValueError(f"--topple-weight: expected a finite number >= 1, got {self.topple_weight!r}")
-        if isinstance(self.topple_deg, bool) or not isinstance(self.topple_deg, (int, float)) \
-                or not 0 < self.topple_deg < 180:
-            raise ValueError(f"--topple-deg: expected degrees in (0, 180), got {self.topple_deg!r}")
-        if self.mask_mode not in ("gt", "perturbed"):
-            raise ValueError(f"--mask-mode: expected 'gt' or 'perturbed', got {self.mask_mode!r}")
-        if self.depth not in DEPTH_MODES:
-            raise ValueError(f"--depth: expected one of {DEPTH_MODES}, got {self.depth!r}")
+        check_choice(self.real_source, "--real-source", SOURCES)
+        check_choice(self.mask_mode, "--mask-mode", ("gt", "perturbed"))
+        check_choice(self.depth, "--depth", DEPTH_MODES)
         if self.prior is not None:
             self.prior = str(self.prior)
             if not Path(self.prior).is_file():
@@ -227,14 +206,6 @@ class TrainOptions:
             self.val_data = str(self.val_data)
             if not (Path(self.val_data) / "CAMERA" / f"{self.val_split}_list.txt").is_file():
                 raise ValueError(f"--val-data {self.val_data}: no CAMERA/{self.val_split}_list.txt")
-        if isinstance(self.val_frames, bool) or not isinstance(self.val_frames, int) or self.val_frames < 1:
-            raise ValueError(f"--val-frames: expected a positive integer, got {self.val_frames!r}")
-        if self.val_every is not None and (isinstance(self.val_every, bool) or not isinstance(self.val_every, int)
-                                           or self.val_every < 1):
-            raise ValueError(f"--val-every: expected a positive integer, got {self.val_every!r}")
-        if isinstance(self.ema, bool) or not isinstance(self.ema, (int, float)) or not (
-                self.ema == 0 or 0 < self.ema < 1):
-            raise ValueError(f"--ema: expected 0 (off) or a decay in (0, 1), got {self.ema!r}")
 
     @property
     def sources(self) -> list[str]:
@@ -319,7 +290,7 @@ def topple_weights(dataset: PoseDataset | PackDataset, weight: float, tilt_deg: 
                    min_objects: int = SUPPORT_MIN_OBJECTS) -> np.ndarray:
     """(len(dataset),) draw weights: ``weight`` for an instance whose ground-truth up axis (NOCS y)
     is tilted more than ``tilt_deg`` from its frame's support normal
-    (:func:`ssp_pose.evaluate.frame_tilts`, against the median of the frame's up axes), 1 otherwise and
+    (:func:`ssp_pose.tilt.frame_tilts`, against the median of the frame's up axes), 1 otherwise and
     for every instance of a frame with fewer than ``min_objects`` instances (no reliable normal)."""
     tilts = frame_tilts(dataset.instances["frame"], dataset.instances["R"][:, :, 1], min_objects)
     return np.where(tilts > tilt_deg, float(weight), 1.0)

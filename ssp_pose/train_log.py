@@ -14,7 +14,7 @@ from pathlib import Path
 
 import torch
 
-from simdata.utils.atomic import atomic_save, atomic_write_text
+from simdata.utils.atomic import atomic_savefig, atomic_write_text
 
 
 class CsvLog:
@@ -129,6 +129,6 @@ def plot_curves(log_csv: Path, out_png: Path, title: str = "") -> Path | None:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    atomic_save(out_png, lambda f: fig.savefig(f, format="png", dpi=90))
+    atomic_savefig(out_png, fig, dpi=90)
     plt.close(fig)
     return out_png

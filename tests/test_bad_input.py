@@ -24,7 +24,7 @@ import torch
 from simdata import nocs_io
 from simdata.generate import GenerateConfig, run
 from ssp_pose.config import Config
-from ssp_pose.evaluate import load_results
+from ssp_pose.results_io import load_results
 from ssp_pose.infer import SHIPPED_CHECKPOINT, Predictor
 from ssp_pose.model import SSPPose
 from _scripts import load_script  # noqa: E402

@@ -16,7 +16,8 @@ import torch
 from simdata import nocs_io
 from simdata.generate import GenerateConfig, run
 from ssp_pose.config import Config
-from ssp_pose.evaluate import evaluate, load_results
+from ssp_pose.evaluate import evaluate
+from ssp_pose.results_io import load_results
 from ssp_pose.model import SSPPose
 from _scripts import load_script  # noqa: E402
 

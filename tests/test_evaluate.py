@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from ssp_pose import evaluate as ev
+from ssp_pose import results_io, tilt
 from ssp_pose.plots import draw_pose_overlay, plot_precision_curves
 
 ID = {name: k + 1 for k, name in enumerate(ev.CLASS_NAMES)}
@@ -427,7 +428,7 @@ def test_load_results_reads_nocs_style_pickles_and_lists(tmp_path):
     with open(tmp_path / "mAP_Acc.pkl", "wb") as f:  # SPD writes this beside the results
         pickle.dump({"iou_aps": np.zeros((8, 101))}, f)
     with pytest.warns(UserWarning, match="gt_handle_visibility"):
-        loaded = ev.load_results(tmp_path)
+        loaded = results_io.load_results(tmp_path)
     assert len(loaded) == 3
     assert loaded[0]["image_path"] == "data/real/test/scene_1/0000" and "pred_masks" not in loaded[0]
     np.testing.assert_array_equal(loaded[0]["gt_handle_visibility"], [1, 1, 1])
@@ -439,15 +440,15 @@ def test_load_results_reads_nocs_style_pickles_and_lists(tmp_path):
 def test_save_result_round_trip_and_atomicity(tmp_path):
     r = result([3], [make_rt()], [SIZE], [3], [make_rt()], [SIZE], [0.5])
     r["image_path"] = "scene/0001"
-    path = ev.save_result(tmp_path / "out" / "results_0001.pkl", r)
-    (back,) = ev.load_results([path])
+    path = results_io.save_result(tmp_path / "out" / "results_0001.pkl", r)
+    (back,) = results_io.load_results([path])
     for key in ("gt_RTs", "pred_scales", "pred_scores"):
         np.testing.assert_array_equal(back[key], r[key])
     assert back["image_path"] == "scene/0001"
     assert sorted(os.listdir(tmp_path / "out")) == ["results_0001.pkl"]  # no temp file left
     bad = dict(r, pred_scores=np.array([0.5, 0.4]))
     with pytest.raises(ValueError, match="pred_scores has 2 rows"):
-        ev.save_result(tmp_path / "out" / "results_0002.pkl", bad)
+        results_io.save_result(tmp_path / "out" / "results_0002.pkl", bad)
     assert not (tmp_path / "out" / "results_0002.pkl").exists()
 
 
@@ -455,29 +456,29 @@ def test_corrupt_missing_and_malformed_result_files_name_the_file(tmp_path):
     garbage = tmp_path / "results_garbage.pkl"
     garbage.write_bytes(b"\x00not a pickle at all")
     with pytest.raises(ValueError, match="results_garbage.pkl"):
-        ev.load_results(garbage)
+        results_io.load_results(garbage)
     good = pickle.dumps(result([3], [make_rt()], [SIZE], [3], [make_rt()], [SIZE], [0.5]))
     truncated = tmp_path / "results_truncated.pkl"
     truncated.write_bytes(good[: len(good) // 2])
     with pytest.raises(ValueError, match="results_truncated.pkl"):
-        ev.load_results([truncated])
+        results_io.load_results([truncated])
     wrong = tmp_path / "results_wrong.pkl"
     wrong.write_bytes(pickle.dumps("a string"))
     with pytest.raises(ValueError, match="results_wrong.pkl.*str"):
-        ev.load_results(wrong)
+        results_io.load_results(wrong)
     no_key = tmp_path / "results_nokey.pkl"
     no_key.write_bytes(pickle.dumps({k: v for k, v in pickle.loads(good).items() if k != "pred_RTs"}))
     with pytest.raises(ValueError, match="results_nokey.pkl.*pred_RTs"):
-        ev.load_results(no_key)
+        results_io.load_results(no_key)
     none_rts = tmp_path / "results_none.pkl"
     none_rts.write_bytes(pickle.dumps(dict(pickle.loads(good), gt_RTs=None)))
     with pytest.raises(ValueError, match="results_none.pkl.*gt_RTs is None"):
-        ev.load_results(none_rts)
+        results_io.load_results(none_rts)
     with pytest.raises(ValueError, match="results_missing.pkl"):
-        ev.load_results(tmp_path / "results_missing.pkl")
+        results_io.load_results(tmp_path / "results_missing.pkl")
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match="empty.*no results_"):
-        ev.load_results(tmp_path / "empty")
+        results_io.load_results(tmp_path / "empty")
 
 
 def test_zero_pred_bboxes_and_bad_rows_are_rejected():
@@ -500,10 +501,10 @@ def test_frame_tilts_measure_each_frame_against_its_own_support():
     other = Rotation.from_euler("x", 40, degrees=True).apply(up)  # frame 1's camera looks down 40 deg
     frames = np.array([1, 0, 0, 1, 0, 1, 2, 2])
     ups = np.stack([other, up, up, other, side, side, up, side])
-    tilts = ev.frame_tilts(frames, ups)
+    tilts = tilt.frame_tilts(frames, ups)
     np.testing.assert_allclose(tilts[:6], [0, 0, 0, 0, 90, 90], atol=1e-6)
     assert np.isnan(tilts[6:]).all()  # two objects: no support estimate
-    assert ev.frame_tilts(np.zeros(0, int), np.zeros((0, 3))).shape == (0,)
+    assert tilt.frame_tilts(np.zeros(0, int), np.zeros((0, 3))).shape == (0,)
 
 
 # ---------------------------------------------------------------- plots

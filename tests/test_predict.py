@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ssp_pose.evaluate import load_results
+from ssp_pose.results_io import load_results
 from _scripts import load_script  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

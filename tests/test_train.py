@@ -390,14 +390,14 @@ def test_bad_input(data_root, tmp_path, capsys, straight_run):
     assert "depth" in err(*args, "--out", run, "--resume", "--depth", "mixed")  # a data option
     assert "roll_deg" in err(*args, "--out", run, "--resume", "--roll-deg", "90")  # so is the roll
     assert "rotation_deg" in err(*args, "--out", run, "--resume", "--rotation-deg", "45")  # and the turn
-    assert "--rotation-deg: expected degrees in [0, 180], got -5.0" in err(*base, "--data", data_root,
+    assert "--rotation-deg must be a number in [0.0, 180.0], got -5.0" in err(*base, "--data", data_root,
                                                                             "--rotation-deg", "-5")
-    assert "--roll-deg: expected degrees in [0, 180], got 200.0" in err(*base, "--data", data_root,
+    assert "--roll-deg must be a number in [0.0, 180.0], got 200.0" in err(*base, "--data", data_root,
                                                                          "--roll-deg", "200")
     assert "topple_weight" in err(*args, "--out", run, "--resume", "--topple-weight", "3")
-    assert "--topple-weight: expected a finite number >= 1, got 0.5" in err(*base, "--data", data_root,
+    assert "--topple-weight must be a number >= 1.0, got 0.5" in err(*base, "--data", data_root,
                                                                              "--topple-weight", "0.5")
-    assert "--topple-deg: expected degrees in (0, 180), got 0.0" in err(*base, "--data", data_root,
+    assert "--topple-deg must be a number in (0.0, 180.0), got 0.0" in err(*base, "--data", data_root,
                                                                          "--topple-deg", "0")
     assert not (tmp_path / "run").exists()  # nothing written on bad input
 

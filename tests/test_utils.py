@@ -3,6 +3,7 @@ the house rule that no module uses a ``_private`` name of another package."""
 from __future__ import annotations
 
 import ast
+import builtins
 import dataclasses
 import json
 import math
@@ -343,6 +344,191 @@ def test_no_module_uses_a_private_name_of_another_package():
     assert len(files) > 40
     found = [hit for p in files for hit in cross_package_private_uses(p)]
     assert not found, "private names used across a package line:\n" + "\n".join(found)
+
+
+# Where a name's value comes from, for the attribute scan below: this module (its own definitions,
+# literals, ``self``), a third-party library, another project module, or a value of unknown origin
+# (an unannotated parameter, a name bound elsewhere): the last two are another module's objects.
+OWN, THIRD, FOREIGN, UNKNOWN = "own", "third-party", "foreign", "unknown"
+_BUILTIN_NAMES = set(dir(builtins))
+_SELF_NAMES = {"self", "cls"}
+
+
+def _chain_root(node: ast.AST) -> ast.AST:
+    """The base of an expression such as ``a.b(c)[0].d``: here the Name ``a``."""
+    while isinstance(node, (ast.Attribute, ast.Subscript, ast.Call, ast.Starred, ast.Await)):
+        node = node.func if isinstance(node, ast.Call) else node.value
+    return node
+
+
+def _bound_names(target: ast.AST):
+    if isinstance(target, ast.Name):
+        yield target.id
+    elif isinstance(target, (ast.Tuple, ast.List)):
+        for e in target.elts:
+            yield from _bound_names(e)
+    elif isinstance(target, ast.Starred):
+        yield from _bound_names(target.value)
+
+
+def _bindings(node: ast.AST):
+    """(target, value) pairs a statement or expression node binds names with."""
+    if isinstance(node, ast.Assign):
+        return [(t, node.value) for t in node.targets]
+    if isinstance(node, (ast.AnnAssign, ast.AugAssign, ast.NamedExpr)) and node.value is not None:
+        return [(node.target, node.value)]
+    if isinstance(node, (ast.For, ast.AsyncFor, ast.comprehension)):
+        return [(node.target, node.iter)]
+    if isinstance(node, ast.withitem) and node.optional_vars is not None:
+        return [(node.optional_vars, node.context_expr)]
+    return []
+
+
+def private_attribute_reaches(path: Path, root: Path = ROOT) -> list[str]:
+    """``file:line expr`` for each ``obj._name`` of ``path`` where ``obj`` is another project
+    module's object: a name imported from another module of simdata / ssp_pose / grasp_env (the
+    modules of the file's own package included: a ``_name`` is its module's), or a value derived
+    from one (``model = SSPPose(cfg)``, ``env = make(...)``, ``u = env.unwrapped``, a parameter
+    annotated with such a class), or a parameter of unknown origin (``def soak(env): env._x``).
+    ``self._x`` and values of this module's own definitions, of literals and of third-party
+    libraries are not reported. Each chain is reported at its first private link
+    (``env.unwrapped._planner`` for ``env.unwrapped._planner._client``)."""
+    rel = path.relative_to(root)
+    module = ".".join(rel.with_suffix("").parts)
+    module = module[:-len(".__init__")] if module.endswith(".__init__") else module
+    tree = ast.parse(path.read_text(), str(path))
+    origin: dict[str, str] = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            project = node.module.split(".")[0] in PACKAGES
+            for alias in node.names:
+                full = f"{node.module}.{alias.name}"
+                own = node.module == module or full == module
+                origin[alias.asname or alias.name] = (OWN if own else FOREIGN) if project else THIRD
+        elif isinstance(node, ast.Import):
+            for alias in node.names:
+                project = alias.name.split(".")[0] in PACKAGES
+                name = alias.asname or alias.name.split(".")[0]
+                origin[name] = (OWN if alias.name == module else FOREIGN) if project else THIRD
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            origin[node.name] = OWN
+
+    def origin_of(expr: ast.AST, names: dict[str, str]) -> str:
+        base = _chain_root(expr)
+        if isinstance(base, ast.Name):
+            if base.id in _SELF_NAMES:
+                return OWN
+            if base.id in names:
+                return names[base.id]
+            return THIRD if base.id in _BUILTIN_NAMES else UNKNOWN
+        return OWN  # a literal, a comprehension, an operator expression of this module
+
+    found: list[str] = []
+
+    def scan(body: list[ast.AST], names: dict[str, str], args: ast.arguments | None = None) -> None:
+        names = dict(names)
+        if args is not None:
+            for a in args.posonlyargs + args.args + args.kwonlyargs + [args.vararg, args.kwarg]:
+                if a is None or a.arg in _SELF_NAMES:
+                    continue
+                names[a.arg] = UNKNOWN if a.annotation is None else (
+                    FOREIGN if origin_of(a.annotation, names) in (FOREIGN, UNKNOWN) else OWN)
+        nodes, nested = [], []
+
+        def collect(n: ast.AST) -> None:
+            for c in ast.iter_child_nodes(n):
+                if isinstance(c, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda, ast.ClassDef)):
+                    nested.append(c)
+                else:
+                    nodes.append(c)
+                    collect(c)
+
+        for stmt in body:
+            if isinstance(stmt, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                nested.append(stmt)
+            else:
+                nodes.append(stmt)
+                collect(stmt)
+        changed = True
+        while changed:  # a name bound from another project object is one, wherever it is bound
+            changed = False
+            for n in nodes:
+                for target, value in _bindings(n):
+                    o = origin_of(value, names)
+                    for name in _bound_names(target):
+                        rank = (OWN, THIRD, UNKNOWN, FOREIGN)
+                        if name not in names or rank.index(o) > rank.index(names[name]):
+                            if names.get(name) != o:
+                                names[name], changed = o, True
+        for n in nodes:
+            if not (isinstance(n, ast.Attribute) and _private(n.attr)):
+                continue
+            inner, first = n.value, True
+            while isinstance(inner, (ast.Attribute, ast.Subscript, ast.Call)):
+                first &= not (isinstance(inner, ast.Attribute) and _private(inner.attr))
+                inner = inner.func if isinstance(inner, ast.Call) else inner.value
+            if first and isinstance(inner, ast.Name) and inner.id not in _SELF_NAMES \
+                    and origin_of(inner, names) in (FOREIGN, UNKNOWN):
+                found.append(f"{rel}:{n.lineno} {ast.unparse(n)}")
+        for f in nested:
+            if isinstance(f, ast.ClassDef):
+                scan(f.body, names)
+            elif isinstance(f, ast.Lambda):
+                scan([f.body], names, f.args)
+            else:
+                scan(f.body, names, f.args)
+
+    scan(tree.body, origin)
+    return sorted(set(found), key=lambda hit: (int(hit.split(":")[1].split()[0]), hit))
+
+
+def test_the_attribute_scan_finds_reaches_through_objects_of_other_modules(tmp_path):
+    (tmp_path / "scripts").mkdir()
+    bad = tmp_path / "scripts" / "bad.py"
+    bad.write_text("import pyrender\n"
+                   "from ssp_pose.model import SSPPose\n"
+                   "from ssp_pose import infer\n"
+                   "class Local:\n"
+                   "    def __init__(self):\n"
+                   "        self._mine = 1\n"
+                   "        self._renderer = pyrender.OffscreenRenderer(8, 8)\n"
+                   "    def draw(self):\n"
+                   "        osr = self._renderer\n"
+                   "        return osr._platform, self._mine\n"
+                   "def features(model):\n"
+                   "    return model._encode_obs(1)\n"
+                   "def speed(cfg):\n"
+                   "    net = SSPPose(cfg)\n"
+                   "    pred = infer.Predictor.from_model(net, cfg)\n"
+                   "    a = pred._prior[0]\n"
+                   "    b = net.encoder._layers\n"
+                   "    c = infer._private_helper\n"
+                   "    mine = Local()\n"
+                   "    return mine._mine, super()._load(), pyrender.x._y\n"
+                   "def soak(env, policy):\n"
+                   "    unwrapped = env.unwrapped\n"
+                   "    return unwrapped._planner._client, policy.planner._client\n")
+    assert private_attribute_reaches(bad, tmp_path) == [
+        "scripts/bad.py:12 model._encode_obs",
+        "scripts/bad.py:16 pred._prior",
+        "scripts/bad.py:17 net.encoder._layers",
+        "scripts/bad.py:18 infer._private_helper",
+        "scripts/bad.py:23 policy.planner._client",
+        "scripts/bad.py:23 unwrapped._planner",
+    ]
+
+
+#: Reaches that their owners remove in work of their own: the grasp environment's split gives the
+#: benchmark a public interface to the planners' pybullet clients.
+KNOWN_REACHES = ("grasp_env/benchmark.py",)
+
+
+def test_no_module_reaches_a_private_attribute_of_another_modules_object():
+    files = sorted(p for d in SCANNED for p in (ROOT / d).rglob("*.py"))
+    found = [hit for p in files for hit in private_attribute_reaches(p)
+             if not hit.startswith(KNOWN_REACHES)]
+    assert not found, "private attributes of other modules' objects:\n" + "\n".join(found)
 
 
 def test_utils_import_no_heavy_dependency_and_no_other_project_module():

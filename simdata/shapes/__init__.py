@@ -24,6 +24,7 @@ import trimesh
 
 from simdata import categories
 from simdata.shapes._geometry import to_nocs
+from simdata.utils.checks import check_integer
 
 SPLITS = ("train", "val", "test")
 _SPLIT_INDEX = {name: i for i, name in enumerate(SPLITS)}
@@ -143,8 +144,7 @@ def check_params(params: dict[str, Any], ranges: dict[str, tuple[float, float]],
 def _validate(category: str, seed: int, split: str) -> None:
     if split not in _SPLIT_INDEX:
         raise ValueError(f"unknown split {split!r}: expected one of {list(SPLITS)}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    check_integer(seed, "seed", lo=0)
 
 
 def generate(

@@ -82,6 +82,11 @@ def concatenate_parts(
     return mesh, np.concatenate(labels), tuple(names)
 
 
+def uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
+    """One draw of ``rng.uniform(lo, hi)`` as a Python float (a shape parameter)."""
+    return float(rng.uniform(lo, hi))
+
+
 def random_color(rng: np.random.Generator, saturation=(0.2, 0.9), value=(0.25, 0.95)) -> np.ndarray:
     """A random opaque RGBA uint8 colour drawn in HSV space."""
     import colorsys

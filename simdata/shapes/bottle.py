@@ -27,6 +27,7 @@ from simdata.shapes._geometry import (
     paint_faces,
     random_color,
     revolve_y,
+    uniform,
 )
 
 CATEGORY = "bottle"
@@ -55,65 +56,61 @@ PARAM_RANGES = {
 _SECTIONS = 48
 
 
-def _u(rng, lo, hi) -> float:
-    return float(rng.uniform(lo, hi))
-
-
 def sample_params(rng: np.random.Generator) -> dict:
     """Draw a family, then its dimensions (metres)."""
     family = str(rng.choice(FAMILIES, p=[0.3, 0.15, 0.2, 0.25, 0.1]))
     p = {"family": family, "waist_depth": 0.0, "waist_position": 0.5, "rib_count": 0, "rib_depth": 0.0}
     if family == "water":
-        r = _u(rng, 0.033, 0.048)
-        neck_r = _u(rng, 0.012, 0.015)
+        r = uniform(rng, 0.033, 0.048)
+        neck_r = uniform(rng, 0.012, 0.015)
         ribs = int(rng.integers(0, 9))
         p.update(
-            body_radius=r, body_height=_u(rng, 0.11, 0.18), base_fillet=_u(rng, 0.003, 0.008),
-            waist_depth=_u(rng, 0.0, 0.06), waist_position=_u(rng, 0.35, 0.65),
-            rib_count=ribs, rib_depth=_u(rng, 0.0008, 0.002) if ribs else 0.0,
-            shoulder_height=_u(rng, 0.03, 0.06), shoulder_k1=_u(rng, 0.5, 0.9), shoulder_k2=_u(rng, 0.1, 0.4),
-            neck_radius=neck_r, neck_height=_u(rng, 0.008, 0.016), ring_width=_u(rng, 0.003, 0.005),
-            ring_height=_u(rng, 0.001, 0.002), cap_radius=neck_r + _u(rng, 0.001, 0.002),
-            cap_height=_u(rng, 0.010, 0.020),
+            body_radius=r, body_height=uniform(rng, 0.11, 0.18), base_fillet=uniform(rng, 0.003, 0.008),
+            waist_depth=uniform(rng, 0.0, 0.06), waist_position=uniform(rng, 0.35, 0.65),
+            rib_count=ribs, rib_depth=uniform(rng, 0.0008, 0.002) if ribs else 0.0,
+            shoulder_height=uniform(rng, 0.03, 0.06), shoulder_k1=uniform(rng, 0.5, 0.9), shoulder_k2=uniform(rng, 0.1, 0.4),
+            neck_radius=neck_r, neck_height=uniform(rng, 0.008, 0.016), ring_width=uniform(rng, 0.003, 0.005),
+            ring_height=uniform(rng, 0.001, 0.002), cap_radius=neck_r + uniform(rng, 0.001, 0.002),
+            cap_height=uniform(rng, 0.010, 0.020),
         )  # fmt: skip
     elif family == "wine":
-        neck_r = _u(rng, 0.0125, 0.015)
+        neck_r = uniform(rng, 0.0125, 0.015)
         p.update(
-            body_radius=_u(rng, 0.036, 0.045), body_height=_u(rng, 0.13, 0.18), base_fillet=_u(rng, 0.004, 0.01),
-            shoulder_height=_u(rng, 0.03, 0.06), shoulder_k1=_u(rng, 0.4, 0.9), shoulder_k2=_u(rng, 0.3, 0.7),
-            neck_radius=neck_r, neck_height=_u(rng, 0.03, 0.06), ring_width=_u(rng, 0.0, 0.001),
-            ring_height=_u(rng, 0.002, 0.004), cap_radius=neck_r + _u(rng, 0.0005, 0.0012),
-            cap_height=_u(rng, 0.035, 0.055),
+            body_radius=uniform(rng, 0.036, 0.045), body_height=uniform(rng, 0.13, 0.18), base_fillet=uniform(rng, 0.004, 0.01),
+            shoulder_height=uniform(rng, 0.03, 0.06), shoulder_k1=uniform(rng, 0.4, 0.9), shoulder_k2=uniform(rng, 0.3, 0.7),
+            neck_radius=neck_r, neck_height=uniform(rng, 0.03, 0.06), ring_width=uniform(rng, 0.0, 0.001),
+            ring_height=uniform(rng, 0.002, 0.004), cap_radius=neck_r + uniform(rng, 0.0005, 0.0012),
+            cap_height=uniform(rng, 0.035, 0.055),
         )  # fmt: skip
     elif family == "soda":
-        neck_r = _u(rng, 0.0125, 0.014)
+        neck_r = uniform(rng, 0.0125, 0.014)
         p.update(
-            body_radius=_u(rng, 0.034, 0.056), body_height=_u(rng, 0.11, 0.19), base_fillet=_u(rng, 0.006, 0.014),
-            waist_depth=_u(rng, 0.04, 0.10), waist_position=_u(rng, 0.4, 0.65),
-            shoulder_height=_u(rng, 0.045, 0.085), shoulder_k1=_u(rng, 0.25, 0.55),
-            shoulder_k2=_u(rng, 0.2, 0.5), neck_radius=neck_r, neck_height=_u(rng, 0.008, 0.015),
-            ring_width=_u(rng, 0.003, 0.005), ring_height=_u(rng, 0.0012, 0.002),
-            cap_radius=neck_r + _u(rng, 0.0012, 0.002), cap_height=_u(rng, 0.012, 0.017),
+            body_radius=uniform(rng, 0.034, 0.056), body_height=uniform(rng, 0.11, 0.19), base_fillet=uniform(rng, 0.006, 0.014),
+            waist_depth=uniform(rng, 0.04, 0.10), waist_position=uniform(rng, 0.4, 0.65),
+            shoulder_height=uniform(rng, 0.045, 0.085), shoulder_k1=uniform(rng, 0.25, 0.55),
+            shoulder_k2=uniform(rng, 0.2, 0.5), neck_radius=neck_r, neck_height=uniform(rng, 0.008, 0.015),
+            ring_width=uniform(rng, 0.003, 0.005), ring_height=uniform(rng, 0.0012, 0.002),
+            cap_radius=neck_r + uniform(rng, 0.0012, 0.002), cap_height=uniform(rng, 0.012, 0.017),
         )  # fmt: skip
     elif family == "shampoo":
-        r = _u(rng, 0.034, 0.052)
-        neck_r = _u(rng, 0.010, 0.016)
+        r = uniform(rng, 0.034, 0.052)
+        neck_r = uniform(rng, 0.010, 0.016)
         p.update(
-            body_radius=r, body_height=_u(rng, 0.10, 0.17), base_fillet=_u(rng, 0.005, 0.015),
-            waist_depth=_u(rng, 0.0, 0.05), waist_position=_u(rng, 0.4, 0.6),
-            shoulder_height=_u(rng, 0.012, 0.03), shoulder_k1=_u(rng, 0.6, 0.9), shoulder_k2=_u(rng, 0.05, 0.3),
-            neck_radius=neck_r, neck_height=_u(rng, 0.005, 0.012), ring_width=0.0,
-            ring_height=0.002, cap_radius=max(neck_r + 0.002, _u(rng, 0.5, 0.85) * r),
-            cap_height=_u(rng, 0.02, 0.04),
+            body_radius=r, body_height=uniform(rng, 0.10, 0.17), base_fillet=uniform(rng, 0.005, 0.015),
+            waist_depth=uniform(rng, 0.0, 0.05), waist_position=uniform(rng, 0.4, 0.6),
+            shoulder_height=uniform(rng, 0.012, 0.03), shoulder_k1=uniform(rng, 0.6, 0.9), shoulder_k2=uniform(rng, 0.05, 0.3),
+            neck_radius=neck_r, neck_height=uniform(rng, 0.005, 0.012), ring_width=0.0,
+            ring_height=0.002, cap_radius=max(neck_r + 0.002, uniform(rng, 0.5, 0.85) * r),
+            cap_height=uniform(rng, 0.02, 0.04),
         )  # fmt: skip
     else:  # beer
-        neck_r = _u(rng, 0.011, 0.0135)
+        neck_r = uniform(rng, 0.011, 0.0135)
         p.update(
-            body_radius=_u(rng, 0.030, 0.034), body_height=_u(rng, 0.11, 0.14), base_fillet=_u(rng, 0.003, 0.007),
-            shoulder_height=_u(rng, 0.05, 0.08), shoulder_k1=_u(rng, 0.3, 0.6), shoulder_k2=_u(rng, 0.5, 0.9),
-            neck_radius=neck_r, neck_height=_u(rng, 0.02, 0.04), ring_width=_u(rng, 0.001, 0.002),
-            ring_height=_u(rng, 0.002, 0.003), cap_radius=neck_r + _u(rng, 0.0015, 0.0025),
-            cap_height=_u(rng, 0.006, 0.008),
+            body_radius=uniform(rng, 0.030, 0.034), body_height=uniform(rng, 0.11, 0.14), base_fillet=uniform(rng, 0.003, 0.007),
+            shoulder_height=uniform(rng, 0.05, 0.08), shoulder_k1=uniform(rng, 0.3, 0.6), shoulder_k2=uniform(rng, 0.5, 0.9),
+            neck_radius=neck_r, neck_height=uniform(rng, 0.02, 0.04), ring_width=uniform(rng, 0.001, 0.002),
+            ring_height=uniform(rng, 0.002, 0.003), cap_radius=neck_r + uniform(rng, 0.0015, 0.0025),
+            cap_height=uniform(rng, 0.006, 0.008),
         )  # fmt: skip
     return p
 

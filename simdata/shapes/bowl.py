@@ -25,6 +25,7 @@ from simdata.shapes._geometry import (
     random_color,
     revolve_y,
     revolved_cup_pieces,
+    uniform,
 )
 
 CATEGORY = "bowl"
@@ -48,27 +49,23 @@ _MAX_PIECES = 44  # convex collision pieces: the cavity layer shrinks about as 1
 _INSET_M = 0.0009  # inner-wall tolerance of the pieces (< 1 mm, the coverage tolerance)
 
 
-def _u(rng, lo, hi) -> float:
-    return float(rng.uniform(lo, hi))
-
-
 def sample_params(rng: np.random.Generator) -> dict:
     """Draw a family, then its dimensions (metres)."""
     family = str(rng.choice(FAMILIES, p=[0.35, 0.3, 0.2, 0.15]))
     if family == "cereal":
-        radius, height = _u(rng, 0.065, 0.088), _u(rng, 0.06, 0.09)
-        exponent, flare = _u(rng, 1.8, 3.0), _u(rng, 0.0, 0.3)
+        radius, height = uniform(rng, 0.065, 0.088), uniform(rng, 0.06, 0.09)
+        exponent, flare = uniform(rng, 1.8, 3.0), uniform(rng, 0.0, 0.3)
     elif family == "soup":
-        radius, height = _u(rng, 0.078, 0.1), _u(rng, 0.078, 0.108)
-        exponent, flare = _u(rng, 2.0, 3.4), _u(rng, 0.0, 0.25)
+        radius, height = uniform(rng, 0.078, 0.1), uniform(rng, 0.078, 0.108)
+        exponent, flare = uniform(rng, 2.0, 3.4), uniform(rng, 0.0, 0.25)
     elif family == "salad":
-        radius, height = _u(rng, 0.088, 0.125), _u(rng, 0.05, 0.075)
-        exponent, flare = _u(rng, 1.4, 2.2), _u(rng, 0.1, 0.5)
+        radius, height = uniform(rng, 0.088, 0.125), uniform(rng, 0.05, 0.075)
+        exponent, flare = uniform(rng, 1.4, 2.2), uniform(rng, 0.1, 0.5)
     else:  # rice
-        radius, height = _u(rng, 0.05, 0.065), _u(rng, 0.04, 0.06)
-        exponent, flare = _u(rng, 1.8, 2.8), _u(rng, 0.0, 0.3)
-    thickness = _u(rng, 0.0025, 0.006)
-    foot = _u(rng, 0.35, 0.55)
+        radius, height = uniform(rng, 0.05, 0.065), uniform(rng, 0.04, 0.06)
+        exponent, flare = uniform(rng, 1.8, 2.8), uniform(rng, 0.0, 0.3)
+    thickness = uniform(rng, 0.0025, 0.006)
+    foot = uniform(rng, 0.35, 0.55)
     # The shear eats into the wall's radial run: keep at least 40 % of it as curved wall, and
     # enough for the inner wall (which is a wall thickness further in).
     run = radius * (1.0 - foot)
@@ -81,9 +78,9 @@ def sample_params(rng: np.random.Generator) -> dict:
         "wall_exponent": exponent,
         "flare": flare,
         "foot_radius": foot,
-        "foot_height": _u(rng, 0.003, 0.009),
-        "foot_width": _u(rng, 0.003, 0.007),
-        "lip_factor": _u(rng, 1.0, 1.5),
+        "foot_height": uniform(rng, 0.003, 0.009),
+        "foot_width": uniform(rng, 0.003, 0.007),
+        "lip_factor": uniform(rng, 1.0, 1.5),
     }
 
 

@@ -34,6 +34,7 @@ from simdata.shapes._geometry import (
     rounded_box,
     solid_to_trimesh,
     tagged,
+    uniform,
 )
 
 CATEGORY = "camera"
@@ -71,89 +72,85 @@ PARAM_RANGES = {
 }
 
 
-def _u(rng, lo, hi) -> float:
-    return float(rng.uniform(lo, hi))
-
-
 def sample_params(rng: np.random.Generator) -> dict[str, float]:
     # Centred on REAL275's mean camera (88 x 128 x 156 mm, depth x height x width).
     family = int(rng.choice(len(FAMILIES), p=_FAMILY_P))
     name = FAMILIES[family]
     if name == "dslr":
-        w, h, d = _u(rng, 0.145, 0.178), _u(rng, 0.102, 0.124), _u(rng, 0.045, 0.062)
+        w, h, d = uniform(rng, 0.145, 0.178), uniform(rng, 0.102, 0.124), uniform(rng, 0.045, 0.062)
         p = {
-            "body_radius": _u(rng, 0.006, 0.014),
-            "lens_radius": _u(rng, 0.028, 0.038),
+            "body_radius": uniform(rng, 0.006, 0.014),
+            "lens_radius": uniform(rng, 0.028, 0.038),
             # a real DSLR lens always reaches well beyond the grip
-            "lens_length": _u(rng, 0.042, 0.085),
+            "lens_length": uniform(rng, 0.042, 0.085),
             "lens_rings": int(rng.integers(2, 5)),
-            "lens_taper": _u(rng, 0.0, 0.12),
-            "lens_y": _u(rng, -0.08, 0.0),
-            "grip_depth": _u(rng, 0.016, 0.028),
-            "grip_width": _u(rng, 0.2, 0.26),
-            "prism_height": _u(rng, 0.018, 0.028),
-            "prism_width": _u(rng, 0.32, 0.42),
+            "lens_taper": uniform(rng, 0.0, 0.12),
+            "lens_y": uniform(rng, -0.08, 0.0),
+            "grip_depth": uniform(rng, 0.016, 0.028),
+            "grip_width": uniform(rng, 0.2, 0.26),
+            "prism_height": uniform(rng, 0.018, 0.028),
+            "prism_width": uniform(rng, 0.32, 0.42),
             "top_bump": 0.0,
-            "dial_radius": _u(rng, 0.009, 0.014),
+            "dial_radius": uniform(rng, 0.009, 0.014),
             "flash_size": 0.0,
-            "back_screen": _u(rng, 0.5, 0.7),
+            "back_screen": uniform(rng, 0.5, 0.7),
         }
     elif name == "compact":
-        w, h, d = _u(rng, 0.10, 0.122), _u(rng, 0.062, 0.075), _u(rng, 0.028, 0.04)
+        w, h, d = uniform(rng, 0.10, 0.122), uniform(rng, 0.062, 0.075), uniform(rng, 0.028, 0.04)
         p = {
-            "body_radius": _u(rng, 0.004, 0.01),
-            "lens_radius": _u(rng, 0.016, 0.024),
-            "lens_length": _u(rng, 0.012, 0.03),
+            "body_radius": uniform(rng, 0.004, 0.01),
+            "lens_radius": uniform(rng, 0.016, 0.024),
+            "lens_length": uniform(rng, 0.012, 0.03),
             "lens_rings": int(rng.integers(2, 5)),
-            "lens_taper": _u(rng, 0.1, 0.3),
-            "lens_y": _u(rng, -0.05, 0.05),
-            "grip_depth": float(rng.choice([0.0, _u(rng, 0.003, 0.008)])),
-            "grip_width": _u(rng, 0.12, 0.2),
+            "lens_taper": uniform(rng, 0.1, 0.3),
+            "lens_y": uniform(rng, -0.05, 0.05),
+            "grip_depth": float(rng.choice([0.0, uniform(rng, 0.003, 0.008)])),
+            "grip_width": uniform(rng, 0.12, 0.2),
             "prism_height": 0.0,
             "prism_width": 0.3,
-            "top_bump": float(rng.choice([0.0, _u(rng, 0.004, 0.01)])),
-            "dial_radius": float(rng.choice([0.0, _u(rng, 0.006, 0.009)])),
-            "flash_size": float(rng.choice([0.0, _u(rng, 0.012, 0.02)])),
-            "back_screen": _u(rng, 0.6, 0.8),
+            "top_bump": float(rng.choice([0.0, uniform(rng, 0.004, 0.01)])),
+            "dial_radius": float(rng.choice([0.0, uniform(rng, 0.006, 0.009)])),
+            "flash_size": float(rng.choice([0.0, uniform(rng, 0.012, 0.02)])),
+            "back_screen": uniform(rng, 0.6, 0.8),
         }
     elif name == "instant":
-        w, h, d = _u(rng, 0.135, 0.175), _u(rng, 0.115, 0.145), _u(rng, 0.06, 0.085)
+        w, h, d = uniform(rng, 0.135, 0.175), uniform(rng, 0.115, 0.145), uniform(rng, 0.06, 0.085)
         p = {
-            "body_radius": _u(rng, 0.012, 0.024),
-            "lens_radius": _u(rng, 0.024, 0.036),
-            "lens_length": _u(rng, 0.012, 0.03),
+            "body_radius": uniform(rng, 0.012, 0.024),
+            "lens_radius": uniform(rng, 0.024, 0.036),
+            "lens_length": uniform(rng, 0.012, 0.03),
             "lens_rings": int(rng.integers(1, 3)),
-            "lens_taper": _u(rng, 0.0, 0.15),
-            "lens_y": _u(rng, -0.1, 0.05),
-            "grip_depth": float(rng.choice([0.0, _u(rng, 0.004, 0.012)])),
-            "grip_width": _u(rng, 0.15, 0.25),
+            "lens_taper": uniform(rng, 0.0, 0.15),
+            "lens_y": uniform(rng, -0.1, 0.05),
+            "grip_depth": float(rng.choice([0.0, uniform(rng, 0.004, 0.012)])),
+            "grip_width": uniform(rng, 0.15, 0.25),
             "prism_height": 0.0,
             "prism_width": 0.3,
-            "top_bump": float(rng.choice([0.0, _u(rng, 0.004, 0.012)])),
+            "top_bump": float(rng.choice([0.0, uniform(rng, 0.004, 0.012)])),
             "dial_radius": 0.0,
-            "flash_size": _u(rng, 0.02, 0.035),
+            "flash_size": uniform(rng, 0.02, 0.035),
             "back_screen": 0.0,
         }
     else:  # rangefinder / retro
-        w, h, d = _u(rng, 0.135, 0.16), _u(rng, 0.08, 0.095), _u(rng, 0.035, 0.048)
+        w, h, d = uniform(rng, 0.135, 0.16), uniform(rng, 0.08, 0.095), uniform(rng, 0.035, 0.048)
         p = {
-            "body_radius": _u(rng, 0.003, 0.008),
-            "lens_radius": _u(rng, 0.02, 0.028),
-            "lens_length": _u(rng, 0.02, 0.05),
+            "body_radius": uniform(rng, 0.003, 0.008),
+            "lens_radius": uniform(rng, 0.02, 0.028),
+            "lens_length": uniform(rng, 0.02, 0.05),
             "lens_rings": int(rng.integers(2, 5)),
-            "lens_taper": _u(rng, 0.0, 0.15),
-            "lens_y": _u(rng, -0.08, 0.0),
-            "grip_depth": float(rng.choice([0.0, _u(rng, 0.003, 0.01)])),
-            "grip_width": _u(rng, 0.12, 0.2),
+            "lens_taper": uniform(rng, 0.0, 0.15),
+            "lens_y": uniform(rng, -0.08, 0.0),
+            "grip_depth": float(rng.choice([0.0, uniform(rng, 0.003, 0.01)])),
+            "grip_width": uniform(rng, 0.12, 0.2),
             "prism_height": 0.0,
             "prism_width": 0.3,
-            "top_bump": _u(rng, 0.008, 0.016),
-            "dial_radius": _u(rng, 0.008, 0.013),
+            "top_bump": uniform(rng, 0.008, 0.016),
+            "dial_radius": uniform(rng, 0.008, 0.013),
             "flash_size": 0.0,
-            "back_screen": _u(rng, 0.5, 0.7),
+            "back_screen": uniform(rng, 0.5, 0.7),
         }
     # the lens sits between the -z edge and the grip; DSLR lenses are centred under the prism
-    lens_z = _u(rng, -0.16, -0.04) if name in ("dslr", "rangefinder") else _u(rng, -0.22, 0.0)
+    lens_z = uniform(rng, -0.16, -0.04) if name in ("dslr", "rangefinder") else uniform(rng, -0.22, 0.0)
     p.update(
         {
             "family": family,
@@ -161,9 +158,9 @@ def sample_params(rng: np.random.Generator) -> dict[str, float]:
             "body_height": h,
             "body_depth": d,
             "lens_z": lens_z,
-            "glass_radius": _u(rng, 0.6, 0.85),
-            "glass_depth": _u(rng, 0.002, min(0.01, 0.5 * p["lens_length"])),
-            "button_radius": _u(rng, 0.0035, 0.006),
+            "glass_radius": uniform(rng, 0.6, 0.85),
+            "glass_depth": uniform(rng, 0.002, min(0.01, 0.5 * p["lens_length"])),
+            "button_radius": uniform(rng, 0.0035, 0.006),
         }
     )
     return {k: (float(v) if not isinstance(v, (int, np.integer)) else int(v)) for k, v in p.items()}
@@ -188,20 +185,20 @@ def _colors(family: str, rng: np.random.Generator) -> tuple[np.ndarray, dict[str
     if family == "instant":
         body = _hsv(rng.uniform(0, 1), rng.uniform(0.15, 0.55), rng.uniform(0.7, 0.95))
         lens, top = _hsv(0, 0, rng.uniform(0.8, 0.95)), body
-        material = {"metallic": 0.0, "roughness": _u(rng, 0.4, 0.7)}
+        material = {"metallic": 0.0, "roughness": uniform(rng, 0.4, 0.7)}
     elif family == "rangefinder":
         silver = _hsv(0.0, 0.0, rng.uniform(0.65, 0.82))
         body = black if rng.random() < 0.6 else _hsv(rng.uniform(0.05, 0.1), rng.uniform(0.3, 0.6), 0.35)
         top = silver if rng.random() < 0.7 else black
         lens = silver if rng.random() < 0.5 else black
-        material = {"metallic": _u(rng, 0.3, 0.7), "roughness": _u(rng, 0.3, 0.5)}
+        material = {"metallic": uniform(rng, 0.3, 0.7), "roughness": uniform(rng, 0.3, 0.5)}
     elif family == "compact":
         body = black if rng.random() < 0.5 else _hsv(0.0, 0.0, rng.uniform(0.55, 0.85))
         lens, top = _hsv(0.0, 0.0, rng.uniform(0.2, 0.6)), body
-        material = {"metallic": _u(rng, 0.2, 0.7), "roughness": _u(rng, 0.3, 0.5)}
+        material = {"metallic": uniform(rng, 0.2, 0.7), "roughness": uniform(rng, 0.3, 0.5)}
     else:
         body, lens, top = black, _hsv(0.0, 0.0, rng.uniform(0.08, 0.2)), black
-        material = {"metallic": _u(rng, 0.0, 0.2), "roughness": _u(rng, 0.5, 0.8)}
+        material = {"metallic": uniform(rng, 0.0, 0.2), "roughness": uniform(rng, 0.5, 0.8)}
     grip = _hsv(0.0, 0.0, rng.uniform(0.05, 0.12)) if family != "instant" else body
     glass = _hsv(rng.uniform(0.55, 0.75), rng.uniform(0.3, 0.7), rng.uniform(0.05, 0.15))
     button = _hsv(0.0, 0.0, rng.uniform(0.5, 0.8))

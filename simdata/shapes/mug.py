@@ -36,6 +36,7 @@ from simdata.shapes._geometry import (
     revolve_y,
     revolved_cup_pieces,
     tube_convex_pieces,
+    uniform,
     union_labelled,
 )
 
@@ -68,40 +69,36 @@ _HANDLE_SAG_M = 0.0015  # how far a handle piece may bulge into the finger hole
 _INSET_M = 0.0009  # inner-wall tolerance of the cup's pieces (< 1 mm, the coverage tolerance)
 
 
-def _u(rng, lo, hi) -> float:
-    return float(rng.uniform(lo, hi))
-
-
 def sample_params(rng: np.random.Generator) -> dict:
     """Draw a family, then body and handle dimensions (metres)."""
     family = str(rng.choice(FAMILIES, p=[0.25, 0.35, 0.12, 0.1, 0.1, 0.08]))
     bulge = 0.0
     if family == "classic":
-        rb = rt = _u(rng, 0.041, 0.05)
-        height = _u(rng, 0.08, 0.105)
+        rb = rt = uniform(rng, 0.041, 0.05)
+        height = uniform(rng, 0.08, 0.105)
     elif family == "wide":
-        rb = rt = _u(rng, 0.052, 0.066)
-        height = _u(rng, 0.065, 0.09)
+        rb = rt = uniform(rng, 0.052, 0.066)
+        height = uniform(rng, 0.065, 0.09)
     elif family == "tapered":
-        rb = _u(rng, 0.036, 0.044)
-        rt, height = rb + _u(rng, 0.005, 0.012), _u(rng, 0.08, 0.105)
+        rb = uniform(rng, 0.036, 0.044)
+        rt, height = rb + uniform(rng, 0.005, 0.012), uniform(rng, 0.08, 0.105)
     elif family == "diner":
-        rt = _u(rng, 0.04, 0.047)
-        rb, height = rt + _u(rng, 0.004, 0.01), _u(rng, 0.075, 0.095)
+        rt = uniform(rng, 0.04, 0.047)
+        rb, height = rt + uniform(rng, 0.004, 0.01), uniform(rng, 0.075, 0.095)
     elif family == "barrel":
-        rb = rt = _u(rng, 0.039, 0.047)
-        bulge, height = _u(rng, 0.003, 0.008), _u(rng, 0.08, 0.1)
+        rb = rt = uniform(rng, 0.039, 0.047)
+        bulge, height = uniform(rng, 0.003, 0.008), uniform(rng, 0.08, 0.1)
     else:  # espresso
-        rb = rt = _u(rng, 0.034, 0.039)
-        height = _u(rng, 0.062, 0.075)
+        rb = rt = uniform(rng, 0.034, 0.039)
+        height = uniform(rng, 0.062, 0.075)
     # Sloped walls need a thicker wall for the handle ends to sit inside it (see _attachment_x).
-    thickness = _u(rng, 0.004, 0.006) if rb != rt else _u(rng, 0.003, 0.0055)
+    thickness = uniform(rng, 0.004, 0.006) if rb != rt else uniform(rng, 0.003, 0.0055)
     size = (height + rb + rt) / 0.18  # handle dimensions follow the cup's size
-    handle_t = float(np.clip(size * _u(rng, 0.006, 0.011), 0.005, 0.013))
-    fillet = _u(rng, 0.002, 0.007)
+    handle_t = float(np.clip(size * uniform(rng, 0.006, 0.011), 0.005, 0.013))
+    fillet = uniform(rng, 0.002, 0.007)
     # Attachments stay on the straight wall, below the lip and above the bottom fillet.
-    top = min(_u(rng, 0.72, 0.9), (height - thickness - 0.5 * handle_t - 0.001) / height)
-    bottom = max(_u(rng, 0.15, min(0.4, top - 0.3)), (fillet + 0.5 * handle_t + 0.001) / height)
+    top = min(uniform(rng, 0.72, 0.9), (height - thickness - 0.5 * handle_t - 0.001) / height)
+    bottom = max(uniform(rng, 0.15, min(0.4, top - 0.3)), (fillet + 0.5 * handle_t + 0.001) / height)
     bottom = min(bottom, top - (2.5 * handle_t + 0.004) / height)  # a finger must fit through
     p = {
         "family": family,
@@ -110,15 +107,15 @@ def sample_params(rng: np.random.Generator) -> dict:
         "bulge": bulge,
         "height": height,
         "wall_thickness": thickness,
-        "base_thickness": _u(rng, 0.005, 0.01),
+        "base_thickness": uniform(rng, 0.005, 0.01),
         "bottom_fillet": fillet,
         "handle_top": top,
         "handle_bottom": bottom,
-        "handle_reach": float(np.clip(size * _u(rng, 0.022, 0.036), 0.014, 0.045)),
-        "handle_exponent": _u(rng, 2.0, 4.5),
-        "handle_skew": _u(rng, -0.25, 0.3),
+        "handle_reach": float(np.clip(size * uniform(rng, 0.022, 0.036), 0.014, 0.045)),
+        "handle_exponent": uniform(rng, 2.0, 4.5),
+        "handle_skew": uniform(rng, -0.25, 0.3),
         "handle_thickness": handle_t,
-        "handle_width": float(np.clip(size * _u(rng, 0.009, 0.02), 0.006, 0.022)),
+        "handle_width": float(np.clip(size * uniform(rng, 0.009, 0.02), 0.006, 0.022)),
     }
     # On a sloped wall the handle end's vertical cap spans different wall radii: thicken the wall
     # until a handle of a useful width can end inside it.

@@ -28,7 +28,7 @@ PathLike = str | os.PathLike
 #: Suffix of the temporary files this module creates (``.{name}.{random}.tmp``).
 TMP_SUFFIX = ".tmp"
 
-__all__ = ["TMP_SUFFIX", "write_temp", "atomic_save", "atomic_write_bytes", "atomic_write_text",
+__all__ = ["TMP_SUFFIX", "write_temp", "atomic_save", "atomic_savefig", "atomic_write_bytes", "atomic_write_text",
            "atomic_write_json"]
 
 
@@ -72,6 +72,12 @@ def atomic_save(path: PathLike, write: Callable[[IO[bytes]], Any], fsync: bool =
         tmp.unlink(missing_ok=True)
         raise
     return path
+
+
+def atomic_savefig(path: PathLike, fig: Any, dpi: int = 100, **savefig_kwargs: Any) -> Path:
+    """Atomically write a matplotlib figure to ``path`` as PNG (``fig.savefig(f, format="png", dpi=dpi,
+    **savefig_kwargs)``); returns ``path``. The figure is left open."""
+    return atomic_save(path, lambda f: fig.savefig(f, format="png", dpi=dpi, **savefig_kwargs))
 
 
 def atomic_write_bytes(path: PathLike, data: bytes, fsync: bool = False) -> Path:

@@ -89,14 +89,16 @@ def field_bounds(cls_or_obj: Any) -> dict[str, Bounds]:
     return {f.name: f.metadata[_KEY] for f in dataclasses.fields(cls_or_obj) if _KEY in f.metadata}
 
 
-def check_bounds(obj: Any, prefix: str = "") -> None:
+def check_bounds(obj: Any, prefix: str = "", flags: bool = False) -> None:
     """Check every :func:`bounded` field of dataclass ``obj`` and store the converted value.
 
     Works on frozen dataclasses too. Messages name the field as ``{prefix}{field}``, e.g.
-    ``prefix="train."`` gives ``train.lr must be a number > 0.0, got -1``.
+    ``prefix="train."`` gives ``train.lr must be a number > 0.0, got -1``; with ``flags`` as the
+    command-line flag of a field, ``--{field}`` with hyphens (``--log-every must be ...``).
     """
     for name, bounds in field_bounds(obj).items():
-        object.__setattr__(obj, name, bounds.check(getattr(obj, name), f"{prefix}{name}"))
+        label = "--" + name.replace("_", "-") if flags else f"{prefix}{name}"
+        object.__setattr__(obj, name, bounds.check(getattr(obj, name), label))
 
 
 def check_keys(cls: Any, data: Any, where: str) -> None:

@@ -63,6 +63,7 @@ from simdata.camera import backproject_pixels, check_intrinsics, observed_pixels
 from ssp_pose.data.dataset import (AugmentConfig, PoseDataset, Sample, assemble_sample, category_prior,
                              load_intrinsics)
 from simdata.utils.atomic import atomic_save, atomic_write_json, atomic_write_text
+from simdata.utils.checks import check_integer
 
 PACK_VERSION = 1
 MANIFEST = "pack.json"
@@ -176,9 +177,8 @@ def write_pack(root, out, source: str = "CAMERA", split: str = "train", pool: in
     root, out = Path(root), Path(out)
     for name, value, low in (("--pool", pool, 1), ("--frames", max_frames, 1), ("--val-frames", val_frames, 0),
                              ("--seed", seed, 0), ("frames_per_shard", frames_per_shard, 1)):
-        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer))
-                                  or value < low):
-            raise ValueError(f"{name}: expected an integer >= {low}, got {value!r}")
+        if value is not None:
+            check_integer(value, name, lo=low)
     if pool > 65535:
         raise ValueError(f"--pool: at most 65535 pixels an instance, got {pool}")
     if max_mib is not None and not max_mib > 0:
