@@ -15,17 +15,14 @@ the same split when ``--previous-eval`` is given.
 A chain is followed through ``run.json``'s ``init``: a run folder, or a shipped checkpoint whose
 ``history`` (written here) lists the stages before it.
 
-``--checkpoint FILE`` ships FILE's weights instead of ``RUN/final.pt`` - typically
-``scripts/calibrate_bn.py``'s output, whose batch-norm statistics were re-estimated after training
-(the card says so). Without ``--run``, FILE must carry a ``history`` (a shipped checkpoint, or
-one calibrated from it): the card's stages are that history and its training data the
+``--checkpoint FILE`` ships FILE's weights instead of ``RUN/final.pt`` (e.g. ``RUN/final_ema.pt``).
+Without ``--run``, FILE must carry a ``history`` (a shipped checkpoint): the card's stages are that history and its training data the
 ``training_data`` record written here, or, for a file shipped before that record existed,
 counted from ``--data`` over the first ``--instances`` observations of the train split (the
 last stage's ``run.json`` "instances") or its first ``--frames`` frames.
 
-    python scripts/calibrate_bn.py --checkpoint ssp_pose/checkpoints/ssp_pose_d_cpu.pt --data DATA --out CAL.pt
-    python scripts/eval.py --checkpoint CAL.pt --data DATA --split test --out EVAL
-    python scripts/ship_model.py --checkpoint CAL.pt --data DATA --eval EVAL --previous-eval EVAL_BEFORE
+    python scripts/eval.py --checkpoint ssp_pose/checkpoints/ssp_pose_d_cpu.pt --data DATA --split test --out EVAL
+    python scripts/ship_model.py --checkpoint ssp_pose/checkpoints/ssp_pose_d_cpu.pt --data DATA --eval EVAL
 """
 from __future__ import annotations
 
@@ -185,7 +182,7 @@ def main(argv=None) -> None:
                             "batch_size": fin["config"]["train"]["batch_size"],
                             "n_points": fin["config"]["model"]["n_points"],
                             "hours": training_wall_s(r / "log.csv", fin["config"]["train"]["batch_size"]) / 3600,
-                            "data": folder_names(run_json.get("data")), "roll_deg": float(run_json.get("roll_deg", 0.0)),
+                            "data": folder_names(run_json.get("data")),
                             "rotation_deg": run_json.get("rotation_deg")})  # None: the default
         recorded = json.loads((run / "run.json").read_text()).get("instances")
         stats = training_data_stats(data, instances=recorded[0] if recorded else None)
@@ -225,7 +222,6 @@ def main(argv=None) -> None:
     samples = sum(h["steps"] * h["batch_size"] for h in history)
     wall = 3600 * sum(h["hours"] for h in history)
     stages = "; ".join(f"`{h['run']}` {h['steps']} steps at {h.get('n_points', '?')} points, seed {h['seed']}, "
-                       + (f"roll augmentation up to {h['roll_deg']:g} deg, " if h.get("roll_deg") else "")
                        + (f"turns up to {h['rotation_deg']:g} deg, " if h.get("rotation_deg") is not None else "")
                        + f"{h['hours']:.2f} h" for h in history)
     lines = [
@@ -250,17 +246,6 @@ def main(argv=None) -> None:
     if ckpt.get("ema"):
         lines.append(f"- weights: the last stage's exponential moving average (decay {ckpt['ema']:g}) of its weights "
                      "and batch-norm statistics (`scripts/train.py --ema`, `final_ema.pt`)")
-    bn = ckpt.get("bn_calibration")
-    if bn:
-        lines.append(f"- batch-norm statistics: re-estimated after training on {bn['samples']} unaugmented "
-                     f"training samples in {bn['batches']} batches (`scripts/calibrate_bn.py"
-                     + (f" --frames {bn['frames']}" if bn.get("frames") else "") + f" --seed {bn['seed']}`),"
-                     " the observed points' and the priors' apart")
-    refit = ckpt.get("axis_refit")
-    if refit:
-        lines.append(f"- r_y head: its global layers re-fitted with a direction logit (`scripts/refit_axis_head.py"
-                     f" --samples {refit['samples']} --epochs {refit['epochs']} --seed {refit['seed']}`) on cached "
-                     "features of augmented training samples; the rest of the network as trained")
     lines += [
         "",
         "## Held-out test metrics (NOCS protocol, GT masks)", "",

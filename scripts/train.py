@@ -25,7 +25,6 @@ import argparse
 import sys
 
 from simdata.utils.cli import OneLineParser, fail
-from ssp_pose.tilt import TOPPLED_DEG
 from ssp_pose.train import DEFAULT_ROTATION_DEG, TrainOptions, load_config, parse_ratio, train
 
 
@@ -52,16 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--real-source", default="Real", choices=["Real", "CAMERA"],
                     help="source of the second --data root")
     ap.add_argument("--no-augment", action="store_true", help="no geometric augmentation")
-    ap.add_argument("--roll-deg", type=float, default=0.0, metavar="DEG",
-                    help="augmentation: roll about the optical axis up to DEG (default 0 = off)")
     ap.add_argument("--rotation-deg", type=float, default=DEFAULT_ROTATION_DEG, metavar="DEG",
                     help="augmentation: turn about the camera origin (random axis) up to DEG "
                          f"(default {DEFAULT_ROTATION_DEG:g}, GPV's)")
-    ap.add_argument("--topple-weight", type=float, default=1.0, metavar="W",
-                    help="draw instances tilted more than --topple-deg from their frame's support "
-                         "normal W times as often (default 1 = off)")
-    ap.add_argument("--topple-deg", type=float, default=TOPPLED_DEG, metavar="DEG",
-                    help=f"tilt above which an instance counts as toppled (default {TOPPLED_DEG:g})")
     ap.add_argument("--mask-mode", default="gt", choices=["gt", "perturbed"],
                     help="observed masks: ground truth or detector-like perturbed")
     ap.add_argument("--depth", default="noisy", choices=["noisy", "clean", "mixed"],
@@ -98,8 +90,7 @@ def main(argv=None) -> int:
             data=args.data, out=args.out, ratio=ratio, max_steps=args.max_steps, resume=args.resume, init=args.init,
             num_workers=args.num_workers, device=args.device, log_every=args.log_every,
             ckpt_every=args.ckpt_every, real_source=args.real_source, augment=not args.no_augment,
-            roll_deg=args.roll_deg, rotation_deg=args.rotation_deg, topple_weight=args.topple_weight,
-            topple_deg=args.topple_deg,
+            rotation_deg=args.rotation_deg,
             mask_mode=args.mask_mode, depth=args.depth, prior=args.prior, progress=not args.no_progress,
             sync_bn=args.sync_bn, val_data=args.val_data, val_split=args.val_split,
             val_frames=args.val_frames, val_every=args.val_every, ema=args.ema)

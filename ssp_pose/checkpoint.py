@@ -19,7 +19,7 @@ import torch
 
 from simdata.utils.atomic import atomic_save
 from simdata.utils.cli import first_line
-from ssp_pose.config import Config
+from ssp_pose.config import Config, drop_removed_options
 
 CHECKPOINT_VERSION = 1
 #: Model-config keys that shape no parameter: a warm start may change them.
@@ -89,8 +89,7 @@ def init_weights(path, cfg: Config, model: torch.nn.Module, device) -> dict:
 
     Loaded with ``weights_only=True`` (a file from elsewhere cannot run code); fp16 weights of a
     shipped checkpoint are cast back to the model's dtypes. The model configs must agree except
-    in the keys that shape no parameter (the observed point count, dropout, RANSAC settings) and
-    in ``axis_sign`` switched on from a checkpoint without it (its logit starts at zero).
+    in the keys that shape no parameter (the observed point count, dropout, RANSAC settings).
     """
     try:
         ckpt = torch.load(path, map_location=device, weights_only=True)
@@ -100,11 +99,10 @@ def init_weights(path, cfg: Config, model: torch.nn.Module, device) -> dict:
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         raise ValueError(f"--init {path}: not an ssp_pose checkpoint (no 'model' and 'config')")
     mine = {k: v for k, v in cfg.to_dict()["model"].items() if k not in _FREE_MODEL_KEYS}
-    theirs = {k: v for k, v in ckpt["config"].get("model", {}).items() if k not in _FREE_MODEL_KEYS}
+    stored = drop_removed_options(ckpt["config"], f"--init {path}: config")
+    theirs = {k: v for k, v in stored.get("model", {}).items() if k not in _FREE_MODEL_KEYS}
     # A key the checkpoint's code did not have yet takes its default (the function it had).
     theirs = {**{k: v for k, v in Config().to_dict()["model"].items() if k not in _FREE_MODEL_KEYS}, **theirs}
-    if mine.get("axis_sign") and not theirs.get("axis_sign", False):
-        theirs["axis_sign"] = True  # the direction logit is added, at zero (PoseHead's load hook)
     diff = config_diff(mine, theirs)
     if diff:
         raise ValueError(f"--init {path}: its model config differs ({'; '.join(diff)})")

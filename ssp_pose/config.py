@@ -50,14 +50,6 @@ class ModelConfig:
     conv2, conv3, conv4; pooling by 4 after conv1 and conv3), as FS-Net / GPV-Pose's
     (128, 128, 256, 256, 512). ``pose_widths`` are GPV-Pose's rotation / translation-size head
     widths (1024, 256, 256): two point-wise layers, a max pool, one global layer.
-
-    ``axis_sign`` (not in the paper, off by default): the r_y branch also gives a direction logit,
-    and r_y = sign(logit) v with v the regressed vector. The vector then learns the axis *line*
-    (a loss blind to its sign) and the logit which end of it is up (a classification loss): where
-    the end cannot be told from the points - a toppled can, a lying bottle whose neck the network
-    does not resolve - an L1 regression on r_y averages the two ends and settles perpendicular to
-    the axis (90 degrees off), where a committed sign is right half the time. Checkpoints
-    without it load into a model with it unchanged (the logit's weights start at zero: no flip).
     """
 
     direct: bool = True
@@ -73,7 +65,6 @@ class ModelConfig:
     recon_widths: tuple[int, ...] = (512, 256, 128)
     deform_widths: tuple[int, ...] = (512, 256)
     match_widths: tuple[int, ...] = (512, 256)
-    axis_sign: bool = False
     dropout: float = bounded(0.2, lo=0.0, hi=1.0, hi_open=True)
     # Umeyama + RANSAC used by the rows without Direct (NOCS -> camera similarity transform).
     ransac_iterations: int = bounded(128, lo=1, integer=True)
@@ -83,7 +74,7 @@ class ModelConfig:
 
     def __post_init__(self):
         check_bounds(self, "model.")
-        for name in ("direct", "prior", "sym_recon", "axis_sign"):
+        for name in ("direct", "prior", "sym_recon"):
             check_bool(getattr(self, name), f"model.{name}")
         for name in ("gcn_widths", "pose_widths", "recon_widths", "deform_widths", "match_widths"):
             setattr(self, name, _widths(getattr(self, name), f"model.{name}"))
@@ -108,8 +99,7 @@ class LossConfig:
     ``train_deform.py`` values (corr 1.0, Chamfer 5.0, entropy 1e-4, deformation 0.01, smooth-L1
     threshold 0.1). ``conf_k`` is GPV-Pose's 13.7 in the confidence target exp(-k |r - r_gt|^2).
     ``recon_use_pred_pose`` switches Eq. 6's target from the GT pose (default, as GPV-Pose's
-    analogous reconstruction loss) to the predicted pose. ``axis_sign_wt`` weighs the direction
-    logit's binary cross-entropy inside L_pose (``model.axis_sign``; our choice).
+    analogous reconstruction loss) to the predicted pose.
     """
 
     sym_loss: bool = True
@@ -128,7 +118,6 @@ class LossConfig:
     n_sym_rotations: int = bounded(30, lo=1, integer=True)
     conf_k: float = bounded(13.7, lo=0.0)
     recon_use_pred_pose: bool = False
-    axis_sign_wt: float = bounded(0.5, lo=0.0)
 
     def __post_init__(self):
         check_bounds(self, "loss.")
@@ -212,6 +201,7 @@ class Config:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "Config":
+        data = drop_removed_options(data)
         check_keys(cls, data, "config")
         kwargs: dict[str, Any] = {}
         if "name" in data:
@@ -255,6 +245,34 @@ class Config:
 
 # --------------------------------------------------------------------------------------------
 # Loading
+#: Options that were removed, with the values at which they did nothing (None: any value, for an
+#: option that acted only together with another removed one). A stored config (an older
+#: checkpoint's, a run folder's) holding one at such a value reads as one without it; any other
+#: value is refused with a message naming it.
+REMOVED_OPTIONS: dict[tuple[str, str], tuple | None] = {
+    ("model", "axis_sign"): (False,),  # the r_y direction logit
+    ("loss", "axis_sign_wt"): None,  # its loss weight
+}
+
+
+def drop_removed_options(data: Any, where: str = "config") -> Any:
+    """``data`` (a config dict) without the :data:`REMOVED_OPTIONS` it holds at a no-op value (a
+    copy; other input is returned as it is, for the key checks to refuse). ValueError naming
+    ``where.section.key`` for a removed option that was switched on."""
+    if not isinstance(data, dict):
+        return data
+    out = dict(data)
+    for (section, key), inert in REMOVED_OPTIONS.items():
+        part = out.get(section)
+        if not isinstance(part, dict) or key not in part:
+            continue
+        if inert is not None and not any(type(part[key]) is type(v) and part[key] == v for v in inert):
+            raise ValueError(f"{where}.{section}.{key}: {part[key]!r}: this option was removed (it did not "
+                             "pay; see CHANGELOG.md); a model trained with it cannot be loaded by this version")
+        out[section] = {k: v for k, v in part.items() if k != key}
+    return out
+
+
 def _set_by_path(data: dict, dotted: str, value) -> None:
     keys = dotted.split(".")
     if not all(keys):

@@ -263,14 +263,11 @@ class StreamBatchNorm1d(nn.BatchNorm1d):
     The encoder is shared by the observed points and the priors (the paper's Fig. 2), and in
     training each call normalises with its own batch's statistics. One set of running statistics
     would average the two streams - mean-centred, noisy partial views and complete canonical
-    shapes - so at inference the observed points were normalised with a blend that no training
-    batch had (on the s7 model, median predicted sizes up to 17 % too large, cans +8-9 % on
-    every axis; with the statistics re-estimated per stream, ``scripts/calibrate_bn.py``, test
-    IoU75 rose from 45.8 to 49.5 and 5deg5cm from 35.2 to 41.6). The affine parameters stay
-    shared; ``forward(x, prior=True)`` reads and updates
+    shapes - so at inference the observed points would be normalised with a blend that no
+    training batch had (predicted sizes come out too large). The affine parameters stay shared; ``forward(x, prior=True)`` reads and updates
     ``prior_running_mean / _var / _num_batches_tracked``, the default the usual buffers, so
-    train-mode outputs are unchanged. A checkpoint without the prior buffers (written before)
-    loads with them copied from the shared ones: the function it had.
+    train-mode outputs are unchanged. A checkpoint without the prior buffers loads with them
+    copied from the shared ones: the function it was trained with.
     """
 
     _PRIOR = ("prior_running_mean", "prior_running_var", "prior_num_batches_tracked")

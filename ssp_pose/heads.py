@@ -116,13 +116,6 @@ class CategoryLinear(nn.Module):
         return torch.baddbmm(self.bias[c][:, None, :], x, self.weight[c].transpose(1, 2))
 
 
-#: Gain on the direction logit (``ModelConfig.axis_sign``): its row of the last layer starts at
-#: zero when a trained head is warm-started, and Ranger moves each weight by about the learning
-#: rate a step whatever its gradient, so without a gain the logit would take thousands of steps
-#: to leave zero; 10 lets it move at the pace the other outputs did.
-AXIS_LOGIT_GAIN = 10.0
-
-
 class PoseHead(nn.Module):
     """Direct pose regression (the only head run at inference).
 
@@ -134,18 +127,11 @@ class PoseHead(nn.Module):
     forward(feat (B, N, C), glob (B, G), centred (B, N, 3)) -> dict of
         r_x, r_y (B, 3) unit; conf_x, conf_y (B,) in (0, 1); t_residual (B, 3); size_residual (B, 3).
     ``in_dim`` is C + G: the branches read ``[feat; glob]`` at every point (GPV-Pose's layout).
-
-    ``axis_sign`` (``ModelConfig.axis_sign``): the r_y branch has a fifth output, a direction
-    logit (times :data:`AXIS_LOGIT_GAIN`); ``r_y = sign(logit) v`` (ties keep ``v``), and
-    ``r_y_line`` (the unit ``v``) and ``axis_logit`` are output too. A state dict written without
-    it loads with the logit's row at zero, so the model's poses are those of the checkpoint.
     """
 
-    def __init__(self, in_dim: int, widths=(1024, 256, 256), dropout: float = 0.2,
-                 axis_sign: bool = False):
+    def __init__(self, in_dim: int, widths=(1024, 256, 256), dropout: float = 0.2):
         super().__init__()
         w1, w2, w3 = widths
-        self.axis_sign = bool(axis_sign)
 
         def branch(d_in: int, d_out: int) -> nn.ModuleDict:
             return nn.ModuleDict({
@@ -154,20 +140,10 @@ class PoseHead(nn.Module):
                                         nn.Dropout(dropout), nn.Linear(w3, d_out)),
             })
 
-        self.rot_y = branch(in_dim, 5 if self.axis_sign else 4)
+        self.rot_y = branch(in_dim, 4)
         self.rot_x = branch(in_dim, 4)
         self.ts = branch(in_dim + 3, 6)
         self._init_weights()
-        if self.axis_sign:
-            self._register_load_state_dict_pre_hook(self._add_axis_logit_row)
-
-    def _add_axis_logit_row(self, state, prefix, *args):
-        """Pad a 4-output r_y layer of an older state dict with a zero row (logit 0: no flip)."""
-        for name in ("weight", "bias"):
-            key = f"{prefix}rot_y.global.{len(self.rot_y['global']) - 1}.{name}"
-            value = state.get(key)
-            if isinstance(value, torch.Tensor) and value.shape[0] == 4:
-                state[key] = torch.cat([value, value.new_zeros((1,) + tuple(value.shape[1:]))])
 
     def _init_weights(self):
         # GPV-Pose: normal(0, 0.001) convolutions, unit batch norm; keeps early outputs near the
@@ -192,21 +168,15 @@ class PoseHead(nn.Module):
         rx = self.rot_x["global"](self.pooled("rot_x", feat, glob))
         ts = self.ts["global"](self.pooled("ts", feat, glob, centred))
         return {
-            **self.r_y_outputs(ry, self.axis_sign),
+            **self.r_y_outputs(ry),
             "r_x": F.normalize(rx[:, 1:], dim=-1, eps=1e-6), "conf_x": torch.sigmoid(rx[:, 0]),
             "t_residual": ts[:, :3], "size_residual": ts[:, 3:],
         }
 
     @staticmethod
-    def r_y_outputs(ry: torch.Tensor, axis_sign: bool) -> dict[str, torch.Tensor]:
-        """The r_y branch's raw (B, 4) or (B, 5) output as ``r_y, conf_y`` (and, with
-        ``axis_sign``, ``r_y_line, axis_logit``; r_y then signed by the logit)."""
-        out = {"r_y": F.normalize(ry[:, 1:4], dim=-1, eps=1e-6), "conf_y": torch.sigmoid(ry[:, 0])}
-        if axis_sign:
-            logit = AXIS_LOGIT_GAIN * ry[:, 4]
-            sign = torch.where(logit < 0, -1.0, 1.0).to(logit.dtype).detach()
-            out.update(r_y_line=out["r_y"], axis_logit=logit, r_y=out["r_y"] * sign[:, None])
-        return out
+    def r_y_outputs(ry: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The r_y branch's raw (B, 4) output as ``r_y`` (unit) and ``conf_y``."""
+        return {"r_y": F.normalize(ry[:, 1:4], dim=-1, eps=1e-6), "conf_y": torch.sigmoid(ry[:, 0])}
 
 
 class ReconstructionHead(nn.Module):

@@ -7,9 +7,7 @@ Equation numbers are the paper's own order: (1) C = M (P_prior + D), (2) c_p = R
 
 * L_pose (FS-Net / GPV-Pose, with L1): r_y, r_x (r_x skipped for rotationally symmetric samples),
   their confidences regressed to exp(-k |r - r_gt|^2) (GPV-Pose ``cal_loss_R_con``, k = 13.7),
-  translation and size residual. With ``model.axis_sign`` (ours, not the paper's), r_y's line
-  and its direction are learned apart (:func:`pose_loss`): a regression to an axis whose end the
-  points do not tell averages the two ends into a vector perpendicular to both.
+  translation and size residual.
 * L_SP: with ``sym_loss`` the symmetry-aware coordinate loss (Eq. 8) and the symmetry-aware shape
   deformation loss (Eq. 7); without, SPD's smooth-L1 correspondence loss on SPD's canonicalised
   NOCS. Both add SPD's other terms: Chamfer of the deformed prior to the instance model, entropy
@@ -201,8 +199,7 @@ def assignment_entropy(assign_logits: torch.Tensor) -> torch.Tensor:
 
 
 def pose_loss(out: dict, R_gt: torch.Tensor, t_gt: torch.Tensor, size_gt: torch.Tensor,
-              mean_size: torch.Tensor, sym_type: torch.Tensor, conf_k: float = 13.7,
-              axis_sign_wt: float = 0.5) -> dict:
+              mean_size: torch.Tensor, sym_type: torch.Tensor, conf_k: float = 13.7) -> dict:
     """L_pose terms (FS-Net / GPV-Pose, L1).
 
     ``rot_y``, ``rot_x``: L1 of the unit axis predictions against R_gt's columns (rot_x over the
@@ -210,41 +207,23 @@ def pose_loss(out: dict, R_gt: torch.Tensor, t_gt: torch.Tensor, size_gt: torch.
     against exp(-conf_k |r - r_gt|^2); the target is detached (GPV-Pose lets it back-propagate
     into r, which would push r by the confidence's error). ``t``: L1 of t, which equals L1 of
     the residual to the points' mean. ``size``: L1 of the size residual to the category mean.
-    With a direction logit (``out["axis_logit"]``, ``ModelConfig.axis_sign``): ``rot_y`` is the
-    L1 of the axis line ``r_y_line`` to the nearer of +-r_y_gt, and ``axis_sign`` the binary
-    cross-entropy (weight ``axis_sign_wt``) of the logit against "the line points to +r_y_gt";
-    the confidence's target uses the signed r_y. Returns a dict of scalars.
+    Returns a dict of scalars.
     """
     gx = R_gt[:, :, 0]
     not_rot = sym_type != SYM_ROTATIONAL
     err_x = (out["r_x"] - gx).abs().mean(-1)
     cx = torch.exp(-conf_k * (out["r_x"] - gx).pow(2).sum(-1)).detach()
-    y = r_y_terms(out, R_gt[:, :, 1], conf_k, axis_sign_wt)
-    sign = {"pose_axis_sign": y.pop("pose_axis_sign")} if "pose_axis_sign" in y else {}
-    return {  # the log's column order of the runs before r_y_terms
-        "pose_rot_y": y["pose_rot_y"],
+    gy = R_gt[:, :, 1]
+    err_y = (out["r_y"] - gy).abs().mean(-1)
+    cy = torch.exp(-conf_k * (out["r_y"] - gy).pow(2).sum(-1)).detach()
+    return {
+        "pose_rot_y": err_y.mean(),
         "pose_rot_x": _batch_mean(err_x, not_rot),
-        "pose_conf_y": y["pose_conf_y"],
+        "pose_conf_y": (out["conf_y"] - cy).abs().mean(),
         "pose_conf_x": _batch_mean((out["conf_x"] - cx).abs(), not_rot),
         "pose_t": (out["t"] - t_gt).abs().mean(),
         "pose_size": (out["size_residual"] - (size_gt - mean_size)).abs().mean(),
-        **sign,
     }
-
-
-def r_y_terms(out: dict, gy: torch.Tensor, conf_k: float = 13.7, axis_sign_wt: float = 0.5) -> dict:
-    """The r_y part of :func:`pose_loss` (``pose_rot_y``, ``pose_conf_y`` and, with a direction
-    logit, ``pose_axis_sign``) from ``out``'s r_y entries and the GT axis ``gy`` (B, 3)."""
-    terms = {}
-    if "axis_logit" in out:
-        line = out["r_y_line"]
-        err_y = torch.minimum((line - gy).abs().mean(-1), (line + gy).abs().mean(-1))
-        up = ((line * gy).sum(-1) > 0).to(line.dtype).detach()
-        terms["pose_axis_sign"] = axis_sign_wt * F.binary_cross_entropy_with_logits(out["axis_logit"], up)
-    else:
-        err_y = (out["r_y"] - gy).abs().mean(-1)
-    cy = torch.exp(-conf_k * (out["r_y"] - gy).pow(2).sum(-1)).detach()
-    return {"pose_rot_y": err_y.mean(), "pose_conf_y": (out["conf_y"] - cy).abs().mean(), **terms}
 
 
 def recon_loss(mirrored: torch.Tensor, points: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
@@ -317,8 +296,7 @@ def ssp_pose_loss(outputs: dict, batch: dict, config: Config) -> dict[str, torch
         size_gt = _require(batch, "size", (b, 3)).to(points.dtype)
         mean_size = torch.as_tensor(categories.MEAN_SIZES_M, dtype=points.dtype,
                                     device=points.device)[category]
-        terms.update(pose_loss(outputs, R_gt, t_gt, size_gt, mean_size, sym_type, lc.conf_k,
-                                lc.axis_sign_wt))
+        terms.update(pose_loss(outputs, R_gt, t_gt, size_gt, mean_size, sym_type, lc.conf_k))
         terms["L_pose"] = sum(terms[k] for k in list(terms) if k.startswith("pose_"))
     else:
         terms["L_pose"] = zero

@@ -106,7 +106,7 @@ class SSPPose(nn.Module):
         self.encoder = GCN3DEncoder(cfg.gcn_widths, cfg.neighbor_num, cfg.support_num, cfg.pool_rate,
                                     N_CATEGORIES)
         p_dim, g_dim = self.encoder.point_dim, self.encoder.global_dim
-        self.pose_head = (PoseHead(p_dim + g_dim, cfg.pose_widths, cfg.dropout, cfg.axis_sign)
+        self.pose_head = (PoseHead(p_dim + g_dim, cfg.pose_widths, cfg.dropout)
                           if cfg.direct else None)
         self.recon_head = ReconstructionHead(p_dim + g_dim, cfg.recon_widths) if cfg.sym_recon else None
         if cfg.prior:

@@ -21,20 +21,5 @@ def support_tilts(ups: np.ndarray) -> np.ndarray:
 #: ``scripts/pose_by_tilt.py --tilt-deg``).
 TOPPLED_DEG = 20.0
 #: The fewest objects of a frame whose median up axis is taken as its support normal (the default of
-#: :func:`frame_tilts`, ``ssp_pose.train.topple_weights`` and ``pose_by_tilt.py --min-objects``).
+#: ``pose_by_tilt.py --min-objects``).
 SUPPORT_MIN_OBJECTS = 3
-
-
-def frame_tilts(frames: np.ndarray, ups: np.ndarray, min_objects: int = SUPPORT_MIN_OBJECTS) -> np.ndarray:
-    """:func:`support_tilts` of many frames' objects at once: (n,) degrees for the (n,) frame
-    indices and (n, 3) unit up axes; NaN for the objects of a frame with fewer than
-    ``min_objects`` objects (too few for the median to find the support; NaN compares False
-    with any threshold)."""
-    frames, ups = np.asarray(frames), np.asarray(ups, dtype=np.float64)
-    out = np.full(len(frames), np.nan)
-    order = np.argsort(frames, kind="stable")
-    starts = np.flatnonzero(np.r_[True, np.diff(frames[order]) != 0])
-    for members in np.split(order, starts[1:]):
-        if members.size >= min_objects:
-            out[members] = support_tilts(ups[members])
-    return out

@@ -72,10 +72,9 @@ from simdata.utils.checks import check_choice, check_integer
 from simdata.utils.config import bounded, check_bounds
 from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_diff, init_weights,
                                  load_resume, rng_state, set_rng_state)
-from ssp_pose.config import Config, load_config, parse_ratio
+from ssp_pose.config import Config, drop_removed_options, load_config, parse_ratio
 from ssp_pose.engine import (EpochBatchSampler, build_ema, build_optimizer, epoch_loader,
                              learning_rate, to_device, train_step)
-from ssp_pose.tilt import SUPPORT_MIN_OBJECTS, TOPPLED_DEG, frame_tilts
 from ssp_pose.model import SSPPose
 from ssp_pose.train_log import CsvLog, RunningMean, plot_curves, tensorboard_writer
 
@@ -115,16 +114,8 @@ class TrainOptions:
         real_source: source name of the second root (``"Real"``, or ``"CAMERA"`` for a second
             CAMERA25-layout root).
         augment: FS-Net-style augmentation (:class:`ssp_pose.data.dataset.AugmentConfig` defaults).
-        roll_deg: the augmentation's roll about the optical axis, up to this many degrees
-            (``AugmentConfig.roll_deg``; 0 = off).
         rotation_deg: the augmentation's turn about the camera origin (random axis), up to this
             many degrees (``AugmentConfig.rotation_deg``; default GPV's 15).
-        topple_weight: draw weight of a training instance tilted more than ``topple_deg`` from its
-            frame's support normal (:func:`topple_weights`), relative to 1 for the others; 1 = off
-            (each root walked in random order). Lying bottles, cans and mugs are ~17 % of the
-            objects and the hardest poses.
-        topple_deg: the tilt, in degrees, above which an instance counts as toppled (default 20,
-            as ``scripts/pose_by_tilt.py``).
         mask_mode: ``"gt"`` or ``"perturbed"`` (detector-like masks) observed masks.
         depth: ``"noisy"`` (sensor depth), ``"clean"`` (our generator's noise-free depth) or
             ``"mixed"`` (half the draws clean, half sensor: robust to both). A ``"Real"`` second
@@ -154,10 +145,7 @@ class TrainOptions:
     ckpt_every: int | None = bounded(None, lo=0, integer=True, optional=True)
     real_source: str = "Real"
     augment: bool = True
-    roll_deg: float = bounded(0.0, lo=0.0, hi=180.0)
     rotation_deg: float = bounded(DEFAULT_ROTATION_DEG, lo=0.0, hi=180.0)
-    topple_weight: float = bounded(1.0, lo=1.0)
-    topple_deg: float = bounded(TOPPLED_DEG, lo=0.0, hi=180.0, lo_open=True, hi_open=True)
     mask_mode: str = "gt"
     depth: str = "noisy"
     prior: str | os.PathLike | None = None
@@ -222,12 +210,8 @@ class TrainOptions:
         d["prior"] = None if self.prior is None else str(Path(self.prior).resolve())
         if self.init is not None:
             d["init"] = str(Path(self.init).resolve())
-        if self.roll_deg:
-            d["roll_deg"] = float(self.roll_deg)
         if self.rotation_deg != DEFAULT_ROTATION_DEG:
             d["rotation_deg"] = float(self.rotation_deg)
-        if self.topple_weight != 1:
-            d["topple_weight"], d["topple_deg"] = float(self.topple_weight), float(self.topple_deg)
         if self.ema:
             d["ema"] = float(self.ema)
         return d
@@ -243,7 +227,7 @@ def build_datasets(cfg: Config, options: TrainOptions) -> list[PoseDataset | Pac
     except FileNotFoundError as e:
         raise ValueError(str(e)) from None
     prior = subsample_prior(prior, cfg.model.n_prior_points)
-    augment = AugmentConfig(roll_deg=options.roll_deg, rotation_deg=options.rotation_deg) if options.augment else None
+    augment = AugmentConfig(rotation_deg=options.rotation_deg) if options.augment else None
     datasets = []
     for k, (root, source) in enumerate(zip(options.data, options.sources)):
         if is_pack(root):
@@ -284,16 +268,6 @@ def _pack_dataset(cfg: Config, options: TrainOptions, root: str, source: str,
     if len(ds) == 0:
         raise ValueError(f"--data {root}: the pack has no object instances")
     return ds
-
-
-def topple_weights(dataset: PoseDataset | PackDataset, weight: float, tilt_deg: float = TOPPLED_DEG,
-                   min_objects: int = SUPPORT_MIN_OBJECTS) -> np.ndarray:
-    """(len(dataset),) draw weights: ``weight`` for an instance whose ground-truth up axis (NOCS y)
-    is tilted more than ``tilt_deg`` from its frame's support normal
-    (:func:`ssp_pose.tilt.frame_tilts`, against the median of the frame's up axes), 1 otherwise and
-    for every instance of a frame with fewer than ``min_objects`` instances (no reliable normal)."""
-    tilts = frame_tilts(dataset.instances["frame"], dataset.instances["R"][:, :, 1], min_objects)
-    return np.where(tilts > tilt_deg, float(weight), 1.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -372,7 +346,7 @@ def _restore(cfg: Config, options: TrainOptions, last_path: Path, model, optimiz
     """Load ``last.pt`` into model, optimiser and weight average (and this process's RNG); the
     step reached."""
     ckpt = load_resume(last_path, device)
-    diff = config_diff(cfg.to_dict(), ckpt["config"])
+    diff = config_diff(cfg.to_dict(), drop_removed_options(ckpt["config"], f"--resume {last_path}: config"))
     if diff:
         raise ValueError(f"--resume: the config differs from the checkpoint's ({'; '.join(diff)})")
     diff = config_diff(options.data_options(), ckpt["data_options"])
@@ -551,14 +525,8 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
         model, device_ids=[dd.local_rank] if use_cuda else None) if dd.enabled else model
 
     spe, total = tc.steps_per_epoch, tc.total_steps
-    weights = None
-    if options.topple_weight != 1:
-        weights = [topple_weights(d, options.topple_weight, options.topple_deg) for d in datasets]
-        if dd.rank == 0:
-            print("toppled instances (drawn x{:g}): {}".format(options.topple_weight, ", ".join(
-                f"{np.mean(w > 1):.1%}" for w in weights)), flush=True)
     sampler = MixedSampler([len(d) for d in datasets], options.ratio, num_samples=spe * tc.batch_size,
-                           seed=tc.seed, weights=weights)
+                           seed=tc.seed)
     stop = total if options.max_steps is None else min(int(options.max_steps), total)
     if options.max_steps is not None and options.max_steps > total and dd.rank == 0:
         print(f"note: --max-steps {options.max_steps} is beyond the schedule's {total} steps (train.epochs x "

@@ -268,32 +268,6 @@ def test_rotation_augmentation_turns_about_the_camera(tree):
         np.testing.assert_allclose(a["points"] @ dR.T, b["points"], atol=1e-5)
 
 
-def test_roll_augmentation_turns_about_the_optical_axis(tree):
-    """The roll turns points, R and t about camera z (a rolled camera: depth unchanged), labels
-    stay exact, and with roll_deg 0 every other draw is as before."""
-    plain = PoseDataset(tree, n_points=64, prior=PRIOR)
-    roll = PoseDataset(tree, n_points=64, prior=PRIOR, augment=AugmentConfig(
-        translation=False, rotation=False, box_scaling=False, box_cage=False, jitter=False,
-        roll_deg=180.0, **ALWAYS))
-    angles = []
-    for i in range(len(roll)):
-        a, b = plain[i], roll[i]
-        dR = b["R"] @ a["R"].T
-        np.testing.assert_allclose(dR[2], [0, 0, 1], atol=1e-6)  # about z: depth unchanged
-        np.testing.assert_allclose(dR @ a["t"], b["t"], atol=1e-5)
-        np.testing.assert_allclose(a["points"] @ dR.T, b["points"], atol=1e-5)
-        assert _residual(b)[b["nocs_valid"]].max() < 1.3 * _residual(a)[a["nocs_valid"]].max() + 1e-4
-        angles.append(np.degrees(np.arctan2(dR[1, 0], dR[0, 0])))
-    assert np.ptp(angles) > 30
-    default, off = (PoseDataset(tree, n_points=64, prior=PRIOR, augment=AugmentConfig(roll_deg=d, **ALWAYS))
-                    for d in (15.0, 0.0))
-    np.testing.assert_array_equal(off[0]["points"], PoseDataset(
-        tree, n_points=64, prior=PRIOR, augment=AugmentConfig(**ALWAYS))[0]["points"])
-    assert not np.allclose(default[0]["R"], off[0]["R"])
-    with pytest.raises(ValueError, match="roll_deg"):
-        AugmentConfig(roll_deg=-1.0)
-
-
 def test_box_cage_only_for_bowls_and_mugs(tree):
     cage_only = AugmentConfig(translation=False, rotation=False, box_scaling=False, jitter=False, **ALWAYS)
     plain = PoseDataset(tree, n_points=256, prior=PRIOR)
@@ -366,24 +340,6 @@ def test_mixed_sampler_ratio():
     with pytest.raises(ValueError, match="ratio"):
         MixedSampler([3, 4], ratio=(3,))
 
-
-def test_mixed_sampler_weights_draw_in_proportion_and_keep_the_ratio():
-    w = np.ones(30)
-    w[:5] = 4.0  # five samples 4x as likely: 20 / 45 of the synthetic draws
-    sampler = MixedSampler([30, 7], ratio=(3, 1), num_samples=4000, seed=3, weights=[w, None])
-    idx = np.array(list(sampler))
-    src = (idx >= 30).astype(int)
-    assert (src.reshape(-1, 4).sum(1) == 1).all()
-    share = np.mean(idx[src == 0] < 5)
-    assert abs(share - 20 / 45) < 0.03
-    assert len(set(idx[src == 1][:7])) == 7  # the unweighted source is still walked without repeats
-    assert list(MixedSampler([30, 7], (3, 1), num_samples=4000, seed=3, weights=[w, None])) == idx.tolist()
-    # all-ones weights draw with replacement, not the walk: they are not the unweighted order
-    assert list(MixedSampler([30, 7], (3, 1), num_samples=40, seed=3)) != \
-        list(MixedSampler([30, 7], (3, 1), num_samples=40, seed=3, weights=[np.ones(30), None]))
-    for bad in ([np.ones(29), None], [np.zeros(30), None], [-np.ones(30), None], [np.ones(30)]):
-        with pytest.raises(ValueError, match="weights"):
-            MixedSampler([30, 7], (3, 1), weights=bad)
 
 
 def test_mixed_dataset_over_pose_datasets(tree):

@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from ssp_pose import evaluate as ev
-from ssp_pose import results_io, tilt
+from ssp_pose import results_io
 from ssp_pose.plots import draw_pose_overlay, plot_precision_curves
 
 ID = {name: k + 1 for k, name in enumerate(ev.CLASS_NAMES)}
@@ -494,20 +494,6 @@ def test_zero_pred_bboxes_and_bad_rows_are_rejected():
     with pytest.raises(ValueError, match="outside 0..6"):
         ev.evaluate([dict(r, pred_class_ids=np.array([9]))])
 
-
-def test_frame_tilts_measure_each_frame_against_its_own_support():
-    up = np.array([0.0, 1.0, 0.0])
-    side = np.array([1.0, 0.0, 0.0])
-    other = Rotation.from_euler("x", 40, degrees=True).apply(up)  # frame 1's camera looks down 40 deg
-    frames = np.array([1, 0, 0, 1, 0, 1, 2, 2])
-    ups = np.stack([other, up, up, other, side, side, up, side])
-    tilts = tilt.frame_tilts(frames, ups)
-    np.testing.assert_allclose(tilts[:6], [0, 0, 0, 0, 90, 90], atol=1e-6)
-    assert np.isnan(tilts[6:]).all()  # two objects: no support estimate
-    assert tilt.frame_tilts(np.zeros(0, int), np.zeros((0, 3))).shape == (0,)
-
-
-# ---------------------------------------------------------------- plots
 
 def test_plot_precision_curves_writes_a_png(tmp_path):
     rng = np.random.default_rng(2)

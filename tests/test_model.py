@@ -387,7 +387,7 @@ def test_heads_on_split_features_equal_the_heads_on_the_broadcast_concatenation(
         fg = torch.cat([feat, bc(glob)], 2)
         raw = pose_raw([pose.rot_y["local"](fg).max(1).values, pose.rot_x["local"](fg).max(1).values,
                         pose.ts["local"](torch.cat([fg, centred], 2)).max(1).values])
-        return pose_out({**PoseHead.r_y_outputs(raw[:, :4], False),
+        return pose_out({**PoseHead.r_y_outputs(raw[:, :4]),
                          "conf_x": torch.sigmoid(raw[:, 4]),
                          "r_x": torch.nn.functional.normalize(raw[:, 5:8], dim=-1, eps=1e-6),
                          "t_residual": raw[:, 8:11], "size_residual": raw[:, 11:]})
@@ -537,28 +537,20 @@ def test_pool_layer_matches_pooling_every_point_then_sampling():
                                    torch.autograd.grad(full[:, sample], f, w)[0])
 
 
-def test_axis_sign_head_flips_r_y_by_its_logit_and_loads_checkpoints_without_it():
-    cfg = tiny(Config.from_yaml(CONFIGS / "D.yaml"))
-    torch.manual_seed(0)
-    old = SSPPose(cfg).eval()
-    signed_cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, axis_sign=True))
-    new = SSPPose(signed_cfg).eval()
-    new.load_state_dict(old.state_dict())  # the logit's row is added at zero
-    batch = make_batch()
-    with torch.no_grad():
-        a = old.forward_pose(batch["points"], batch["category"])
-        b = new.forward_pose(batch["points"], batch["category"])
-        for k in ("R", "t", "size", "r_y", "conf_y"):
-            torch.testing.assert_close(b[k], a[k], rtol=0, atol=0)
-        assert torch.equal(b["axis_logit"], torch.zeros(len(batch["points"])))
-        layer = new.pose_head.rot_y["global"][-1]
-        layer.bias[4] = -1.0  # every logit negative: r_y flips, its line does not
-        c = new.forward_pose(batch["points"], batch["category"])
-    torch.testing.assert_close(c["r_y"], -a["r_y"])
-    torch.testing.assert_close(c["r_y_line"], a["r_y"])
-    torch.testing.assert_close(c["R"][:, :, 1], -a["R"][:, :, 1], atol=1e-5, rtol=0)
-    new.train()
-    terms = ssp_pose_loss(new(batch), batch, signed_cfg)
-    assert "pose_axis_sign" in terms and torch.isfinite(terms["total"])
-    terms["total"].backward()
-    assert layer.weight.grad[4].abs().sum() > 0  # the logit learns
+def test_a_removed_option_loads_at_its_no_op_value_and_is_refused_when_on():
+    """The shipped checkpoint stores ``model.axis_sign: false`` (an option since removed): it
+    loads, as does any config holding the removed option off; one holding it on is refused."""
+    from ssp_pose.infer import SHIPPED_CHECKPOINT, load_model
+
+    stored = torch.load(SHIPPED_CHECKPOINT, weights_only=True)["config"]
+    assert stored["model"]["axis_sign"] is False
+    _, config, model = load_model(SHIPPED_CHECKPOINT)
+    assert config.model == Config.from_dict({**stored, "model": {k: v for k, v in stored["model"].items()
+                                                                 if k != "axis_sign"}}).model
+    plain = Config.from_dict({"model": {"axis_sign": False}, "loss": {"axis_sign_wt": 0.5}})
+    assert plain.to_dict() == Config().to_dict() and "axis_sign" not in plain.to_dict()["model"]
+    for bad in (True, 1, "false"):
+        with pytest.raises(ValueError, match=r"config\.model\.axis_sign: .*this option was removed"):
+            Config.from_dict({"model": {"axis_sign": bad}})
+    with pytest.raises(ValueError, match="unknown key"):
+        Config.from_dict({"model": {"axis_signs": False}})

@@ -346,18 +346,17 @@ def test_init_warm_starts_from_a_checkpoint(straight_run, tmp_path, capsys):
                "--set", "model.n_points=256", "--set", "model.dropout=0.3") == 0
     assert cli(*args, "--out", tmp_path / "y", "--init", tmp_path / "none.pt") == 2
     assert "no such checkpoint file" in capsys.readouterr().err
-    # a checkpoint written before model.axis_sign existed (its config lacks the key) warm-starts a
-    # run without it and one with it (the direction logit added at zero)
+    # a checkpoint holding a removed option at its no-op value warm-starts a run; switched on, it is refused
     old = torch.load(run_a / "final.pt", weights_only=False)
-    old["config"]["model"].pop("axis_sign")
+    old["config"]["model"]["axis_sign"] = False
+    old["config"]["loss"]["axis_sign_wt"] = 0.5
     torch.save(old, tmp_path / "older.pt")
     assert cli(*args, "--out", tmp_path / "plain", "--init", tmp_path / "older.pt", "--max-steps", 1) == 0
-    assert cli(*args, "--out", tmp_path / "signed", "--init", tmp_path / "older.pt", "--max-steps", 1,
-               "--set", "model.axis_sign=true") == 0
-    signed = torch.load(tmp_path / "signed" / "final.pt", weights_only=False)["model"]
-    key = next(k for k in signed if k.startswith("pose_head.rot_y.global") and k.endswith("bias")
-               and signed[k].shape == (5,))
-    torch.testing.assert_close(signed[key][:4], b["model"][key][:4], atol=0.05, rtol=0)
+    old["config"]["model"]["axis_sign"] = True
+    torch.save(old, tmp_path / "signed.pt")
+    capsys.readouterr()
+    assert cli(*args, "--out", tmp_path / "signed", "--init", tmp_path / "signed.pt", "--max-steps", 1) == 2
+    assert "model.axis_sign: True: this option was removed" in capsys.readouterr().err
 
 
 def test_bad_input(data_root, tmp_path, capsys, straight_run):
@@ -388,45 +387,10 @@ def test_bad_input(data_root, tmp_path, capsys, straight_run):
     msg = err(*args, "--out", run, "--resume", "--set", "train.lr=0.5")
     assert "config differs" in msg and "train.lr" in msg
     assert "depth" in err(*args, "--out", run, "--resume", "--depth", "mixed")  # a data option
-    assert "roll_deg" in err(*args, "--out", run, "--resume", "--roll-deg", "90")  # so is the roll
     assert "rotation_deg" in err(*args, "--out", run, "--resume", "--rotation-deg", "45")  # and the turn
     assert "--rotation-deg must be a number in [0.0, 180.0], got -5.0" in err(*base, "--data", data_root,
                                                                             "--rotation-deg", "-5")
-    assert "--roll-deg must be a number in [0.0, 180.0], got 200.0" in err(*base, "--data", data_root,
-                                                                         "--roll-deg", "200")
-    assert "topple_weight" in err(*args, "--out", run, "--resume", "--topple-weight", "3")
-    assert "--topple-weight must be a number >= 1.0, got 0.5" in err(*base, "--data", data_root,
-                                                                             "--topple-weight", "0.5")
-    assert "--topple-deg must be a number in (0.0, 180.0), got 0.0" in err(*base, "--data", data_root,
-                                                                         "--topple-deg", "0")
     assert not (tmp_path / "run").exists()  # nothing written on bad input
-
-
-def test_topple_weights_mark_the_instances_tilted_off_their_frames_support():
-    from types import SimpleNamespace
-
-    from ssp_pose.train import topple_weights
-
-    def rot_x(deg):
-        a = math.radians(deg)
-        return np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
-
-    tilt = rot_x(-30.0)  # the camera looks down at the table: every up axis shares this tilt
-    # frame 0: four objects, the third lying on its side; frame 1: two objects (no reliable normal)
-    R = [tilt, tilt @ rot_x(5), tilt @ rot_x(90), tilt, tilt, tilt @ rot_x(90)]
-    ds = SimpleNamespace(instances={"frame": np.array([0, 0, 0, 0, 1, 1]), "R": np.stack(R)})
-    np.testing.assert_array_equal(topple_weights(ds, 4.0), [1, 1, 4, 1, 1, 1])
-    np.testing.assert_array_equal(topple_weights(ds, 4.0, tilt_deg=3.0), [1, 4, 4, 1, 1, 1])
-    np.testing.assert_array_equal(topple_weights(ds, 4.0, min_objects=2), [1, 1, 4, 1, 4, 4])
-
-
-def test_topple_weight_trains_and_records_the_option(data_root, tmp_path, capsys):
-    run = tmp_path / "run"
-    assert cli("--config", TINY, "--data", data_root, "--out", run, "--no-progress", "--topple-weight", 3,
-               "--topple-deg", 15, *sets("train.epochs=1", "train.steps_per_epoch=2")) == 0
-    assert "toppled instances (drawn x3)" in capsys.readouterr().out
-    saved = json.loads((run / "run.json").read_text())
-    assert saved["topple_weight"] == 3.0 and saved["topple_deg"] == 15.0
 
 
 def test_ship_model_card_covers_warm_restarts(straight_run, data_root, tmp_path):
@@ -514,83 +478,31 @@ def _bn_reference(model: SSPPose, batches: list[dict]) -> dict[tuple[str, bool],
     return {k: tuple(torch.stack(v).mean(0)) for k, v in calls.items()}
 
 
-def test_recalibrate_batch_norm_takes_the_statistics_of_the_data(data_root):
-    """PreciseBN: after the pass every running mean / variance is the average of the batch
-    statistics on the given samples (not an EMA of earlier ones), no parameter moved, and each
-    batch norm's momentum and the model's mode are as before."""
-    from ssp_pose.engine import recalibrate_batch_norm
-
-    cfg = load_config(TINY, SMALL + ["model.dropout=0.3"])
-    ds = PoseDataset(data_root, n_points=cfg.model.n_points,
-                     prior=subsample_prior(load_prior(), cfg.model.n_prior_points))
-    batches = [collate([ds[i] for i in range(k, k + 4)]) for k in (0, 4)]
-    torch.manual_seed(0)
-    model = SSPPose(cfg)
-    norms = {n: m for n, m in model.named_modules() if isinstance(m, torch.nn.BatchNorm1d)}
-    assert len(norms) >= 5
-    for m in model.buffers():  # stale statistics (both streams), as a training leaves them
-        if m.is_floating_point():
-            m.add_(3.0)
-    norms[next(iter(norms))].momentum = 0.01
-    params = {k: v.clone() for k, v in model.named_parameters()}
-    model.eval()
-    want = _bn_reference(copy.deepcopy(model), batches)
-    assert recalibrate_batch_norm(model, batches) == 8
-    assert not model.training
-    assert {name for name, prior in want if prior} == {"encoder.bn1", "encoder.bn2", "encoder.bn3"}
-    for (name, prior), (mean, var) in want.items():
-        m = norms[name]
-        got = (m.prior_running_mean, m.prior_running_var) if prior else (m.running_mean, m.running_var)
-        assert torch.allclose(got[0], mean, atol=1e-5, rtol=1e-4), (name, prior)
-        assert torch.allclose(got[1], var, atol=1e-5, rtol=1e-3), (name, prior)
-    assert norms[next(iter(norms))].momentum == 0.01 and all(
-        m.momentum == 0.1 for n, m in list(norms.items())[1:])
-    assert all(torch.equal(v, params[k]) for k, v in model.named_parameters())
-    with pytest.raises(ValueError, match="no batches"):
-        recalibrate_batch_norm(model, [])
-
-
-def test_calibrate_bn_then_reship_a_shipped_checkpoint(straight_run, data_root, tmp_path, capsys):
-    """scripts/calibrate_bn.py re-estimates a checkpoint's batch-norm statistics (parameters and
-    input file untouched, a record added) and ship_model.py --checkpoint re-ships it without the
-    run folders: the stages from its history, the training data from its record, the
-    calibration on the card; bad input is refused with the argument named."""
+def test_reship_a_shipped_checkpoint_from_its_history(straight_run, data_root, tmp_path):
+    """ship_model.py --checkpoint re-ships a shipped checkpoint without the run folders: the stages
+    from its history, the training data from its record (or, for a file without the record, counted
+    from --data with --instances or --frames); bad input is refused with the argument named."""
     run_a, _ = straight_run
-    ev, ship, cal = tmp_path / "eval", tmp_path / "ship", tmp_path / "cal.pt"
+    ev, ship = tmp_path / "eval", tmp_path / "ship"
     subprocess.run([sys.executable, str(REPO / "scripts" / "eval.py"), "--checkpoint", str(run_a / "final.pt"),
                     "--data", str(data_root), "--split", "train", "--out", str(ev), "--overlays", "0",
                     "--threads", "1"], check=True, capture_output=True)
     ship_cli = load_script("ship_model", "scripts_ship_model")
     ship_cli.main(["--run", str(run_a), "--data", str(data_root), "--eval", str(ev), "--out", str(ship)])
     shipped = ship / "ssp_pose_d_cpu.pt"
-    before = shipped.read_bytes()
-    calib = load_script("calibrate_bn", "scripts_calibrate_bn")
-    assert calib.main(["--checkpoint", str(shipped), "--data", str(data_root), "--out", str(cal),
-                       "--batches", "2", "--frames", "6", "--threads", "1"]) == 0
-    assert shipped.read_bytes() == before
-    a, b = torch.load(shipped, weights_only=True), torch.load(cal, weights_only=True)
-    assert b["bn_calibration"]["samples"] > 0 and b["bn_calibration"]["frames"] == 6
-    assert b["history"] == a["history"]
-    assert b["training_data"] == a["training_data"] and b["training_data"]["frames"] == 6
-    moved = [k for k in a["model"] if "running_mean" in k and not torch.equal(a["model"][k], b["model"][k])]
-    assert "encoder.bn1.running_mean" in moved and "encoder.bn1.prior_running_mean" in moved
+    a = torch.load(shipped, weights_only=True)
     params = dict(SSPPose(load_config(run_a / "config.yaml")).named_parameters())
-    assert all(torch.equal(a["model"][k], b["model"][k]) for k in params)
-    assert all(b["model"][k].dtype == torch.float16 for k in params)  # the shipped precision kept
-
-    ds = PoseDataset(data_root, n_points=128)
-    n_first = int((ds.instances["frame"] < 3).sum())
-    first = calib.calibrate(shipped, data_root, tmp_path / "first.pt", batches=50, frames=3)
-    assert first["samples"] == n_first < len(ds)  # the first 3 frames' alone
+    assert all(a["model"][k].dtype == torch.float16 for k in params)  # the shipped precision
 
     out = tmp_path / "reship"
-    ship_cli.main(["--checkpoint", str(cal), "--data", str(data_root), "--eval", str(ev), "--out", str(out)])
+    ship_cli.main(["--checkpoint", str(shipped), "--data", str(data_root), "--eval", str(ev), "--out", str(out)])
     card = (out / "MODEL_CARD.md").read_text()
-    assert "- steps: 8 in all, 64 samples" in card and "batch-norm statistics: re-estimated" in card, card
-    assert "6 frames" in card
+    assert "- steps: 8 in all, 64 samples" in card, card
+    b = torch.load(out / "ssp_pose_d_cpu.pt", weights_only=True)
+    assert b["history"] == a["history"] and b["training_data"] == a["training_data"]
     # a shipped file from before the training_data record needs --instances
     old = tmp_path / "old.pt"
-    torch.save({k: v for k, v in b.items() if k != "training_data"}, old)
+    torch.save({k: v for k, v in a.items() if k != "training_data"}, old)
     with pytest.raises(SystemExit, match="--instances"):
         ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out)])
     with pytest.raises(SystemExit, match="--instances must be at least 1"):
@@ -605,57 +517,6 @@ def test_calibrate_bn_then_reship_a_shipped_checkpoint(straight_run, data_root, 
     ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
                    "--instances", "3"])
     assert torch.load(out / "ssp_pose_d_cpu.pt", weights_only=True)["training_data"]["observations"] >= 3
-
-    capsys.readouterr()
-    for args, want in [(["--out", str(shipped)], "--out must differ from --checkpoint"),
-                       (["--out", str(tmp_path / "x.pt"), "--batches", "0"], "--batches must be at least 1"),
-                       (["--out", str(tmp_path / "x.pt"), "--data", str(tmp_path / "none")], "not a directory"),
-                       (["--out", str(tmp_path / "x.pt"), "--frames", "7"], "--frames 7: the train split")]:
-        base = {"--checkpoint": str(shipped), "--data": str(data_root)}
-        argv = [x for k, v in base.items() if k not in args for x in (k, v)] + args
-        assert calib.main(argv) == 2
-        assert want in capsys.readouterr().err
-    assert calib.main(["--checkpoint", str(tmp_path / "no.pt"), "--data", str(data_root),
-                       "--out", str(tmp_path / "x.pt")]) == 2
-    assert "no such file" in capsys.readouterr().err
-    assert not (tmp_path / "x.pt").exists()
-
-
-def test_refit_axis_head_changes_only_the_r_y_branchs_global_layers(straight_run, data_root, tmp_path, capsys):
-    """scripts/refit_axis_head.py turns axis_sign on and re-fits the r_y branch's last layers on
-    cached features: those change, every other tensor (and the dtype) stays, the record is written,
-    the result loads for inference and is reproducible from its seed; bad input names the argument."""
-    from ssp_pose.infer import load_model
-
-    run_a, _ = straight_run
-    refit = load_script("refit_axis_head", "scripts_refit_axis_head")
-    out, again = tmp_path / "refit.pt", tmp_path / "again.pt"
-    for path in (out, again):
-        assert refit.main(["--checkpoint", str(run_a / "final.pt"), "--data", str(data_root), "--out", str(path),
-                           "--samples", "40", "--epochs", "3", "--threads", "1"]) == 0
-    a, b = torch.load(run_a / "final.pt", weights_only=False), torch.load(out, weights_only=False)
-    assert b["config"]["model"]["axis_sign"] is True and b["axis_refit"]["epochs"] == 3
-    assert b["axis_refit"]["held_out"] >= 1 and "toppled" in b["axis_refit"]["held_out_within_10deg_after"]
-    changed = {k for k in b["model"] if k not in a["model"] or not torch.equal(a["model"][k], b["model"][k])}
-    assert changed and all(k.startswith("pose_head.rot_y.global.") for k in changed), sorted(changed)
-    assert any(k.endswith("weight") for k in changed)
-    last = max(k for k in b["model"] if k.startswith("pose_head.rot_y.global.") and k.endswith("bias"))
-    assert b["model"][last].shape == (5,)  # the direction logit's row
-    assert all(torch.equal(v, torch.load(again, weights_only=False)["model"][k]) for k, v in b["model"].items())
-    _, cfg, model = load_model(out)
-    assert cfg.model.axis_sign and model.pose_head.axis_sign
-    capsys.readouterr()
-    for extra, want in [(["--out", str(run_a / "final.pt")], "--out must differ"),
-                        (["--samples", "0"], "--samples must be at least 1"),
-                        (["--lr", "0"], "--lr must be positive"),
-                        (["--lr", "inf"], "--lr must be positive and finite"),
-                        (["--seed", "-1"], "--seed must be non-negative"),
-                        (["--frames", "99"], "--frames 99: the train split")]:
-        argv = ["--checkpoint", str(run_a / "final.pt"), "--data", str(data_root), "--out", str(tmp_path / "x.pt")]
-        if extra[0] == "--out":
-            argv = argv[:-2]
-        assert refit.main(argv + extra) == 2
-        assert want in capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")

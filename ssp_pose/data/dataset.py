@@ -61,11 +61,6 @@ class AugmentConfig:
     rotation: a random rotation of up to ``rotation_deg`` (random axis) about the *camera origin*
         (GPV's ``defor_3D_rt``): points, R and t all turn (R <- dR R, t <- dR t), so the side of
         the object the points show stays the side that faces the camera.
-    roll: a turn about the camera's optical axis (z) by up to ``roll_deg`` either way, with
-        probability ``prob``: the frame as a rolled camera would take it (the same rays, so the
-        visible side stays right; R <- Rz R, t <- Rz t). Not in GPV/RBP (our choice): scenes show
-        most objects upright, and without it the network learns "y = the table normal" and fails
-        on toppled objects. ``roll_deg`` 0 switches it off and leaves every other draw as it was.
     jitter: Gaussian point noise (std ``jitter_std_m``, clipped at ``jitter_clip_m``).
     mask_morph: with probability ``mask_morph_prob`` erode or dilate the observed mask by
         1..``mask_morph_max_px`` pixels before sampling.
@@ -84,7 +79,6 @@ class AugmentConfig:
     translation_m: float = 0.02
     rotation: bool = True
     rotation_deg: float = 15.0
-    roll_deg: float = 0.0
     jitter: bool = True
     jitter_std_m: float = 0.001
     jitter_clip_m: float = 0.005
@@ -97,7 +91,7 @@ class AugmentConfig:
             lo, hi = getattr(self, name)
             if not (0 < lo <= hi):
                 raise ValueError(f"AugmentConfig.{name} must satisfy 0 < lo <= hi, got {getattr(self, name)}")
-        for name in ("rotation_deg", "roll_deg", "translation_m", "jitter_std_m", "jitter_clip_m"):
+        for name in ("rotation_deg", "translation_m", "jitter_std_m", "jitter_clip_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"AugmentConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("prob", "mask_morph_prob"):
@@ -471,12 +465,6 @@ def augment_geometry(rng, aug: AugmentConfig, points, nocs, model, R, t, scale, 
     dR = _rotation_matrix(rng, aug.rotation_deg)
     noise = np.clip(rng.normal(0.0, aug.jitter_std_m, size=points.shape),
                     -aug.jitter_clip_m, aug.jitter_clip_m)
-    if aug.roll_deg > 0:  # drawn after the others: with roll off, the other draws do not move
-        roll = rng.random() < aug.prob
-        angle = np.deg2rad(rng.uniform(-aug.roll_deg, aug.roll_deg))
-        dRz = Rotation.from_rotvec([0.0, 0.0, angle]).as_matrix()
-    else:
-        roll, dRz = False, None
     if tie_xz:
         k[0] = k[2] = 0.5 * (k[0] + k[2])
 
@@ -509,10 +497,6 @@ def augment_geometry(rng, aug: AugmentConfig, points, nocs, model, R, t, scale, 
         points = points @ dR.T
         R = dR @ R
         t = dR @ t
-    if roll:
-        points = points @ dRz.T
-        R = dRz @ R
-        t = dRz @ t
     if aug.jitter and apply[4]:
         points = points + noise
     return points, nocs, model, R, t, scale, nocs_size
@@ -532,15 +516,10 @@ class MixedSampler(Sampler[int]):
         ratio: positive integers, one per dataset.
         num_samples: indices per epoch (default: the sum of the lengths).
         seed: base seed; :meth:`set_epoch` gives each epoch its own order.
-        weights: None, or one entry per dataset: None (walked in random order as above) or
-            (length,) non-negative draw weights, not all zero: that dataset's samples are then
-            drawn with replacement, sample ``j`` with probability ``w[j] / sum(w)`` (e.g. to
-            draw rare poses more often).
     """
 
     def __init__(self, lengths: Sequence[int], ratio: Sequence[int] = (3, 1),
-                 num_samples: int | None = None, seed: int = 0,
-                 weights: Sequence[np.ndarray | None] | None = None):
+                 num_samples: int | None = None, seed: int = 0):
         self.lengths = [int(n) for n in lengths]
         self.ratio = [int(r) for r in ratio]
         if len(self.lengths) != len(self.ratio) or not self.lengths:
@@ -553,20 +532,6 @@ class MixedSampler(Sampler[int]):
             raise ValueError(f"num_samples must be >= 1, got {num_samples}")
         self.seed, self.epoch = int(seed), 0
         self.offsets = np.concatenate([[0], np.cumsum(self.lengths)[:-1]])
-        if weights is None:
-            weights = [None] * len(self.lengths)
-        if len(weights) != len(self.lengths):
-            raise ValueError(f"weights: need one entry per dataset ({len(self.lengths)}), got {len(weights)}")
-        self.probs: list[np.ndarray | None] = []
-        for i, (n, w) in enumerate(zip(self.lengths, weights)):
-            if w is None:
-                self.probs.append(None)
-                continue
-            w = np.asarray(w, dtype=np.float64)
-            if w.shape != (n,) or not np.all(np.isfinite(w)) or np.any(w < 0) or not w.sum() > 0:
-                raise ValueError(f"weights[{i}]: expected ({n},) finite non-negative weights, not all "
-                                 f"zero, got shape {w.shape}")
-            self.probs.append(w / w.sum())
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -580,13 +545,10 @@ class MixedSampler(Sampler[int]):
         n_blocks = -(-self.num_samples // len(block))
         sources = np.concatenate([rng.permutation(block) for _ in range(n_blocks)])[:self.num_samples]
         out = np.empty(self.num_samples, dtype=np.int64)
-        for i, (n, p) in enumerate(zip(self.lengths, self.probs)):
+        for i, n in enumerate(self.lengths):
             where = np.flatnonzero(sources == i)
-            if p is not None:
-                order = rng.choice(n, size=where.size, p=p)
-            else:
-                n_perms = -(-where.size // n)
-                order = np.concatenate([rng.permutation(n) for _ in range(n_perms)]) if n_perms else []
+            n_perms = -(-where.size // n)
+            order = np.concatenate([rng.permutation(n) for _ in range(n_perms)]) if n_perms else []
             out[where] = self.offsets[i] + np.asarray(order[:where.size], dtype=np.int64)
         return iter(out.tolist())
 
