@@ -3,7 +3,7 @@
 
     python scripts/eval.py --checkpoint CKPT --data DIR --out OUT [--masks {gt,perturbed,FILE}]
         [--split test] [--source CAMERA|Real] [--iou-mode nocs|per_axis] [--limit N] [--overlays N]
-        [--rotation-search] [--resamples K]
+        [--rotation-search] [--resamples K] [--quiet]
     python scripts/eval.py --results DIR_OR_FILES... --out OUT [--iou-mode nocs|per_axis]
 
 Writes
@@ -220,7 +220,10 @@ def run_checkpoint(args) -> dict:
     K = load_intrinsics(data, args.source, None)
     entries = frame_entries(data, args.source, args.split, args.limit)
     results, files, n_inst, n_invalid, t_predict = [], {}, 0, 0, 0.0
-    for f, entry in enumerate(entries):
+    from tqdm import tqdm  # off with --quiet or when the output is not a terminal
+
+    for f, entry in enumerate(tqdm(entries, unit="image", desc="images", disable=True if args.quiet else None,
+                                   dynamic_ncols=True)):
         prefix = data / args.source / entry
         label = nocs_io.read_label(f"{prefix}_label.pkl")
         result = ground_truth_from_label(label, f"{prefix}_label.pkl")  # a bad label is the label's fault
@@ -296,6 +299,7 @@ def main(argv=None) -> int:
                          "ours, not the paper's; default 1)")
     ap.add_argument("--trusted-checkpoint", action="store_true",
                     help="allow full unpickling of a checkpoint that is not weights-only")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar (there is none either when the output is not a terminal)")
     args = ap.parse_args(argv)
     try:
         if args.limit is not None and args.limit < 1:

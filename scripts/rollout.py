@@ -100,6 +100,11 @@ def _check_device(ap, device: str) -> None:
 
 
 def parse_args(argv=None) -> benchmark.RolloutConfig:
+    return _parse(argv)[0]
+
+
+def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
+    """The run's config and the parsed arguments (``--quiet``, which the config does not hold)."""
     ap = OneLineParser(description=__doc__.split("\n\n")[0], error_prefix="rollout.py: ", hint="")
     ap.add_argument("--policy", required=True, choices=POLICIES)
     ap.add_argument("--episodes", type=_positive_int("--episodes"), default=10, help="episodes per category")
@@ -139,6 +144,7 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
     ap.add_argument("--target-in-view", action="store_true",
                     help="resample the camera until the target is not cut off by the image border "
                          "(the env's target_in_view; default: as the camera frames the scene)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar (there is none either when the output is not a terminal)")
     a = ap.parse_args(argv)
     cats = tuple(c for c in a.categories.split(",") if c)
     if not cats:
@@ -191,11 +197,12 @@ def parse_args(argv=None) -> benchmark.RolloutConfig:
     if a.policy == "ssp":
         _check_device(ap, a.device)
     _check_out(ap, a.out)
-    return benchmark.RolloutConfig(
+    cfg = benchmark.RolloutConfig(
         a.policy, a.episodes, a.seed, a.out, cats, a.checkpoint, a.noise_rot, a.noise_trans, a.noise_size, a.sweep,
         (lo, hi), w, h, a.device, a.refine, a.masks, a.workers, a.failure_images,
         a.noise_axis if a.policy == "noisy" else "random", sweep_pts[0], sweep_pts[1], a.depth == "sensor",
         a.rotation_search, a.resamples, a.target_in_view)
+    return cfg, a
 
 
 def _check_policy(cfg: benchmark.RolloutConfig) -> None:
@@ -207,21 +214,42 @@ def _check_policy(cfg: benchmark.RolloutConfig) -> None:
         sys.exit(fail(f"{what}: cannot load ({type(e).__name__}: {first_line(e)})", prefix="rollout.py: "))
 
 
+def _progress(cfg: benchmark.RolloutConfig, quiet: bool):
+    """A tqdm bar over the run's episodes (off with ``quiet`` or when the output is not a terminal) and
+    the per-episode log that advances it."""
+    from tqdm import tqdm
+
+    points = len({(float(v), 0.0) for v in cfg.sweep_rot_deg} | {(0.0, float(v)) for v in cfg.sweep_trans_cm}) \
+        if cfg.sweep else 1
+    bar = tqdm(total=points * cfg.episodes * len(cfg.categories), unit="episode", desc="episodes",
+               disable=True if quiet else None, dynamic_ncols=True)
+
+    def log(message: str) -> None:
+        tqdm.write(message)
+        bar.update(1)
+
+    return bar, log
+
+
 def main(argv=None) -> dict:
-    cfg = parse_args(argv)
+    """Run the episodes, write OUT, print the summary; returns the summary (:func:`cli` for the
+    console script)."""
+    cfg, args = _parse(argv)
     out = Path(cfg.out)
     print("config:", json.dumps(dataclasses.asdict(cfg)))
     if cfg.policy == "ssp":
         _check_policy(cfg)
     out.mkdir(parents=True, exist_ok=True)  # after every check: a refused run leaves nothing behind
-    if cfg.sweep:
-        sweep, records = benchmark.run_sweep(cfg)
-        summary = {"config": dataclasses.asdict(cfg), "sweep": sweep, **benchmark.summarise(records)}
-    else:
-        kw = {"noise_rot_deg": cfg.noise_rot, "noise_trans_cm": cfg.noise_trans, "noise_size_frac": cfg.noise_size,
-              "noise_axis": cfg.noise_axis} if cfg.policy == "noisy" else {}
-        records = benchmark.run_episodes(cfg, kw)
-        summary = {"config": dataclasses.asdict(cfg), **benchmark.summarise(records)}
+    bar, log = _progress(cfg, args.quiet)
+    with bar:
+        if cfg.sweep:
+            sweep, records = benchmark.run_sweep(cfg, log=log)
+            summary = {"config": dataclasses.asdict(cfg), "sweep": sweep, **benchmark.summarise(records)}
+        else:
+            kw = {"noise_rot_deg": cfg.noise_rot, "noise_trans_cm": cfg.noise_trans,
+                  "noise_size_frac": cfg.noise_size, "noise_axis": cfg.noise_axis} if cfg.policy == "noisy" else {}
+            records = benchmark.run_episodes(cfg, kw, log=log)
+            summary = {"config": dataclasses.asdict(cfg), **benchmark.summarise(records)}
     benchmark.remove_failure_images(out / "failures")  # an earlier run's, which this summary would not list
     if cfg.failure_images:
         (out / "failures").mkdir(exist_ok=True)
@@ -244,6 +272,12 @@ def main(argv=None) -> dict:
         print(f"  {c:7s} {s['success_rate']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}] n={s['episodes']}")
     print(benchmark.failure_table_markdown(summary["failure_table"]), end="")
     return summary
+
+
+def cli(argv=None) -> int:
+    """The console script ``ssp-rollout``: :func:`main`, exit status 0."""
+    main(argv)
+    return 0
 
 
 if __name__ == "__main__":
