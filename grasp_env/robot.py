@@ -22,6 +22,8 @@ import pybullet as p
 import pybullet_data
 from scipy.spatial.transform import Rotation
 
+from simdata.utils.checks import check_number
+
 ARM_JOINTS = (0, 1, 2, 3, 4, 5, 6)
 FINGER_JOINTS = (9, 10)
 HAND_LINK = 8
@@ -68,9 +70,7 @@ class ExecutionParams:
         for name in ("pregrasp_offset_m", "lift_height_m", "success_height_m", "hold_time_s", "ik_tolerance_m",
                      "ik_tolerance_rad", "plan_margin"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
-                    or not np.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a positive number, got {v!r}")
+            check_number(v, name, 0.0, lo_open=True)
         if self.lift_height_m < self.success_height_m:
             raise ValueError(f"lift_height_m ({self.lift_height_m}) must be >= success_height_m "
                              f"({self.success_height_m})")

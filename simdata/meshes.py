@@ -47,7 +47,7 @@ import trimesh
 
 from simdata import categories, shapes
 from simdata.shapes import Built, ShapeInstance
-from simdata.utils.checks import check_integer
+from simdata.utils.checks import check_integer, check_number
 
 MESH_SUFFIXES = (".obj", ".ply", ".glb", ".stl")
 #: Files besides meshes and sidecars that may sit in a category folder (materials, textures).
@@ -147,8 +147,7 @@ def read_sidecar(mesh_path: str | os.PathLike) -> dict[str, Any]:
         raise ValueError(f"{path}: 'unit' must be one of {list(UNITS)}, got {data['unit']!r}")
     if "scale_m" in data:
         v = data["scale_m"]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.001 <= v <= 10.0):
-            raise ValueError(f"{path}: 'scale_m' must be a box diagonal in metres within [0.001, 10], got {v!r}")
+        check_number(v, f"{path}: 'scale_m' (a box diagonal in metres)", 0.001, 10.0)
     if "handle_faces" in data:
         v = data["handle_faces"]
         if not isinstance(v, list) or not v:

@@ -526,9 +526,11 @@ KNOWN_REACHES = ("grasp_env/benchmark.py",)
 
 def test_no_module_reaches_a_private_attribute_of_another_modules_object():
     files = sorted(p for d in SCANNED for p in (ROOT / d).rglob("*.py"))
-    found = [hit for p in files for hit in private_attribute_reaches(p)
-             if not hit.startswith(KNOWN_REACHES)]
+    hits = [hit for p in files for hit in private_attribute_reaches(p)]
+    found = [hit for hit in hits if not hit.startswith(KNOWN_REACHES)]
     assert not found, "private attributes of other modules' objects:\n" + "\n".join(found)
+    stale = [known for known in KNOWN_REACHES if not any(hit.startswith(known) for hit in hits)]
+    assert not stale, f"no reach left in {stale}: remove them from KNOWN_REACHES"
 
 
 def test_utils_import_no_heavy_dependency_and_no_other_project_module():

@@ -37,6 +37,7 @@ from torch.utils.data import ConcatDataset, Dataset, Sampler, default_collate
 from simdata import categories
 from simdata import nocs_io
 from simdata.camera import CAMERA25_K, REAL275_K, check_intrinsics, observed_pixels, sample_points
+from simdata.utils.checks import check_number
 
 SOURCES = ("CAMERA", "Real")
 SPLITS = ("train", "val", "test")
@@ -233,8 +234,7 @@ class PoseDataset(Dataset):
             raise ValueError(f"mask_mode must be 'gt' or 'perturbed', got {mask_mode!r}")
         if depth not in DEPTH_MODES:
             raise ValueError(f"depth must be one of {DEPTH_MODES}, got {depth!r}")
-        if isinstance(clean_depth_prob, bool) or not 0.0 <= float(clean_depth_prob) <= 1.0:
-            raise ValueError(f"clean_depth_prob must be in [0, 1], got {clean_depth_prob!r}")
+        clean_depth_prob = check_number(clean_depth_prob, "clean_depth_prob", 0.0, 1.0)
         if not n_points >= 1 or not lambda_pt > 0 or not min_points >= 1:
             raise ValueError(f"need n_points >= 1, lambda_pt > 0, min_points >= 1, got "
                              f"{n_points}, {lambda_pt}, {min_points}")
