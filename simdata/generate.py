@@ -488,6 +488,27 @@ def run(
             "fps": written / wall if wall > 0 else 0.0, "breakdown_s": breakdown, **counts}
 
 
+def worker_pool(workers: int):
+    """A ``spawn`` pool of ``workers`` processes, each capped at its share of the cores
+    (:func:`simdata.threads.worker_share`: llvmpipe, OpenMP / BLAS and OpenCV threads), so that
+    ``workers`` processes on as many cores do not fight over them."""
+    import multiprocessing as mp
+
+    from simdata.threads import worker_environment, worker_share
+
+    share = worker_share(workers)
+    # 'spawn': a fresh interpreter per worker, so no OSMesa/pybullet state is forked; the caps
+    # are in its environment before it imports anything.
+    with worker_environment(share):
+        return mp.get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(share,))
+
+
+def _init_worker(threads: int) -> None:
+    from simdata.threads import apply_caps
+
+    apply_caps(threads)
+
+
 def _execute(tasks, workers: int, ray_address: str | None, progress: bool):
     from tqdm import tqdm
 
@@ -496,14 +517,14 @@ def _execute(tasks, workers: int, ray_address: str | None, progress: bool):
         if ray_address:
             yield from _execute_ray(tasks, ray_address, bar)
         elif workers == 1:
+            from simdata.threads import apply_caps, worker_share
+
+            apply_caps(worker_share(1))
             for task in tasks:
                 yield _worker_task(task)
                 bar.update()
         else:
-            import multiprocessing as mp
-
-            # 'spawn': a fresh interpreter per worker, so no OSMesa/pybullet state is forked.
-            with mp.get_context("spawn").Pool(workers) as pool:
+            with worker_pool(workers) as pool:
                 for result in pool.imap_unordered(_worker_task, tasks):
                     yield result
                     bar.update()
