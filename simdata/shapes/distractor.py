@@ -127,6 +127,21 @@ def _blob(semi_axes: np.ndarray, noise: float, rng: np.random.Generator) -> trim
     return mesh
 
 
+def _star_pieces(mesh: trimesh.Trimesh, subdivisions: int = 0) -> list[trimesh.Trimesh]:
+    """Convex pieces of a mesh star-shaped about the origin: one hull per cone of directions (the
+    faces nearest each vertex of an icosphere, 12 at ``subdivisions=0``) with the origin as apex.
+    Neighbouring cones share their boundary vertices, so the pieces cover the whole solid; each
+    fills in its own patch's dents only. Milliseconds, where V-HACD takes seconds."""
+    axes = trimesh.creation.icosphere(subdivisions=subdivisions).vertices
+    centres = mesh.triangles_center
+    nearest = np.argmax(centres @ axes.T / np.linalg.norm(centres, axis=1, keepdims=True), axis=1)
+    pieces = []
+    for k in np.unique(nearest):
+        verts = mesh.vertices[np.unique(mesh.faces[nearest == k])]
+        pieces.append(trimesh.convex.convex_hull(np.vstack([verts, np.zeros((1, 3))])))
+    return pieces
+
+
 def build(p: dict, rng: np.random.Generator) -> Built:
     """Build one distractor from ``p`` (see ``PARAM_RANGES``) in metres, centred near the origin."""
     check_params({k: v for k, v in p.items()}, PARAM_RANGES, CATEGORY)
@@ -166,6 +181,7 @@ def build(p: dict, rng: np.random.Generator) -> Built:
         solid = manifold3d.Manifold.batch_hull(ends)
     else:  # blob
         mesh = _blob(np.array([0.5, 0.5 * a, 0.5 * b]), p["noise"], rng)
+        pieces = _star_pieces(mesh)
         solid = None
 
     color = random_color(rng)
