@@ -63,7 +63,7 @@ from simdata.camera import (  # noqa: E402
     invert_rigid,
     opencv_to_opengl,
 )
-from simdata.scene import Background, Light, Scene, SupportSurface  # noqa: E402
+from simdata.scene import Background, Light, Room, Scene, SupportSurface  # noqa: E402
 from simdata.shapes import ShapeInstance  # noqa: E402
 from simdata.utils.checks import check_integer
 
@@ -75,10 +75,12 @@ from simdata.utils.checks import check_integer
 HANDLE_MIN_PIXELS = 40
 HANDLE_MIN_FRACTION = 0.03
 _SUPPORT_CODE = (0, 0, 2)
+_ROOM_CODE = (0, 0, 3)
 _SMOOTH_COS = np.cos(np.deg2rad(35.0))  # corners sharper than this keep the face normal
 ANTIALIAS_MODES = ("edge", "msaa", "none")
-# _Node hash keys: camera, support, lights (+ index), object parts (+ 256 * instance id + part)
-_KEY_CAMERA, _KEY_SUPPORT, _KEY_LIGHT, _KEY_PART = 1, 2, 16, 4096
+# _Node hash keys: camera, support, backdrop, lights (+ index), room meshes (+ index), object parts
+# (+ 256 * instance id + part)
+_KEY_CAMERA, _KEY_SUPPORT, _KEY_BACKDROP, _KEY_LIGHT, _KEY_ROOM, _KEY_PART = 1, 2, 3, 16, 64, 4096
 
 
 class _Node(pyrender.Node):
@@ -125,7 +127,7 @@ class RenderedFrame:
 
     Attributes:
         color: (H, W, 3) uint8 RGB.
-        depth_m: (H, W) float32 z-depth in metres (objects and support; 0 = background).
+        depth_m: (H, W) float32 z-depth in metres (objects, support and room; 0 = nothing drawn).
         instance: (H, W) int32 instance id, 0 = support or background.
         nocs: (H, W, 3) float32 box-centred NOCS coordinate in [-0.5, 0.5] of the visible
             instance, 0 elsewhere.
@@ -133,7 +135,7 @@ class RenderedFrame:
         instances: one :class:`InstanceInfo` per scene object, in instance-id order (also the
             invisible ones, with ``pixel_count`` 0).
         cam_to_world: (4, 4) OpenCV camera-to-world pose; K: (3, 3) intrinsics.
-        support_mask: (H, W) bool, pixels showing the support surface.
+        support_mask: (H, W) bool, pixels showing the support surface (not the room).
     """
 
     color: np.ndarray
@@ -174,12 +176,18 @@ def _periodic_noise(
 
 def support_texture(support: SupportSurface, size: int = 256) -> np.ndarray:
     """(size, size, 3) uint8 seamlessly tiling texture of the support surface."""
-    rng = np.random.default_rng(support.texture_seed)
-    color = np.asarray(support.color, dtype=np.float64)
+    return surface_texture(support.texture, support.color, support.texture_seed, size)
+
+
+def surface_texture(kind: str, color, seed: int, size: int = 256) -> np.ndarray:
+    """(size, size, 3) uint8 seamlessly tiling texture ``kind`` (``simdata.scene.TEXTURES``)
+    tinted by ``color`` (RGB in [0, 1]), drawn from ``seed``: wood grain, stone (veined), cloth
+    (a weave), tiles, a checker board, noise or plain."""
+    rng = np.random.default_rng(seed)
+    color = np.asarray(color, dtype=np.float64)
     y, x = np.mgrid[0:size, 0:size] / size
     fine = _periodic_noise(rng, size, 40.0)
     coarse = _periodic_noise(rng, size, 4.0)
-    kind = support.texture
     if kind == "plain":
         shade = 0.92 + 0.08 * fine
     elif kind == "wood":
@@ -200,6 +208,18 @@ def support_texture(support: SupportSurface, size: int = 256) -> np.ndarray:
         gx, gy = (x * cells) % 1.0, (y * cells) % 1.0
         grout = (np.minimum(gx, 1 - gx) < 0.03) | (np.minimum(gy, 1 - gy) < 0.03)
         shade = np.where(grout, 0.45, 0.85 + 0.1 * fine)
+    elif kind == "stone":
+        # marble-like: a warped sine turned into thin dark veins over mottled grey-tinted stone
+        warp = _periodic_noise(rng, size, 3.0)
+        veins = np.abs(np.sin(2 * np.pi * (int(rng.integers(1, 4)) * (x + y) + 3.0 * warp)))
+        shade = 0.7 + 0.2 * coarse + 0.1 * fine - 0.35 * (1.0 - veins) ** 12
+    elif kind == "cloth":
+        # a plain weave: alternating warp and weft threads, with slub noise along the threads
+        threads = int(rng.choice([32, 48, 64]))
+        wx, wy = np.sin(np.pi * threads * x) ** 2, np.sin(np.pi * threads * y) ** 2
+        over = ((np.floor(threads * x) + np.floor(threads * y)) % 2).astype(np.float64)
+        weave = over * wx + (1 - over) * wy
+        shade = 0.65 + 0.2 * weave + 0.1 * _periodic_noise(rng, size, 20.0, 80.0) + 0.05 * coarse
     else:
         raise ValueError(f"unknown support texture {kind!r}")
     img = np.clip(shade[..., None] * color[None, None, :], 0.0, 1.0)
@@ -265,7 +285,9 @@ def _corner_normals(mesh: trimesh.Trimesh, faces: np.ndarray) -> np.ndarray:
 
 
 def _part_meshes(shape: ShapeInstance) -> list[tuple[int, pyrender.Mesh]]:
-    """One pyrender mesh per part of ``shape`` (NOCS units), per-face colours kept.
+    """One pyrender mesh per part of ``shape`` (NOCS units): with the instance's texture and
+    per-part PBR material (:mod:`simdata.shapes.textures`) where it has one, else its per-face
+    colours and its ``material``.
 
     pyrender culls back faces in its segmentation pass whatever the material says, so a mesh that
     is not a closed, consistently wound solid (a single-surface bowl, a quad) gets every triangle
@@ -273,15 +295,14 @@ def _part_meshes(shape: ShapeInstance) -> list[tuple[int, pyrender.Mesh]]:
     copy facing the camera is drawn, lit from its own side, in the colour and the label pass alike.
     """
     mesh = shape.mesh
+    tex = shape.texture
     colors = np.asarray(mesh.visual.face_colors, dtype=np.uint8) if mesh.visual.kind else None
     if colors is None or len(colors) != len(mesh.faces):
         colors = np.full((len(mesh.faces), 4), 180, dtype=np.uint8)
-    material = pyrender.MetallicRoughnessMaterial(
-        baseColorFactor=[1.0, 1.0, 1.0, 1.0],
-        metallicFactor=float(shape.material.get("metallic", 0.1)),
-        roughnessFactor=float(shape.material.get("roughness", 0.6)),
-        doubleSided=False,
-    )
+    image = None
+    if tex is not None:
+        # one texture for all parts (uploaded once); u repeats, v stays inside each part's band
+        image = pyrender.Texture(source=tex.image, source_channels="RGB", sampler=pyrender.Sampler())
     closed = bool(mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0)
     face_parts = np.asarray(shape.face_parts)
     if len(face_parts) != len(mesh.faces):
@@ -291,16 +312,28 @@ def _part_meshes(shape: ShapeInstance) -> list[tuple[int, pyrender.Mesh]]:
         faces = np.nonzero(face_parts == part)[0]
         positions = mesh.vertices[mesh.faces[faces]].astype(np.float32)  # (F, 3, 3)
         normals = _corner_normals(mesh, faces).astype(np.float32).reshape(-1, 3, 3)
-        corner_colors = np.repeat(colors[faces][:, None, :], 3, axis=1)
+        if image is not None:
+            metallic, roughness = tex.materials[int(part)]
+            material = pyrender.MetallicRoughnessMaterial(
+                baseColorTexture=image, metallicFactor=metallic, roughnessFactor=roughness, doubleSided=False)
+            attrs = {"texcoord_0": tex.uv[faces]}
+        else:
+            material = pyrender.MetallicRoughnessMaterial(
+                baseColorFactor=[1.0, 1.0, 1.0, 1.0],
+                metallicFactor=float(shape.material.get("metallic", 0.1)),
+                roughnessFactor=float(shape.material.get("roughness", 0.6)),
+                doubleSided=False,
+            )
+            attrs = {"color_0": np.repeat(colors[faces][:, None, :], 3, axis=1)}
         if not closed:
             positions = np.concatenate([positions, positions[:, ::-1]])
             normals = np.concatenate([normals, -normals[:, ::-1]])
-            corner_colors = np.concatenate([corner_colors, corner_colors])
+            attrs = {k: np.concatenate([v, v[:, ::-1]]) for k, v in attrs.items()}
         prim = pyrender.Primitive(
             positions=positions.reshape(-1, 3),
             normals=normals.reshape(-1, 3),
-            color_0=corner_colors.reshape(-1, 4),
             material=material,
+            **{k: v.reshape(-1, v.shape[-1]) for k, v in attrs.items()},
         )
         out.append((int(part), pyrender.Mesh([prim])))
     return out
@@ -308,25 +341,62 @@ def _part_meshes(shape: ShapeInstance) -> list[tuple[int, pyrender.Mesh]]:
 
 def _support_mesh(support: SupportSurface) -> pyrender.Mesh:
     """The support box, textured on every face with planar UVs (period ``tile_m``)."""
-    sx, sy = support.size_m
-    box = trimesh.creation.box((sx, sy, support.thickness_m))
-    box.apply_translation((0, 0, support.top_z_m - support.thickness_m / 2))
-    tri = box.vertices[box.faces]  # (F, 3, 3)
-    normals = np.repeat(box.face_normals, 3, axis=0)
-    axis = np.abs(box.face_normals).argmax(axis=1)
-    uv_axes = np.array([[1, 2], [0, 2], [0, 1]])[axis]  # project along the dominant normal axis
-    uv = np.take_along_axis(tri, np.repeat(uv_axes[:, None, :], 3, axis=1), axis=2) / support.tile_m
-    texture = pyrender.Texture(source=support_texture(support), source_channels="RGB",
-                               sampler=pyrender.Sampler())
+    centre = (0.0, 0.0, support.top_z_m - support.thickness_m / 2)
+    size = (support.size_m[0], support.size_m[1], support.thickness_m)
+    return _box_mesh([(centre, size)], support_texture(support), support.tile_m, roughness=0.8)
+
+
+def _box_mesh(boxes, image: np.ndarray, tile_m: float, roughness: float = 0.8) -> pyrender.Mesh:
+    """One mesh of the boxes ``[(centre, size)]``, every face textured with ``image`` by planar
+    UVs along its normal axis (period ``tile_m``)."""
+    tris, normals, uvs = [], [], []
+    for centre, size in boxes:
+        box = trimesh.creation.box(size)
+        box.apply_translation(centre)
+        tri = box.vertices[box.faces]  # (F, 3, 3)
+        axis = np.abs(box.face_normals).argmax(axis=1)
+        uv_axes = np.array([[1, 2], [0, 2], [0, 1]])[axis]  # project along the dominant normal axis
+        tris.append(tri)
+        normals.append(np.repeat(box.face_normals, 3, axis=0))
+        uvs.append(np.take_along_axis(tri, np.repeat(uv_axes[:, None, :], 3, axis=1), axis=2) / tile_m)
+    texture = pyrender.Texture(source=image, source_channels="RGB", sampler=pyrender.Sampler())
     material = pyrender.MetallicRoughnessMaterial(
-        baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=0.8
+        baseColorTexture=texture, metallicFactor=0.0, roughnessFactor=roughness
     )
     prim = pyrender.Primitive(
-        positions=tri.reshape(-1, 3).astype(np.float32),
-        normals=normals.astype(np.float32),
-        texcoord_0=uv.reshape(-1, 2).astype(np.float32),
+        positions=np.concatenate(tris).reshape(-1, 3).astype(np.float32),
+        normals=np.concatenate(normals).astype(np.float32),
+        texcoord_0=np.concatenate(uvs).reshape(-1, 2).astype(np.float32),
         material=material,
     )
+    return pyrender.Mesh([prim])
+
+
+def _room_meshes(room: Room) -> list[pyrender.Mesh]:
+    """The room's boxes, one mesh per texture (boxes of one paint share theirs)."""
+    groups: dict[tuple, list] = {}
+    for box in room.boxes:
+        groups.setdefault((box.texture, box.color, box.tile_m), []).append(box)
+    meshes = []
+    for (kind, color, tile), boxes in groups.items():
+        image = surface_texture(kind, color, boxes[0].texture_seed, 128)
+        meshes.append(_box_mesh([(b.centre, b.size) for b in boxes], image, tile, roughness=0.9))
+    return meshes
+
+
+def _backdrop_mesh(image: np.ndarray) -> pyrender.Mesh:
+    """A unit quad in the camera's (OpenGL) x-y plane facing +z, showing ``image`` unlit (as its
+    emission): scaled and placed per frame to fill the view behind the scene."""
+    positions = np.array([[-0.5, -0.5, 0], [0.5, -0.5, 0], [0.5, 0.5, 0],
+                          [-0.5, -0.5, 0], [0.5, 0.5, 0], [-0.5, 0.5, 0]], dtype=np.float32)
+    uv = positions[:, :2] + 0.5
+    uv[:, 1] = 1.0 - uv[:, 1]  # image row 0 at the top of the view
+    texture = pyrender.Texture(source=image, source_channels="RGB", sampler=pyrender.Sampler())
+    material = pyrender.MetallicRoughnessMaterial(
+        baseColorFactor=[0.0, 0.0, 0.0, 1.0], metallicFactor=0.0, roughnessFactor=1.0,
+        emissiveTexture=texture, emissiveFactor=[1.0, 1.0, 1.0])
+    prim = pyrender.Primitive(positions=positions, normals=np.tile([0.0, 0.0, 1.0], (6, 1)).astype(np.float32),
+                              texcoord_0=uv, material=material)
     return pyrender.Mesh([prim])
 
 
@@ -461,6 +531,19 @@ class Renderer:
                 code = (obj.instance_id, part + 1, 1)
                 seg[node] = code
                 codes[_pack(code)] = (obj.instance_id, part)
+        self._backdrop = None
+        room = scene.room
+        if room is not None:
+            codes[_pack(_ROOM_CODE)] = (0, -1)
+            for k, mesh in enumerate(_room_meshes(room)):
+                node = _Node(_KEY_ROOM + k, mesh=mesh)
+                g.add_node(node)
+                seg[node] = _ROOM_CODE
+            if room.backdrop_m > 0:
+                image = load_background(scene.background, self.height, self.width)
+                self._backdrop = _Node(_KEY_BACKDROP, mesh=_backdrop_mesh(image), matrix=np.eye(4))
+                g.add_node(self._backdrop)
+                seg[self._backdrop] = _ROOM_CODE
         self._cam_node = _Node(_KEY_CAMERA, camera=self._camera, matrix=np.eye(4))
         g.add_node(self._cam_node)
         self._graph, self._seg = g, seg
@@ -489,6 +572,7 @@ class Renderer:
             tuple((id(o.shape), o.instance_id, o.pose_world.tobytes()) for o in scene.objects),
             dataclasses.astuple(scene.support), tuple(scene.ambient),
             dataclasses.astuple(scene.background),
+            None if scene.room is None else dataclasses.astuple(scene.room),
         )
 
     # ---- rendering -----------------------------------------------------------------------
@@ -511,6 +595,8 @@ class Renderer:
             self._scene, self._key = scene, key
         self._set_lights(scene.lights if lights is None else lights)
         self._graph.set_pose(self._cam_node, opencv_to_opengl(T))
+        if self._backdrop is not None:
+            self._graph.set_pose(self._backdrop, self._backdrop_pose(scene, T))
 
         (instance, part), depth, codes = self._render_labels()
         color = self._render_color(scene, depth, codes)
@@ -552,8 +638,23 @@ class Renderer:
         return RenderedFrame(
             color=color, depth_m=depth, instance=instance, nocs=nocs, part=part,
             instances=infos, cam_to_world=T.copy(), K=self.K.copy(),
-            support_mask=(depth > 0) & (instance == 0),
+            support_mask=codes == _pack(_SUPPORT_CODE),
         )
+
+    def _backdrop_pose(self, scene: Scene, T: np.ndarray) -> np.ndarray:
+        """The backdrop quad's pose for camera ``T``: facing the camera ``room.backdrop_m``
+        beyond the objects' centre along the optical axis, scaled to overfill the view."""
+        lo, hi = scene.objects_bounds()
+        depth = float((invert_rigid(T) @ np.append((lo + hi) / 2, 1.0))[2]) + scene.room.backdrop_m
+        depth = min(max(depth, 2 * self.znear), 0.9 * self.zfar)
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        # centred on the image centre, one pixel wider than the image on every side
+        w, h = depth * (self.width + 2) / fx, depth * (self.height + 2) / fy
+        x0 = ((self.width - 1) / 2 - cx) / fx * depth
+        y0 = ((self.height - 1) / 2 - cy) / fy * depth
+        local = np.diag([w, h, 1.0, 1.0])
+        local[:3, 3] = [x0, -y0, -depth]  # OpenGL camera frame: y up, looking down -z
+        return opencv_to_opengl(T) @ local
 
     def _render_color(self, scene: Scene, depth: np.ndarray, codes: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 lit colour over the background, anti-aliased by ``self.antialias``."""

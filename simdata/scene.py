@@ -52,7 +52,9 @@ from simdata.shapes import SPLITS, ShapeInstance
 MAX_INSTANCES = 18
 LIGHT_TYPES = ("directional", "point", "spot")
 SUPPORT_TYPES = ("table", "floor")
-TEXTURES = ("plain", "wood", "checker", "noise", "tiles")
+TEXTURES = ("plain", "wood", "checker", "noise", "tiles", "stone", "cloth")
+ROOM_WALL_TEXTURES = ("plain", "noise", "tiles", "stone")
+ROOM_FLOOR_TEXTURES = ("wood", "tiles", "stone", "cloth", "checker")
 BACKGROUND_MODES = ("procedural", "images")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
@@ -94,7 +96,10 @@ class SceneConfig:
         num_lights: number of lights; types drawn from ``light_types``.
         light_intensity_scale: multiplies each light's nominal intensity.
         ambient: ambient light level range (0..1, per channel grey).
-        light_color_jitter: lights' colour deviates from white by up to this much per channel.
+        light_color_jitter: lights' colour deviates from its colour temperature's by up to this
+            much per channel.
+        light_temperature_k: colour temperature range of the lights (Kelvin: 2700 warm white
+            bulbs to 7500 overcast daylight).
         shadows: render shadows of directional and spot lights. Off by default: the pose network
             reads depth only, and shadow maps triple the render time on a CPU (bench/generate.py).
         support_type: ``"table"`` (a finite board) or ``"floor"`` (a large plane).
@@ -104,6 +109,11 @@ class SceneConfig:
             from ``background_dir`` composited behind the scene, as CAMERA25 composited onto
             real scenes).
         background_dir: folder of background images (needed for ``"images"``).
+        room: put a room behind the table, so depth has values beyond it: floor, walls, ceiling,
+            furniture-like boxes and the table's legs (``background: procedural``), or the
+            background image on a plane facing the camera behind the scene (``background:
+            images``). The room is background: mask 255, no NOCS. False leaves the depth beyond
+            the table empty.
         image_width, image_height, intrinsics: the camera (fx, fy, cx, cy) in pixels.
         meshes: a folder of your own meshes (:mod:`simdata.meshes`: ``DIR/<category>/<name>.obj``,
             ``.ply``, ``.glb`` or ``.stl``, optional ``<name>.json`` sidecars); objects (and
@@ -137,13 +147,15 @@ class SceneConfig:
     light_types: tuple[str, ...] = LIGHT_TYPES
     light_intensity_scale: tuple[float, float] = bounded((0.6, 1.5), lo=0.0, hi=100.0, pair=True)
     ambient: tuple[float, float] = bounded((0.1, 0.35), lo=0.0, hi=1.0, pair=True)
-    light_color_jitter: float = bounded(0.15, lo=0.0, hi=1.0)
+    light_color_jitter: float = bounded(0.05, lo=0.0, hi=1.0)
+    light_temperature_k: tuple[float, float] = bounded((2700.0, 7500.0), lo=1000.0, hi=40000.0, pair=True)
     shadows: bool = False
     support_type: str = "table"
     table_size_m: tuple[float, float] = bounded((0.9, 1.6), lo=0.2, hi=10.0, pair=True)
     table_textures: tuple[str, ...] = TEXTURES
     background: str = "procedural"
     background_dir: str | None = None
+    room: bool = True
     image_width: int = bounded(640, lo=8, hi=8192, integer=True)
     image_height: int = bounded(480, lo=8, hi=8192, integer=True)
     intrinsics: tuple[float, float, float, float] = (577.5, 577.5, 319.5, 239.5)
@@ -174,6 +186,7 @@ class SceneConfig:
             raise ValueError(f"light_types must be a non-empty subset of {LIGHT_TYPES}, got {types!r}")
         self.light_types = types
         self.shadows = check_bool(self.shadows, "shadows")
+        self.room = check_bool(self.room, "room")
         if self.support_type not in SUPPORT_TYPES:
             raise ValueError(f"support_type must be one of {SUPPORT_TYPES}, got {self.support_type!r}")
         tex = self.table_textures
@@ -333,6 +346,30 @@ class SupportSurface:
 
 
 @dataclass
+class RoomBox:
+    """A box of the room behind the table (world frame, metres): ``centre``, ``size`` (x, y, z),
+    textured like the support (``texture`` of ``TEXTURES`` from ``texture_seed``, period
+    ``tile_m``, tinted by ``color``)."""
+
+    centre: tuple[float, float, float]
+    size: tuple[float, float, float]
+    color: tuple[float, float, float]
+    texture: str
+    texture_seed: int
+    tile_m: float
+
+
+@dataclass
+class Room:
+    """What stands behind the table: ``boxes`` (floor, walls, ceiling, furniture, table legs) and,
+    for a background image, ``backdrop_m``: the image hangs on a plane facing the camera this far
+    behind the look-at point (0: no backdrop plane)."""
+
+    boxes: list[RoomBox] = field(default_factory=list)
+    backdrop_m: float = 0.0
+
+
+@dataclass
 class Light:
     """A light in the world frame (pyrender's units: lux for directional, candela otherwise).
 
@@ -370,6 +407,7 @@ class Scene:
     split: str = "train"
     shadows: bool = True
     stats: dict[str, float] = field(default_factory=dict)
+    room: Room | None = None
 
     def __post_init__(self):
         if len(self.objects) > MAX_INSTANCES:
@@ -438,7 +476,8 @@ def _sample_lights(rng: np.random.Generator, config: SceneConfig, centre: np.nda
             intensity = 3.0 * scale
         else:
             intensity = 3.0 * scale * distance**2 * (1.5 if kind == "spot" else 1.0)
-        tint = 1.0 + rng.uniform(-config.light_color_jitter, config.light_color_jitter, 3)
+        tint = kelvin_rgb(rng.uniform(*config.light_temperature_k))
+        tint = tint * (1.0 + rng.uniform(-config.light_color_jitter, config.light_color_jitter, 3))
         color = np.clip(tint / tint.max(), 0.0, 1.0)
         outer = rng.uniform(np.deg2rad(25), np.deg2rad(50))
         lights.append(
@@ -453,6 +492,79 @@ def _sample_lights(rng: np.random.Generator, config: SceneConfig, centre: np.nda
             )
         )
     return lights
+
+
+def kelvin_rgb(kelvin: float) -> np.ndarray:
+    """(3,) RGB in [0, 1] of a black body at ``kelvin`` (Tanner Helland's fit of the CIE 1964
+    10-degree colour-matching data, 1000-40000 K), brightest channel 1."""
+    t = float(np.clip(kelvin, 1000.0, 40000.0)) / 100.0
+    r = 255.0 if t <= 66 else 329.698727446 * (t - 60) ** -0.1332047592
+    g = 99.4708025861 * np.log(t) - 161.1195681661 if t <= 66 else 288.1221695283 * (t - 60) ** -0.0755148492
+    b = 255.0 if t >= 66 else (0.0 if t <= 19 else 138.5177312231 * np.log(t - 10) - 305.0447927307)
+    rgb = np.clip(np.array([r, g, b]) / 255.0, 0.0, 1.0)
+    return rgb / rgb.max()
+
+
+def _room_box(rng, centre, size, textures, value=(0.45, 0.95), saturation=(0.0, 0.35)) -> RoomBox:
+    import colorsys
+
+    color = colorsys.hsv_to_rgb(rng.uniform(), rng.uniform(*saturation), rng.uniform(*value))
+    return RoomBox(tuple(float(c) for c in centre), tuple(float(s) for s in size),
+                   tuple(float(c) for c in color), str(rng.choice(textures)),
+                   int(rng.integers(0, 2**31 - 1)), float(rng.uniform(0.3, 1.2)))
+
+
+def _sample_room(rng: np.random.Generator, config: SceneConfig, support: SupportSurface) -> Room:
+    """A room around the support: with a background image, only the backdrop plane's distance;
+    else a floor (the table's legs down to it), four walls, a ceiling and 2-5 furniture boxes
+    along the walls."""
+    if config.background == "images":
+        return Room([], float(rng.uniform(0.8, 2.5)))
+    table = config.support_type == "table"
+    bottom = support.top_z_m - support.thickness_m
+    floor_z = bottom - float(rng.uniform(0.6, 0.8)) if table else bottom
+    half = np.maximum(rng.uniform(1.6, 3.0, 2), np.array(support.size_m) / 2 + 0.3)
+    shift = rng.uniform(-1.0, 1.0, 2) * (half - np.array(support.size_m) / 2 - 0.3)
+    cx, cy = shift
+    height = float(rng.uniform(2.6, 3.2))
+    t = 0.1
+    boxes = [_room_box(rng, (cx, cy, floor_z - t / 2), (2 * half[0] + 2 * t, 2 * half[1] + 2 * t, t),
+                       ROOM_FLOOR_TEXTURES, value=(0.3, 0.85), saturation=(0.1, 0.6)),
+             _room_box(rng, (cx, cy, floor_z + height + t / 2), (2 * half[0] + 2 * t, 2 * half[1] + 2 * t, t),
+                       ("plain",), value=(0.8, 1.0), saturation=(0.0, 0.1))]
+    wall_rng_box = _room_box(rng, (0, 0, 0), (1, 1, 1), ROOM_WALL_TEXTURES)  # one paint for the walls
+    z = floor_z + height / 2
+    for axis in (0, 1):
+        for sign in (-1.0, 1.0):
+            centre = [cx, cy, z]
+            centre[axis] += sign * (half[axis] + t / 2)
+            size = [2 * half[0] + 2 * t, 2 * half[1] + 2 * t, height]
+            size[axis] = t
+            boxes.append(RoomBox(tuple(float(c) for c in centre), tuple(float(v) for v in size),
+                                 wall_rng_box.color, wall_rng_box.texture,
+                                 int(rng.integers(0, 2**31 - 1)), wall_rng_box.tile_m))
+    for _ in range(int(rng.integers(2, 6))):  # cupboards, shelves, sofas against the walls
+        axis, sign = int(rng.integers(2)), float(rng.choice([-1.0, 1.0]))
+        size = np.array([rng.uniform(0.4, 1.4), rng.uniform(0.4, 1.4), rng.uniform(0.4, 2.0)])
+        gap = half[axis] + sign * (cx, cy)[axis] - support.size_m[axis] / 2  # wall to table edge
+        size[axis] = min(rng.uniform(0.3, 0.7), gap - 0.1)
+        if size[axis] < 0.15:
+            continue
+        centre = np.array([cx, cy, floor_z + size[2] / 2])
+        centre[axis] += sign * (half[axis] - size[axis] / 2)
+        other = 1 - axis
+        centre[other] += rng.uniform(-1, 1) * max(half[other] - size[other] / 2, 0.0)
+        boxes.append(_room_box(rng, centre, size, ("wood", "plain", "cloth", "noise"),
+                               value=(0.2, 0.9), saturation=(0.0, 0.7)))
+    if table:
+        leg = float(rng.uniform(0.04, 0.08))
+        length = bottom - floor_z
+        leg_box = _room_box(rng, (0, 0, 0), (1, 1, 1), ("wood", "plain"), value=(0.2, 0.8))
+        for sx in (-1.0, 1.0):
+            for sy in (-1.0, 1.0):
+                centre = (sx * (support.size_m[0] / 2 - leg), sy * (support.size_m[1] / 2 - leg), floor_z + length / 2)
+                boxes.append(dataclasses.replace(leg_box, centre=centre, size=(leg, leg, length)))
+    return Room(boxes, 0.0)
 
 
 def _sample_support(rng: np.random.Generator, config: SceneConfig) -> SupportSurface:
@@ -555,6 +667,7 @@ def sample_scene(
         background=_sample_background(rng, config),
         split=split,
         shadows=config.shadows,
+        room=_sample_room(rng, config, support) if config.room else None,
         stats={"settle_sim_s": sim_total, "settle_wall_s": wall, "shapes_wall_s": shapes_wall,
                "removed": removed_total, "attempts": attempt},
     )

@@ -7,6 +7,8 @@ Public API (used by tools outside the project exactly as written)::
     inst.mesh          # trimesh.Trimesh in the NOCS frame (bbox-centred, diagonal 1, y up)
     inst.scale_m       # metric bounding-box diagonal; metric mesh = mesh * scale_m
     inst.collision_parts  # convex pieces (NOCS frame) for physics
+    inst.texture       # shapes.textures.Texture: atlas image, per-corner UVs, per-part PBR
+    inst.textured_mesh()  # the mesh with its UVs and a PBR material (trimesh TextureVisuals)
 
 Each category has its own module with a ``sample_params(rng)`` and a ``build(params)``; the
 module's ``PARAM_RANGES`` lists every parameter with its valid interval, so overrides are checked.
@@ -48,6 +50,8 @@ class ShapeInstance:
         material: rendering material: ``metallic``, ``roughness`` (floats).
         body_shift: mugs only, SPD's mug_meta T0 (3,): NOCS shift that centres the body on its axis.
         body_scale: mugs only, SPD's mug_meta s0: rescale after the shift (docs/CONVENTIONS.md).
+        textured: whether the instance has a procedural :attr:`texture` (the generators'
+            instances do; a mesh of your own keeps its colours).
     """
 
     category: str
@@ -64,6 +68,38 @@ class ShapeInstance:
     body_shift: np.ndarray | None = None
     body_scale: float | None = None
     convex_pieces: list[trimesh.Trimesh] | None = None
+    textured: bool = False
+
+    @functools.cached_property
+    def texture(self):
+        """The :class:`simdata.shapes.textures.Texture` of a generated instance (None unless
+        ``textured``), drawn from its own random stream of (category, split, seed)."""
+        if not self.textured:
+            return None
+        from simdata.shapes.textures import make_texture
+
+        rng = np.random.default_rng([self.class_id, _SPLIT_INDEX[self.split], self.seed, 0x7E47])
+        return make_texture(self.category, self.mesh, self.face_parts, self.part_names, rng)
+
+    def textured_mesh(self) -> trimesh.Trimesh:
+        """The NOCS mesh with its texture: one vertex per distinct (vertex, UV) corner, a
+        ``TextureVisuals`` with the UVs and a PBR material (the texture image as base colour,
+        metallic / roughness of the largest part). Without a texture, a copy of ``mesh``."""
+        tex = self.texture
+        if tex is None:
+            return self.mesh.copy()
+        corners = np.concatenate([self.mesh.faces.reshape(-1, 1).astype(np.float64),
+                                  tex.uv.reshape(-1, 2).astype(np.float64)], axis=1)
+        unique, inverse = np.unique(corners, axis=0, return_inverse=True)
+        from PIL import Image
+
+        largest = int(np.bincount(self.face_parts, minlength=len(self.part_names)).argmax())
+        metallic, roughness = tex.materials[largest]
+        material = trimesh.visual.material.PBRMaterial(
+            baseColorTexture=Image.fromarray(tex.image), metallicFactor=metallic, roughnessFactor=roughness)
+        return trimesh.Trimesh(
+            self.mesh.vertices[unique[:, 0].astype(np.int64)], inverse.reshape(-1, 3), process=False,
+            visual=trimesh.visual.TextureVisuals(uv=unique[:, 1:], material=material))
 
     @property
     def size_m(self) -> np.ndarray:
@@ -174,7 +210,7 @@ def generate(
         sampled.update(params)
     check_params(sampled, module.PARAM_RANGES, cat.name)
     built = module.build(sampled, rng)
-    return _finish(built, cat.name, cat.class_id, split, int(seed), sampled, "")
+    return _finish(built, cat.name, cat.class_id, split, int(seed), sampled, "", textured=True)
 
 
 def generate_distractor(seed: int, split: str = "train") -> ShapeInstance:
@@ -185,7 +221,7 @@ def generate_distractor(seed: int, split: str = "train") -> ShapeInstance:
     rng = _rng(0, split, int(seed))
     sampled = distractor.sample_params(rng)
     built = distractor.build(sampled, rng)
-    return _finish(built, "distractor", 0, split, int(seed), sampled, "")
+    return _finish(built, "distractor", 0, split, int(seed), sampled, "", textured=True)
 
 
 @dataclass
@@ -201,7 +237,8 @@ class Built:
     convex_pieces: list[trimesh.Trimesh] | None = None  # metric frame of ``mesh``
 
 
-def _finish(built: Built, name: str, class_id: int, split: str, seed: int, params, instance_id: str = "") -> ShapeInstance:
+def _finish(built: Built, name: str, class_id: int, split: str, seed: int, params, instance_id: str = "",
+            textured: bool = False) -> ShapeInstance:
     nocs, diag, centre = to_nocs(built.mesh)
     pieces = None
     if built.convex_pieces is not None:
@@ -238,6 +275,7 @@ def _finish(built: Built, name: str, class_id: int, split: str, seed: int, param
         body_shift=body_shift,
         body_scale=body_scale,
         convex_pieces=pieces,
+        textured=textured,
     )
 
 
