@@ -560,18 +560,24 @@ def remove_partial_frames(scene_dir: PathLike) -> list[int]:
 
 # ----------------------------------------------------------------------------- dataset level
 
-def write_model(root: PathLike, subset: str, synset: str, model_id: str, mesh_nocs) -> Path:
-    """Write ``obj_models/{subset}/{synset}/{model_id}/model.obj`` and ``bbox.txt``.
+def write_model(root: PathLike, subset: str, synset: str, model_id: str, mesh_nocs, texture=None) -> Path:
+    """Write ``obj_models/{subset}/{synset}/{model_id}/model.obj`` and ``bbox.txt``, and with a
+    ``texture`` also ``model.mtl`` and ``texture.png``, as CAMERA's textured models are.
 
     Args:
         root: dataset root (the folder holding ``obj_models``).
         mesh_nocs: NOCS-frame mesh (``.vertices`` (V, 3), ``.faces`` (F, 3)), bbox-centred,
             box diagonal 1.
+        texture: None, or a :class:`simdata.shapes.textures.Texture` of the mesh (``image``, per
+            corner ``uv`` (F, 3, 2), ``materials`` per part, ``face_parts`` (F,)).
 
     The OBJ is stored z-flipped, as CAMERA's synthetic models are (SPD multiplies them by
     [1, 1, -1] on loading), with the winding reversed so the normals still point outwards.
-    ``bbox.txt`` holds the max corner then the min corner of the stored vertices (the NOCS loader
-    takes ``bbox[0] - bbox[1]`` as the extents). Returns the model folder.
+    A textured OBJ names ``model.mtl`` (``mtllib``), has one ``vt`` per distinct corner UV and
+    faces ``f v/vt``, and switches material per part (``usemtl part{k}``: ``map_Kd texture.png``
+    with the part's metallic ``Pm`` and roughness ``Pr``). ``bbox.txt`` holds the max corner then
+    the min corner of the stored vertices (the NOCS loader takes ``bbox[0] - bbox[1]`` as the
+    extents). Returns the model folder.
     """
     for name, tok in (("subset", subset), ("synset", synset), ("model_id", model_id)):
         if not tok or re.search(r"[\s/\\]", tok):
@@ -587,15 +593,43 @@ def write_model(root: PathLike, subset: str, synset: str, model_id: str, mesh_no
                          f"got box [{lo.tolist()}, {hi.tolist()}]")
     if f.min() < 0 or f.max() >= len(v):
         raise ValueError(f"model {model_id}: face indices out of range")
+    if texture is not None and np.shape(texture.uv) != (len(f), 3, 2):
+        raise ValueError(f"model {model_id}: texture UVs must be (F, 3, 2) for {len(f)} faces, "
+                         f"got {np.shape(texture.uv)}")
     stored = v * np.array([1.0, 1.0, -1.0])
+    folder = Path(root) / "obj_models" / subset / synset / model_id
     obj = io.StringIO()
     obj.write(f"# {model_id}: NOCS frame with z flipped (CAMERA obj_models convention)\n")
+    if texture is not None:
+        obj.write("mtllib model.mtl\n")
     # SPD's load_obj splits 'v ' lines on single spaces and treats every line starting 'f' as a face.
     for x, y, z in stored:
         obj.write(f"v {x:.6f} {y:.6f} {z:.6f}\n")
-    for a, b, c in f[:, ::-1] + 1:
-        obj.write(f"f {a} {b} {c}\n")
-    folder = Path(root) / "obj_models" / subset / synset / model_id
+    if texture is None:
+        for a, b, c in f[:, ::-1] + 1:
+            obj.write(f"f {a} {b} {c}\n")
+    else:
+        uv = np.asarray(texture.uv, dtype=np.float64)[:, ::-1].reshape(-1, 2)  # reversed winding
+        uv_unique, uv_index = np.unique(np.round(uv, 6), axis=0, return_inverse=True)
+        uv_index = uv_index.reshape(-1, 3) + 1
+        for a, b in uv_unique:
+            obj.write(f"vt {a:.6f} {b:.6f}\n")
+        parts = np.asarray(texture.face_parts, dtype=np.int64)
+        current = None
+        for k, ((a, b, c), (ta, tb, tc)) in enumerate(zip(f[:, ::-1] + 1, uv_index)):
+            if parts[k] != current:
+                current = parts[k]
+                obj.write(f"usemtl part{current}\n")
+            obj.write(f"f {a}/{ta} {b}/{tb} {c}/{tc}\n")
+        mtl = io.StringIO()
+        for k in sorted(set(parts.tolist())):
+            metallic, roughness = texture.materials[k] if k < len(texture.materials) else (0.0, 0.5)
+            mtl.write(f"newmtl part{k}\nKa 1.000000 1.000000 1.000000\nKd 1.000000 1.000000 1.000000\n"
+                      f"Ks 0.500000 0.500000 0.500000\nNs {max(1.0, 1000.0 * (1 - roughness) ** 2):.6f}\n"
+                      f"Pm {metallic:.6f}\nPr {roughness:.6f}\nd 1.000000\nillum 2\nmap_Kd texture.png\n\n")
+        atomic_write_bytes(folder / "texture.png", _encode_png(
+            np.ascontiguousarray(np.asarray(texture.image)[:, :, ::-1]), folder / "texture"))
+        atomic_write_bytes(folder / "model.mtl", mtl.getvalue().encode())
     atomic_write_bytes(folder / "model.obj", obj.getvalue().encode())
     box = np.stack([stored.max(axis=0), stored.min(axis=0)])
     atomic_write_bytes(folder / "bbox.txt",
