@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-WIDTH = 512
-BAND = 128
-BAND_MARGIN = 8
+WIDTH = 256
+BAND = 64
+BAND_MARGIN = 4
 STYLES = ("label", "glaze", "metal", "plastic", "plain")
 _CYLINDRICAL = ("can", "bottle", "mug", "bowl")
 _PART_STYLES = {
@@ -54,12 +54,14 @@ _LETTERS = "ABCDEFGHIJKLMNOPRSTUVWXYZ"
 class Texture:
     """An instance's texture: ``image`` (H, W, 3) uint8 RGB, ``uv`` (F, 3, 2) float32 per face
     corner (OpenGL: v = 0 at the bottom row; u may exceed 1 where a band repeats), ``styles`` and
-    ``materials`` ((metallic, roughness)) per part, in ``part_names`` order."""
+    ``materials`` ((metallic, roughness)) per part, in ``part_names`` order, and each face's
+    part index ``face_parts`` (F,)."""
 
     image: np.ndarray
     uv: np.ndarray
     styles: tuple[str, ...]
     materials: tuple[tuple[float, float], ...]
+    face_parts: np.ndarray
 
 
 def make_texture(category: str, mesh, face_parts: np.ndarray, part_names, rng: np.random.Generator) -> Texture:
@@ -83,7 +85,7 @@ def make_texture(category: str, mesh, face_parts: np.ndarray, part_names, rng: n
         materials.append((float(rng.uniform(m0, m1)), float(rng.uniform(r0, r1))))
     image = np.concatenate(bands) if bands else np.full((BAND, WIDTH, 3), 180, np.uint8)
     uv = _uv(category, mesh, face_parts, max(n_parts, 1))
-    return Texture(image=image, uv=uv, styles=tuple(styles), materials=tuple(materials))
+    return Texture(image=image, uv=uv, styles=tuple(styles), materials=tuple(materials), face_parts=face_parts)
 
 
 # ---------------------------------------------------------------------------------------- UVs
