@@ -234,14 +234,20 @@ def incidence_angle(depth_m, K) -> np.ndarray:
     Pixels without a normal get pi/2 (treated as fully grazing).
     """
     depth, K = _check_depth_k(depth_m, K)
+    return _incidence(depth, K)
+
+
+def _incidence(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     _, n_dot_r, norm, ray_len, ok = _normal_terms(depth, K)
     cos = np.abs(n_dot_r) / np.where(ok, norm * ray_len, 1.0)
     return np.where(ok, np.arccos(np.clip(cos, 0.0, 1.0)), np.pi / 2)
 
 
 def _angle_ratio(theta, config: DepthNoiseConfig):
-    th = np.minimum(theta, np.radians(config.theta_max_deg))
-    return th / (np.pi / 2 - th)
+    theta = np.asarray(theta)
+    t = theta.dtype.type if theta.dtype.kind == "f" else np.float64  # float32 stays float32
+    th = np.minimum(theta, t(np.radians(config.theta_max_deg)))
+    return th / (t(np.pi / 2) - th)
 
 
 def axial_sigma_m(z_m, theta_rad, config: DepthNoiseConfig | None = None) -> np.ndarray:
@@ -254,6 +260,14 @@ def axial_sigma_m(z_m, theta_rad, config: DepthNoiseConfig | None = None) -> np.
     return config.axial_scale * sigma
 
 
+def _axial_sigma(z: np.ndarray, theta: np.ndarray, config: DepthNoiseConfig) -> np.ndarray:
+    """:func:`axial_sigma_m` in the dtype of ``z`` (float32 on the hot path)."""
+    ratio = _angle_ratio(theta, config)
+    sigma = config.axial_base_m + config.axial_quad_m * (z - np.float32(config.axial_z0_m)) ** 2
+    sigma = sigma + config.axial_angle_m / np.sqrt(np.maximum(z, np.float32(1e-6))) * ratio**2
+    return (config.axial_scale * sigma).astype(z.dtype, copy=False)
+
+
 def lateral_sigma_px(theta_rad, config: DepthNoiseConfig | None = None) -> np.ndarray:
     """Nguyen et al.'s lateral standard deviation sigma_L(theta) in pixels."""
     config = config or DepthNoiseConfig()
@@ -262,9 +276,11 @@ def lateral_sigma_px(theta_rad, config: DepthNoiseConfig | None = None) -> np.nd
 
 def _lateral(z, theta, rng, config):
     h, w = z.shape
-    sigma = lateral_sigma_px(theta, config)
-    su = np.clip(np.rint(rng.standard_normal((h, w)) * sigma + np.arange(w)), 0, w - 1).astype(np.intp)
-    sv = np.clip(np.rint(rng.standard_normal((h, w)) * sigma + np.arange(h)[:, None]), 0, h - 1).astype(np.intp)
+    sigma = (config.lateral_base_px + config.lateral_angle_px * _angle_ratio(theta, config)).astype(np.float32)
+    su = np.clip(np.rint(rng.standard_normal((h, w), dtype=np.float32) * sigma + np.arange(w, dtype=np.float32)),
+                 0, w - 1).astype(np.intp)
+    sv = np.clip(np.rint(rng.standard_normal((h, w), dtype=np.float32) * sigma
+                         + np.arange(h, dtype=np.float32)[:, None]), 0, h - 1).astype(np.intp)
     flat = sv * w + su  # one flat gather is cheaper than 2-D fancy indexing
     return z.ravel().take(flat), theta.ravel().take(flat)
 
@@ -288,8 +304,8 @@ def _flying(z, rng, config):
     jump = _jump_mask(z, config.flying_min_jump_m)
     w = int(config.flying_width_px)
     near = ndimage.binary_dilation(jump, iterations=w - 1) if w > 1 else jump
-    pick = near & valid & (rng.random(z.shape) < config.flying_prob)
-    alpha = rng.random(z.shape)
+    pick = near & valid & (rng.random(z.shape, dtype=np.float32) < config.flying_prob)
+    alpha = rng.random(z.shape, dtype=np.float32)
     # nearest (foreground) and farthest (background) valid depth in the (2w+1)^2 window, borders
     # repeated, computed at the picked pixels only (a few percent of the image)
     vs, us = np.nonzero(pick)
@@ -319,8 +335,10 @@ def _quantise(z, fx, config):
 def _hole_mask(shape, rng, config):
     if config.hole_fraction <= 0:
         return np.zeros(shape, dtype=bool)
-    field_ = ndimage.gaussian_filter(rng.standard_normal(shape), config.hole_blob_sigma_px, mode="reflect")
-    return field_ > np.quantile(field_, 1.0 - config.hole_fraction)
+    field_ = ndimage.gaussian_filter(rng.standard_normal(shape, dtype=np.float32), config.hole_blob_sigma_px,
+                                     mode="reflect")
+    k = min(field_.size - 1, int(round((1.0 - config.hole_fraction) * (field_.size - 1))))
+    return field_ > np.partition(field_.ravel(), k)[k]
 
 
 def add_depth_noise(depth_m, K, rng: np.random.Generator, config: DepthNoiseConfig | None = None) -> np.ndarray:
@@ -341,10 +359,12 @@ def add_depth_noise(depth_m, K, rng: np.random.Generator, config: DepthNoiseConf
     if not isinstance(rng, np.random.Generator):
         raise ValueError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     z, K = _check_depth_k(depth_m, K)
+    # float32 throughout: ample for depth noise (1e-7 m at 1 m), half the memory traffic of float64
+    z = z.astype(np.float32)
     # One child stream per component: toggling one leaves the others' draws unchanged.
     streams = [np.random.default_rng(s) for s in rng.integers(0, 2**63 - 1, size=6)]
     needs_theta = config.axial_noise or config.lateral_jitter or config.grazing_dropout
-    theta = incidence_angle(z, K) if needs_theta else None
+    theta = _incidence(z, K).astype(np.float32) if needs_theta else None
 
     if config.lateral_jitter:
         z, theta = _lateral(z, theta, streams[0], config)
@@ -352,7 +372,7 @@ def add_depth_noise(depth_m, K, rng: np.random.Generator, config: DepthNoiseConf
         z = _flying(z, streams[1], config)
     if config.axial_noise:
         valid = z > 0
-        noisy = z + streams[2].standard_normal(z.shape) * axial_sigma_m(z, theta, config)
+        noisy = z + streams[2].standard_normal(z.shape, dtype=np.float32) * _axial_sigma(z, theta, config)
         # A Gaussian tail can cross zero near the camera; a sensor reports nothing there.
         z = np.where(valid & (noisy > 0), noisy, 0.0)
     if config.quantisation:
@@ -360,9 +380,9 @@ def add_depth_noise(depth_m, K, rng: np.random.Generator, config: DepthNoiseConf
     if config.grazing_dropout:
         ramp = (np.degrees(theta) - config.grazing_start_deg) / (config.grazing_full_deg - config.grazing_start_deg)
         p_drop = np.clip(ramp, 0.0, 1.0) * config.grazing_max_prob
-        z = np.where(streams[3].random(z.shape) < p_drop, 0.0, z)
+        z = np.where(streams[3].random(z.shape, dtype=np.float32) < p_drop, np.float32(0.0), z)
     if config.holes:
-        z = np.where(_hole_mask(z.shape, streams[4], config), 0.0, z)
+        z = np.where(_hole_mask(z.shape, streams[4], config), np.float32(0.0), z)
     if config.range_limits:
-        z = np.where((z < config.min_depth_m) | (z > config.max_depth_m), 0.0, z)
+        z = np.where((z < config.min_depth_m) | (z > config.max_depth_m), np.float32(0.0), z)
     return z.astype(np.float32)
