@@ -1,41 +1,51 @@
 #!/usr/bin/env python
-"""Scene-generation speed: frames per second for full 640x480 output with one worker and two, the
-time per stage (physics, render, noise, encoding + writing; summed over workers), and the
-generator's frames/s per core as a share of a ceiling probe's, measured in the same run.
+"""Scene-generation speed: frames per second with one worker on one core and two workers, the
+scaling (two workers / one), the two workers' end-to-end frames/s as a share of a one-core
+rendering-ceiling probe, the time per stage, and what textures and the room cost per rendered
+frame, all measured in one run.
 
-    python bench/generate.py [--scenes 16] [--frames 10] [--shadows] [--probe-frames 40]
+    python bench/generate.py [--scenes 8] [--frames 10] [--probe-frames 40] [--render-scenes 4]
 
-The ceiling probe is what rasterisation plus encoding alone costs on this machine: a fixed scene
-of five objects and a table (no physics, no noise, meshes uploaded once), and per frame a lit
-colour pass, a flat NOCS pass (NOCS coordinates as vertex colours), a segmentation pass, and five
-PNGs encoded with OpenCV's defaults (colour, depth, clean depth, mask, NOCS).
+The ceiling probe is what rasterisation plus encoding alone costs on one core: a fixed scene of
+five objects and a table (no physics, no noise, no textures, meshes uploaded once), llvmpipe held
+to one thread (``LP_NUM_THREADS=1``), and per frame a lit colour pass, a flat NOCS pass (NOCS
+coordinates as vertex colours), a segmentation pass and five PNGs encoded with OpenCV's defaults.
+It runs in this process before and after the generator runs (their mean is the reference).
 
-One worker is measured in turns with the probe in this process (a scene of the generator, then as
-many probe frames, and so on), so both see the same machine load, which drifts during a run on a
-shared machine. Two workers (``simdata.generate.run(workers=2)``) are compared with the probe run
-alone just before and just after.
+One worker runs in a child process pinned to one core (``sched_setaffinity``; its thread caps
+follow: :func:`simdata.threads.worker_share`), two workers in a child process free to use the
+machine; both are timed end to end (interpreter start, imports, GL contexts and shape generation
+included) and by ``simdata.generate.run``'s own clock. The render-cost section renders the frames
+of ``--render-scenes`` scenes in turns three ways in this process: flat per-face colours and no
+room (the look before textures), textured, and textured with the room.
 
-Shapes are generated (and their convex pieces built) once per worker process and cached, as in a
-real run; the first scenes of a run pay for that, so use several scenes.
+The machine may be shared: absolute numbers drift with its load, so read the ratios, which
+compare runs made minutes apart.
 """
 from __future__ import annotations
 
 import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+os.environ["LP_NUM_THREADS"] = "1"  # the probe's llvmpipe: one core (read when its context is made)
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from simdata.generate import MAX_FRAMES_PER_SCENE, GenerateConfig, run  # noqa: E402
+from simdata.generate import MAX_FRAMES_PER_SCENE, GenerateConfig  # noqa: E402
+from simdata.threads import THREAD_ENV  # noqa: E402
 from simdata.utils.checks import check_integer  # noqa: E402
 from simdata.utils.cli import OneLineParser  # noqa: E402
 
 PROBE_CATEGORIES = ("bottle", "bowl", "can", "mug", "camera")
-STAGES = ("physics", "render", "noise", "write")
 
 
 def _probe_scene():
@@ -125,64 +135,105 @@ def ceiling_probe(frames: int) -> float:
         probe.close()
 
 
-def interleaved_share(scenes: int, frames: int, config: GenerateConfig) -> tuple[float, float, dict]:
-    """(generator frames/s, probe frames/s, generator time per stage in s), one worker, measured in
-    turns in this process: one scene of the generator, then as many probe frames, and so on, so
-    that both see the same load (the machine's load drifts within a run)."""
-    from simdata.generate import generate_scene
+_CHILD = """
+import json, sys, tempfile
+from simdata.generate import GenerateConfig, run
+scenes, frames, workers = (int(a) for a in sys.argv[1:4])
+with tempfile.TemporaryDirectory() as d:
+    r = run(d, scenes, frames, seed=0, split="train", workers=workers, config=GenerateConfig(), progress=False)
+print(json.dumps({k: r[k] for k in ("frames_written", "wall_s", "fps", "breakdown_s")}))
+"""
 
-    probe = CeilingProbe()
-    gen_s = probe_s = 0.0
-    written = 0
-    stages = dict.fromkeys(STAGES, 0.0)
+
+def generator_run(scenes: int, frames: int, workers: int, cores: set[int] | None) -> dict:
+    """``simdata.generate.run`` in a fresh process (pinned to ``cores`` if given): its own
+    figures plus ``e2e_s``, the process's wall time."""
+    env = {k: v for k, v in os.environ.items() if k not in THREAD_ENV}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH")]))
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", _CHILD, str(scenes), str(frames), str(workers)], env=env,
+                          capture_output=True, text=True, preexec_fn=(lambda: os.sched_setaffinity(0, cores)) if cores else None)
+    e2e = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"generate.py: the generator run failed: {proc.stderr.strip().splitlines()[-1:]}")
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out["e2e_s"] = e2e
+    return out
+
+
+def render_cost(scenes: int, frames: int) -> dict[str, float]:
+    """Seconds per rendered frame (``Renderer.render``) of the same scenes and cameras, in turns:
+    ``flat`` (per-face colours, no room), ``textured`` (no room), ``room`` (textured + room)."""
+    from simdata.render import Renderer
+    from simdata.scene import SceneConfig, sample_camera_poses, sample_scene
+
+    config = SceneConfig()
+    renderer = Renderer(config.image_width, config.image_height, config.K)
+    total = dict.fromkeys(("flat", "textured", "room"), 0.0)
     cache: dict = {}
     try:
-        with tempfile.TemporaryDirectory() as d:
-            generate_scene(d, "train", scenes, 1, 1, config, cache)  # warm-up: GL context, shaders
-            for i in range(scenes):
-                t0 = time.perf_counter()
-                stats = generate_scene(d, "train", i, 0, frames, config, cache)
-                gen_s += time.perf_counter() - t0
-                written += stats["frames_written"]
-                for k in STAGES:
-                    stages[k] += stats[k]
-                probe_s += probe.run(frames)
+        for i in range(scenes):
+            scene = sample_scene(np.random.default_rng([0, i]), "train", config, shape_cache=cache)
+            flat = dataclasses.replace(scene, room=None, objects=[
+                dataclasses.replace(o, shape=dataclasses.replace(o.shape, textured=False)) for o in scene.objects])
+            variants = {"flat": flat, "textured": dataclasses.replace(scene, room=None), "room": scene}
+            cams = sample_camera_poses(np.random.default_rng([1, i]), scene, frames, config)
+            for name, sc in variants.items():
+                renderer.render(sc, cams[0])  # build the scene graph and upload outside the clock
+            for cam in cams:
+                for name, sc in variants.items():
+                    t0 = time.perf_counter()
+                    renderer.render(sc, cam)
+                    total[name] += time.perf_counter() - t0
     finally:
-        probe.close()
-    return written / gen_s, scenes * frames / probe_s, stages
+        renderer.close()
+    return {k: v / (scenes * frames) for k, v in total.items()}
 
 
 def _stages(b: dict) -> str:
     total = sum(b.values()) or 1.0
     return ", ".join(f"{k} {v:.1f} s ({100 * v / total:.0f}%)" for k, v in b.items())
+
+
 def main() -> None:
     ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
                        error_prefix="generate.py: ")
-    ap.add_argument("--scenes", type=int, default=16, help=">= 1")
+    ap.add_argument("--scenes", type=int, default=8, help=">= 1")
     ap.add_argument("--frames", type=int, default=10, help=f"frames a scene, 1..{MAX_FRAMES_PER_SCENE}")
     ap.add_argument("--probe-frames", type=int, default=40, help=">= 1")
-    ap.add_argument("--shadows", action="store_true", help="render shadow maps (off by default)")
+    ap.add_argument("--render-scenes", type=int, default=4, help="scenes of the render-cost section, >= 1")
     args = ap.parse_args()
     try:
         for name, v, hi in (("--scenes", args.scenes, None), ("--frames", args.frames, MAX_FRAMES_PER_SCENE),
-                            ("--probe-frames", args.probe_frames, None)):
+                            ("--probe-frames", args.probe_frames, None), ("--render-scenes", args.render_scenes, None)):
             check_integer(v, name, 1, hi)
     except ValueError as e:
         ap.error(str(e))
-    config = GenerateConfig.from_dict({"scene": {"shadows": args.shadows}})
-    print(f"{args.scenes} scenes x {args.frames} frames, 640x480, shadows={'on' if args.shadows else 'off'}")
-    gen, probe, stages = interleaved_share(args.scenes, args.frames, config)
-    print(f"workers=1, in turns with the ceiling probe (5 objects + table; colour, NOCS and label passes; "
-          f"5 PNGs): generator {gen:.2f} frames/s, probe {probe:.2f} frames/s: generator = {100 * gen / probe:.0f}% "
-          f"of the probe; {_stages(stages)}")
+    import cv2
+
+    cv2.setNumThreads(1)
+    cores = sorted(os.sched_getaffinity(0))
+    print(f"{args.scenes} scenes x {args.frames} frames, 640x480, default config (textures, room); "
+          f"{len(cores)} cores; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     before = ceiling_probe(args.probe_frames)
-    with tempfile.TemporaryDirectory() as d:
-        r = run(d, args.scenes, args.frames, seed=0, split="train", workers=2, config=config, progress=False)
+    one = generator_run(args.scenes, args.frames, 1, {cores[0]})
+    two = generator_run(args.scenes, args.frames, 2, None)
     after = ceiling_probe(args.probe_frames)
-    per_core = r["fps"] / 2
-    print(f"workers=2: {r['frames_written']} frames in {r['wall_s']:.1f} s = {r['fps']:.2f} frames/s "
-          f"({per_core:.2f} per core = {100 * per_core / ((before + after) / 2):.0f}% of the probe, measured alone "
-          f"before and after: {before:.2f}, {after:.2f} frames/s); {_stages(r['breakdown_s'])}")
+    probe = (before + after) / 2
+    for name, r in (("workers=1 (one core)", one), ("workers=2", two)):
+        print(f"{name}: {r['frames_written']} frames, run {r['wall_s']:.1f} s = {r['fps']:.2f} frames/s, end to end "
+              f"{r['e2e_s']:.1f} s = {r['frames_written'] / r['e2e_s']:.2f} frames/s; {_stages(r['breakdown_s'])}")
+    e2e_two = two["frames_written"] / two["e2e_s"]
+    print(f"one-core ceiling probe: {before:.2f} frames/s before, {after:.2f} after (mean {probe:.2f})")
+    print(f"scaling, two workers / one: {two['fps'] / one['fps']:.2f}x (run clock), "
+          f"{e2e_two / (one['frames_written'] / one['e2e_s']):.2f}x (end to end)")
+    print(f"probe share: two workers end to end = {e2e_two / probe:.2f} x the one-core probe "
+          f"(run clock: {two['fps'] / probe:.2f} x)")
+    cost = render_cost(args.render_scenes, args.frames)
+    print(f"render cost per frame (this process, llvmpipe one thread, {args.render_scenes} scenes x {args.frames} "
+          f"frames in turns): flat {1000 * cost['flat']:.0f} ms, textured {1000 * cost['textured']:.0f} ms "
+          f"({100 * (cost['textured'] / cost['flat'] - 1):+.0f}%), textured + room {1000 * cost['room']:.0f} ms "
+          f"({100 * (cost['room'] / cost['flat'] - 1):+.0f}%)")
 
 
 if __name__ == "__main__":
