@@ -552,7 +552,7 @@ class Renderer:
         self._light_nodes = []
         self._lights = None
         self._set_lights(scene.lights)
-        self._background = load_background(scene.background, self.height, self.width)
+        self._background_image = None  # made on first use: a room leaves no pixel to it
 
     def _set_lights(self, lights: list[Light]) -> None:
         if lights == self._lights:
@@ -656,6 +656,12 @@ class Renderer:
         local[:3, 3] = [x0, -y0, -depth]  # OpenGL camera frame: y up, looking down -z
         return opencv_to_opengl(T) @ local
 
+    def _background(self, scene: Scene) -> np.ndarray:
+        """The scene's (H, W, 3) backdrop image, made once per scene when first needed."""
+        if self._background_image is None:
+            self._background_image = load_background(scene.background, self.height, self.width)
+        return self._background_image
+
     def _render_color(self, scene: Scene, depth: np.ndarray, codes: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 lit colour over the background, anti-aliased by ``self.antialias``."""
         flags = pyrender.RenderFlags.RGBA
@@ -665,12 +671,13 @@ class Renderer:
             rgba, _ = self._draw(flags, multisample=True)
             rgba = rgba.astype(np.float32) / 255.0
             # MSAA output is premultiplied over the transparent black clear colour.
-            color = rgba[..., :3] + (1.0 - rgba[..., 3:]) * (self._background.astype(np.float32) / 255.0)
+            color = rgba[..., :3] + (1.0 - rgba[..., 3:]) * (self._background(scene).astype(np.float32) / 255.0)
             return (np.clip(color, 0, 1) * 255 + 0.5).astype(np.uint8)
         # The default framebuffer is single-sampled and has no alpha: the label pass says which
         # pixels were drawn, exactly.
         rgb, _ = self._draw(flags)
-        color = np.where((depth > 0)[..., None], rgb[..., :3], self._background)
+        drawn = depth > 0
+        color = rgb[..., :3] if drawn.all() else np.where(drawn[..., None], rgb[..., :3], self._background(scene))
         if self.antialias == "edge":
             color = edge_antialias(color, codes)
         return color
