@@ -190,8 +190,9 @@ def generate_scene(
     timing["physics"] += time.perf_counter() - t0
     t0 = time.perf_counter()
     for obj in scene.objects:  # models first: a complete frame always has its models
-        nocs_io.write_model(root, split, _synset(obj.shape), obj.shape.instance_id, obj.shape.mesh,
-                            obj.shape.texture)
+        if not nocs_io.model_written(root, split, _synset(obj.shape), obj.shape.instance_id):
+            nocs_io.write_model(root, split, _synset(obj.shape), obj.shape.instance_id, obj.shape.mesh,
+                                obj.shape.texture)
     timing["write"] += time.perf_counter() - t0
     renderer = _renderer(config.scene)
 

@@ -603,24 +603,20 @@ def write_model(root: PathLike, subset: str, synset: str, model_id: str, mesh_no
     if texture is not None:
         obj.write("mtllib model.mtl\n")
     # SPD's load_obj splits 'v ' lines on single spaces and treats every line starting 'f' as a face.
-    for x, y, z in stored:
-        obj.write(f"v {x:.6f} {y:.6f} {z:.6f}\n")
+    obj.write(("v %.6f %.6f %.6f\n" * len(stored)) % tuple(stored.ravel()))
     if texture is None:
-        for a, b, c in f[:, ::-1] + 1:
-            obj.write(f"f {a} {b} {c}\n")
+        obj.write(("f %d %d %d\n" * len(f)) % tuple((f[:, ::-1] + 1).ravel().tolist()))
     else:
         uv = np.asarray(texture.uv, dtype=np.float64)[:, ::-1].reshape(-1, 2)  # reversed winding
         uv_unique, uv_index = np.unique(np.round(uv, 6), axis=0, return_inverse=True)
         uv_index = uv_index.reshape(-1, 3) + 1
-        for a, b in uv_unique:
-            obj.write(f"vt {a:.6f} {b:.6f}\n")
+        obj.write(("vt %.6f %.6f\n" * len(uv_unique)) % tuple(uv_unique.ravel()))
         parts = np.asarray(texture.face_parts, dtype=np.int64)
-        current = None
-        for k, ((a, b, c), (ta, tb, tc)) in enumerate(zip(f[:, ::-1] + 1, uv_index)):
-            if parts[k] != current:
-                current = parts[k]
-                obj.write(f"usemtl part{current}\n")
-            obj.write(f"f {a}/{ta} {b}/{tb} {c}/{tc}\n")
+        corners = np.stack([f[:, ::-1] + 1, uv_index], axis=-1).reshape(len(f), 6)
+        starts = np.flatnonzero(np.diff(parts, prepend=-1))  # a usemtl where the part changes
+        for a, b in zip(starts, list(starts[1:]) + [len(f)]):
+            obj.write(f"usemtl part{parts[a]}\n")
+            obj.write(("f %d/%d %d/%d %d/%d\n" * (b - a)) % tuple(corners[a:b].ravel().tolist()))
         mtl = io.StringIO()
         for k in sorted(set(parts.tolist())):
             metallic, roughness = texture.materials[k] if k < len(texture.materials) else (0.0, 0.5)
@@ -635,6 +631,11 @@ def write_model(root: PathLike, subset: str, synset: str, model_id: str, mesh_no
     atomic_write_bytes(folder / "bbox.txt",
                        "".join(" ".join(f"{x:.6f}" for x in row) + "\n" for row in box).encode())
     return folder
+
+
+def model_written(root: PathLike, subset: str, synset: str, model_id: str) -> bool:
+    """Whether :func:`write_model` completed this model (it writes ``bbox.txt`` last)."""
+    return (Path(root) / "obj_models" / subset / synset / model_id / "bbox.txt").is_file()
 
 
 def write_model_points(path: PathLike, models: Mapping[str, np.ndarray]) -> None:
