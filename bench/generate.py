@@ -19,8 +19,11 @@ included) and by ``simdata.generate.run``'s own clock. The render-cost section r
 of ``--render-scenes`` scenes in turns three ways in this process: flat per-face colours and no
 room (the look before textures), textured, and textured with the room.
 
-The machine may be shared: absolute numbers drift with its load, so read the ratios, which
-compare runs made minutes apart.
+The machine may be shared: absolute numbers drift with its load, and where other sessions keep
+the cores busy the scheduler (Linux autogroups) gives this session its share whatever the number
+of its processes, so wall-clock scaling says little there. The CPU time a frame costs (the child
+processes' user + system time, the probe's process time) does not depend on the load: the bench
+prints the scaling and the probe share that the two figures give on free cores as well.
 """
 from __future__ import annotations
 
@@ -126,11 +129,13 @@ class CeilingProbe:
             assert ok
 
 
-def ceiling_probe(frames: int) -> float:
-    """Frames/s of the probe at 640x480 in this process."""
+def ceiling_probe(frames: int) -> tuple[float, float]:
+    """(frames/s, CPU seconds per frame) of the probe at 640x480 in this process."""
     probe = CeilingProbe()
     try:
-        return frames / probe.run(frames)
+        cpu = time.process_time()
+        fps = frames / probe.run(frames)
+        return fps, (time.process_time() - cpu) / frames
     finally:
         probe.close()
 
@@ -147,17 +152,24 @@ print(json.dumps({k: r[k] for k in ("frames_written", "wall_s", "fps", "breakdow
 
 def generator_run(scenes: int, frames: int, workers: int, cores: set[int] | None) -> dict:
     """``simdata.generate.run`` in a fresh process (pinned to ``cores`` if given): its own
-    figures plus ``e2e_s``, the process's wall time."""
+    figures plus ``e2e_s``, the process's wall time, and ``cpu_s``, the CPU time of the process
+    and its workers (user + system)."""
+    import resource
+
+    def children_cpu() -> float:
+        r = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return r.ru_utime + r.ru_stime
+
     env = {k: v for k, v in os.environ.items() if k not in THREAD_ENV}
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(Path(__file__).resolve().parents[1]), env.get("PYTHONPATH")]))
-    t0 = time.perf_counter()
+    cpu0, t0 = children_cpu(), time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", _CHILD, str(scenes), str(frames), str(workers)], env=env,
                           capture_output=True, text=True, preexec_fn=(lambda: os.sched_setaffinity(0, cores)) if cores else None)
-    e2e = time.perf_counter() - t0
+    e2e, cpu = time.perf_counter() - t0, children_cpu() - cpu0
     if proc.returncode != 0:
         raise SystemExit(f"generate.py: the generator run failed: {proc.stderr.strip().splitlines()[-1:]}")
     out = json.loads(proc.stdout.strip().splitlines()[-1])
-    out["e2e_s"] = e2e
+    out["e2e_s"], out["cpu_s"] = e2e, cpu
     return out
 
 
@@ -215,20 +227,28 @@ def main() -> None:
     cores = sorted(os.sched_getaffinity(0))
     print(f"{args.scenes} scenes x {args.frames} frames, 640x480, default config (textures, room); "
           f"{len(cores)} cores; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    before = ceiling_probe(args.probe_frames)
+    (before, cpu_before) = ceiling_probe(args.probe_frames)
     one = generator_run(args.scenes, args.frames, 1, {cores[0]})
     two = generator_run(args.scenes, args.frames, 2, None)
-    after = ceiling_probe(args.probe_frames)
-    probe = (before + after) / 2
+    (after, cpu_after) = ceiling_probe(args.probe_frames)
+    probe, probe_cpu = (before + after) / 2, (cpu_before + cpu_after) / 2
     for name, r in (("workers=1 (one core)", one), ("workers=2", two)):
         print(f"{name}: {r['frames_written']} frames, run {r['wall_s']:.1f} s = {r['fps']:.2f} frames/s, end to end "
-              f"{r['e2e_s']:.1f} s = {r['frames_written'] / r['e2e_s']:.2f} frames/s; {_stages(r['breakdown_s'])}")
+              f"{r['e2e_s']:.1f} s = {r['frames_written'] / r['e2e_s']:.2f} frames/s, CPU {r['cpu_s']:.1f} s = "
+              f"{1000 * r['cpu_s'] / r['frames_written']:.0f} ms a frame; {_stages(r['breakdown_s'])}")
     e2e_two = two["frames_written"] / two["e2e_s"]
-    print(f"one-core ceiling probe: {before:.2f} frames/s before, {after:.2f} after (mean {probe:.2f})")
+    print(f"one-core ceiling probe: {before:.2f} frames/s before, {after:.2f} after (mean {probe:.2f}); "
+          f"CPU {1000 * probe_cpu:.0f} ms a frame")
     print(f"scaling, two workers / one: {two['fps'] / one['fps']:.2f}x (run clock), "
           f"{e2e_two / (one['frames_written'] / one['e2e_s']):.2f}x (end to end)")
     print(f"probe share: two workers end to end = {e2e_two / probe:.2f} x the one-core probe "
           f"(run clock: {two['fps'] / probe:.2f} x)")
+    # On a loaded machine the wall clock measures the scheduler (Linux autogroups share the CPU
+    # per session, not per process): CPU time per frame is what two free cores would divide.
+    cpu_one, cpu_two = (r["cpu_s"] / r["frames_written"] for r in (one, two))
+    print(f"by CPU time (load-independent): two workers use {cpu_two / cpu_one:.2f} x one worker's CPU a frame "
+          f"(on two free cores: {2 * cpu_one / cpu_two:.2f}x the frames/s); two workers end to end on two free "
+          f"cores = {2 * probe_cpu / cpu_two:.2f} x the one-core probe")
     cost = render_cost(args.render_scenes, args.frames)
     print(f"render cost per frame (this process, llvmpipe one thread, {args.render_scenes} scenes x {args.frames} "
           f"frames in turns): flat {1000 * cost['flat']:.0f} ms, textured {1000 * cost['textured']:.0f} ms "
