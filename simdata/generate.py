@@ -11,9 +11,15 @@ Output layout of a root ``DIR`` (the SPD-prepared CAMERA25 layout)::
     DIR/meta.json                                    config, seed, code version, intrinsics, counts
     DIR/CAMERA/{split}/{scene:05d}/{frame:04d}_{color,depth,depth_clean,mask,coord}.png, _meta.txt, _label.pkl
     DIR/CAMERA/{split}_list.txt                      lines "{split}/{scene:05d}/{frame:04d}"
-    DIR/obj_models/{split}/{synset}/{model_id}/model.obj, bbox.txt
+    DIR/obj_models/{split}/{synset}/{model_id}/model.obj, bbox.txt, model.mtl, texture.png
     DIR/obj_models/camera_{split}.pkl                model id -> (1024, 3) points (NOCS scale)
     DIR/obj_models/mug_meta.pkl                      mug model id -> [T0, s0]
+    DIR/preview.png                                  scripts/generate_scenes.py --preview N (simdata.preview)
+
+Workers: ``run(workers=N)`` starts N ``spawn`` processes, each capped at its share of the cores
+(:mod:`simdata.threads`: llvmpipe, OpenMP / BLAS and OpenCV pools), so N workers on N cores do
+not fight for them. Within a worker, the noise, encoding and writing of a frame run in one thread
+while the next frame renders.
 """
 from __future__ import annotations
 

@@ -16,8 +16,13 @@ How exactness is obtained (docs/CONVENTIONS.md, "Pitfalls": MSAA blends colours 
   centres at integers (cx = 319.5 is the centre of a 640-wide image), so the principal point handed
   to pyrender is (cx + 0.5, cy + 0.5).
 
-The colour pass (lit, shadows) is composited over the scene's background (a procedural backdrop
-or a user image) where the label pass drew nothing. Anti-aliasing (``Renderer(antialias=...)``):
+Generated instances are drawn with their UV-mapped texture and per-part metallic / roughness
+(:mod:`simdata.shapes.textures`), other meshes with their face colours. A scene's room
+(:class:`simdata.scene.Room`: floor, walls, ceiling, furniture and table legs, or the background
+image on a plane facing the camera) is drawn in both passes with the label code (0, 0, 3): it has
+depth but stays background (instance 0, no NOCS). The colour pass (lit, shadows) is composited
+over the scene's background (a procedural backdrop or a user image) where the label pass drew
+nothing (nowhere, inside a room). Anti-aliasing (``Renderer(antialias=...)``):
 
 * ``"edge"`` (default): the colour pass is single-sampled like the label pass, then every pixel on
   a label edge (a pixel whose instance, part or support/background code differs from a
