@@ -16,8 +16,9 @@ One worker runs in a child process pinned to one core (``sched_setaffinity``; it
 follow: :func:`simdata.threads.worker_share`), two workers in a child process free to use the
 machine; both are timed end to end (interpreter start, imports, GL contexts and shape generation
 included) and by ``simdata.generate.run``'s own clock. The render-cost section renders the frames
-of ``--render-scenes`` scenes in turns three ways in this process: flat per-face colours and no
-room (the look before textures), textured, and textured with the room.
+of ``--render-scenes`` scenes in turns three ways in this process and reports the CPU time each
+took: flat per-face colours and no room (the look before textures), textured, and textured with
+the room.
 
 The machine may be shared: absolute numbers drift with its load, and where other sessions keep
 the cores busy the scheduler (Linux autogroups) gives this session its share whatever the number
@@ -174,14 +175,17 @@ def generator_run(scenes: int, frames: int, workers: int, cores: set[int] | None
 
 
 def render_cost(scenes: int, frames: int) -> dict[str, float]:
-    """Seconds per rendered frame (``Renderer.render``) of the same scenes and cameras, in turns:
-    ``flat`` (per-face colours, no room), ``textured`` (no room), ``room`` (textured + room)."""
+    """CPU seconds per rendered frame (``Renderer.render``, this process's CPU time: the calling
+    thread and llvmpipe's) of the same scenes and cameras, in turns: ``flat`` (per-face colours,
+    no room), ``textured`` (no room), ``room`` (textured + room)."""
     from simdata.render import Renderer
     from simdata.scene import SceneConfig, sample_camera_poses, sample_scene
 
     config = SceneConfig()
-    renderer = Renderer(config.image_width, config.image_height, config.K)
-    total = dict.fromkeys(("flat", "textured", "room"), 0.0)
+    names = ("flat", "textured", "room")
+    # one renderer per variant: each keeps its scene graph (a renderer rebuilds it when the scene changes)
+    renderers = {name: Renderer(config.image_width, config.image_height, config.K) for name in names}
+    total = dict.fromkeys(names, 0.0)
     cache: dict = {}
     try:
         for i in range(scenes):
@@ -191,14 +195,15 @@ def render_cost(scenes: int, frames: int) -> dict[str, float]:
             variants = {"flat": flat, "textured": dataclasses.replace(scene, room=None), "room": scene}
             cams = sample_camera_poses(np.random.default_rng([1, i]), scene, frames, config)
             for name, sc in variants.items():
-                renderer.render(sc, cams[0])  # build the scene graph and upload outside the clock
+                renderers[name].render(sc, cams[0])  # build the scene graph and upload outside the clock
             for cam in cams:
                 for name, sc in variants.items():
-                    t0 = time.perf_counter()
-                    renderer.render(sc, cam)
-                    total[name] += time.perf_counter() - t0
+                    t0 = time.process_time()
+                    renderers[name].render(sc, cam)
+                    total[name] += time.process_time() - t0
     finally:
-        renderer.close()
+        for r in renderers.values():
+            r.close()
     return {k: v / (scenes * frames) for k, v in total.items()}
 
 
@@ -250,7 +255,7 @@ def main() -> None:
           f"(on two free cores: {2 * cpu_one / cpu_two:.2f}x the frames/s); two workers end to end on two free "
           f"cores = {2 * probe_cpu / cpu_two:.2f} x the one-core probe")
     cost = render_cost(args.render_scenes, args.frames)
-    print(f"render cost per frame (this process, llvmpipe one thread, {args.render_scenes} scenes x {args.frames} "
+    print(f"render CPU per frame (this process, llvmpipe one thread, {args.render_scenes} scenes x {args.frames} "
           f"frames in turns): flat {1000 * cost['flat']:.0f} ms, textured {1000 * cost['textured']:.0f} ms "
           f"({100 * (cost['textured'] / cost['flat'] - 1):+.0f}%), textured + room {1000 * cost['room']:.0f} ms "
           f"({100 * (cost['room'] / cost['flat'] - 1):+.0f}%)")
