@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from grasp_env.env import FAILURE_REASONS
+from grasp_env.execution import FAILURE_REASONS
 from grasp_env.policies import MASK_SOURCES, gt_target_and_obstacles, make_policy
 from simdata.utils.atomic import atomic_savefig, atomic_write_bytes
 
@@ -434,10 +434,10 @@ def soak(env, policy, episodes: int, seed: int = 0, warmup: int = 5, log=None) -
 
     def clients():
         out = {"env": unwrapped.physics_client}
-        if getattr(unwrapped, "_planner", None) is not None:
-            out["env_target_check"] = unwrapped._planner._client
+        if unwrapped.target_planner is not None:
+            out["env_target_check"] = unwrapped.target_planner.physics_client
         if getattr(policy, "planner", None) is not None:
-            out["policy_planner"] = policy.planner._client
+            out["policy_planner"] = policy.planner.physics_client
         return out
 
     rss_after_warmup, t0 = None, time.perf_counter()

@@ -10,6 +10,7 @@ One episode: :func:`simdata.scene.sample_scene` draws test-split objects and set
 environment rebuilds them in its own pybullet client (DIRECT) next to the robot (each object a
 compound of its convex ``collision_parts`` with ``meshScale = scale_m``, mass = density x volume),
 settles again, renders the camera frame with :class:`simdata.render.Renderer` and picks a target.
+The motions an action asks for run in :class:`grasp_env.execution.GraspExecutor` (``env.executor``).
 
 Control modes:
 
@@ -54,7 +55,8 @@ from gymnasium import spaces
 from scipy.spatial.transform import Rotation
 
 from grasp_env import robot as robot_mod
-from grasp_env.robot import FINGER_JOINTS, MAX_OPENING_M, ExecutionParams, Panda
+from grasp_env.execution import FAILURE_REASONS, GraspExecutor
+from grasp_env.robot import MAX_OPENING_M, ExecutionParams, Panda
 from simdata import categories as categories_mod
 from simdata.camera import CAMERA25_K, scale_intrinsics
 from simdata.noise import add_depth_noise
@@ -63,7 +65,6 @@ from simdata.scene import MAX_INSTANCES, Scene, SceneConfig, SceneObject, sample
 from simdata.utils.checks import check_bool, check_integer, check_number, check_pair
 
 CONTROL_MODES = ("grasp", "ee_delta")
-FAILURE_REASONS = ("missed", "slipped", "collision", "unreachable", "physics")
 #: Workspace of the grasp position (world, metres): the table around the objects.
 WORKSPACE_LOW = np.array([-0.45, -0.45, -0.02])
 WORKSPACE_HIGH = np.array([0.45, 0.45, 0.6])
@@ -238,6 +239,7 @@ class CategoryGraspEnv(gym.Env):
         self._shape_cache: dict = {}
         self._scene: Scene | None = None
         self.robot: Panda | None = None
+        self.executor: GraspExecutor | None = None  # the grasp execution of the current episode
         self._planner = None  # ground-truth feasibility of targets (graspable_targets)
         self.graspable_targets = graspable_targets
 
@@ -306,8 +308,9 @@ class CategoryGraspEnv(gym.Env):
             pixels = np.bincount(frame.instance.ravel(), minlength=256)
             fallback = (0, camera, frame, max(candidates, key=lambda o: pixels[o.instance_id]))
         self._camera_pose, frame, self.target = chosen or fallback[1:]
-        self._target_body = self._bodies[self.target.instance_id]
-        self._rest_z = self._com_z(self._target_body)
+        self.executor = GraspExecutor(self._client, self.robot, self._table, self._bodies,
+                                      self._bodies[self.target.instance_id], self.execution, self.dt,
+                                      float(self._scene.support.top_z_m))
         self._last_target_pixel = np.zeros(2, dtype=np.int64)
         self._attempts = 0
         self._steps = 0
@@ -379,6 +382,12 @@ class CategoryGraspEnv(gym.Env):
         """The pybullet client id of the simulation (None before the first reset)."""
         return self._client
 
+    @property
+    def target_planner(self):
+        """The :class:`grasp_env.planner.GraspPlanner` that checks targets (``graspable_targets``);
+        None before the first check."""
+        return self._planner
+
     def body_of(self, instance_id: int) -> int:
         """pybullet body id of the object with instance id ``instance_id``."""
         if instance_id not in self._bodies:
@@ -421,9 +430,6 @@ class CategoryGraspEnv(gym.Env):
     def _pose(self, body: int) -> np.ndarray:
         """(4, 4) world pose of the body's metric NOCS frame."""
         return self._world.object_pose(body)
-
-    def _com_z(self, body: int) -> float:
-        return float(p.getBasePositionAndOrientation(body, physicsClientId=self._client)[0][2])
 
     def _graspable(self, obj: SceneObject) -> bool:
         """Whether the planner finds a feasible grasp on ``obj`` from its true pose and size (IK at
@@ -553,7 +559,7 @@ class CategoryGraspEnv(gym.Env):
 
     def _step_grasp(self, a: np.ndarray):
         self._attempts += 1
-        out = self._execute_grasp(a[:3], a[3:7] / np.linalg.norm(a[3:7]), float(a[7]))
+        out = self.executor.execute_grasp(a[:3], a[3:7] / np.linalg.norm(a[3:7]), float(a[7]), self._attempts)
         success = out["success"]
         # a failed attempt is followed by the next of max_attempts (an unreachable one too: the arm
         # did not move); the last one ends the episode: terminated when unreachable (as the
@@ -573,144 +579,6 @@ class CategoryGraspEnv(gym.Env):
             "K": self.K.copy(), "camera_pose": self._camera_pose.copy(),
             "target_id": int(self.target.instance_id), "target_class_id": int(self.target.class_id)}
 
-    # ---- motion primitives --------------------------------------------------------------------
-
-    def _sim(self, n: int, check_collisions: bool = False) -> str | None:
-        """Step ``n`` times; returns "physics" on a blow-up, "collision" if checked and hit."""
-        for k in range(n):
-            p.stepSimulation(physicsClientId=self._client)
-            if k % 4 == 3 or k == n - 1:
-                if self._blown_up():
-                    return "physics"
-                if check_collisions and self._collisions():
-                    return "collision"
-        return None
-
-    def _blown_up(self) -> bool:
-        for body in self._bodies.values():
-            pos, _ = p.getBasePositionAndOrientation(body, physicsClientId=self._client)
-            lin, ang = p.getBaseVelocity(body, physicsClientId=self._client)
-            if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(lin)) and np.all(np.isfinite(ang))):
-                return True
-            if pos[2] < self._scene.support.top_z_m - 0.3:
-                continue  # fell off the table's edge (there is no floor): gone, not a blow-up
-            if np.linalg.norm(lin) > 10.0 or np.linalg.norm(ang) > 200.0 or abs(pos[0]) > 3 \
-                    or abs(pos[1]) > 3 or pos[2] > 3:
-                return True
-        return not np.all(np.isfinite(self.robot.arm_q()))
-
-    def _collisions(self) -> list[str]:
-        """Forbidden contacts of the robot: arm or fingers with table/others, arm with target."""
-        hits = []
-        all_links = robot_mod.ARM_LINKS + FINGER_JOINTS
-        if self.robot.touching(self._table, all_links):
-            hits.append("table")
-        for iid, body in self._bodies.items():
-            links = robot_mod.ARM_LINKS if body == self._target_body else all_links
-            if self.robot.touching(body, links):
-                hits.append(f"object {iid}")
-        self._last_collisions = hits
-        return hits
-
-    def _move_joints(self, q_goal, duration_s: float, check: bool) -> str | None:
-        q0 = self.robot.arm_q()
-        n = max(2, int(round(duration_s / self.dt)))
-        for k in range(1, n + 1):
-            s = k / n
-            s = s * s * (3 - 2 * s)  # smooth start and stop
-            self.robot.command_arm(q0 + s * (np.asarray(q_goal) - q0))
-            err = self._sim(1, check_collisions=check and k % 4 == 0)
-            if err:
-                return err
-        return self._sim(int(0.15 / self.dt), check_collisions=check)
-
-    def _move_line(self, p0, p1, quat, duration_s: float, check: bool) -> str | None:
-        """Straight-line grasp-frame motion from p0 to p1 at fixed orientation."""
-        n_way = max(2, int(np.ceil(np.linalg.norm(np.asarray(p1) - p0) / 0.005)))
-        per = max(1, int(round(duration_s / self.dt / n_way)))
-        q = self.robot.arm_q()
-        for k in range(1, n_way + 1):
-            target = np.asarray(p0) + (np.asarray(p1) - p0) * k / n_way
-            q, pos_err, _ = self.robot.solve_ik(target, quat, seed_q=q, rest_q=q, iterations=1)
-            if pos_err > self.execution.ik_tolerance_m:
-                return "unreachable"
-            self.robot.command_arm(q)
-            err = self._sim(per, check_collisions=check)
-            if err:
-                return err
-        return None
-
-    def _grasped(self) -> bool:
-        left, right = self.robot.finger_contacts(self._target_body)
-        return left > 0 and right > 0
-
-    def _lift(self) -> float:
-        return self._com_z(self._target_body) - self._rest_z
-
-    def _execute_grasp(self, position, quat, opening_m: float) -> dict:
-        """Run one grasp; returns the outcome dict merged into ``info``."""
-        out = {"success": False, "failure_reason": None, "physics_error": False, "collision_with": [],
-               "lift_height_m": 0.0, "max_lift_height_m": 0.0, "finger_contacts": (0, 0),
-               "ik_error_m": 0.0, "held_s": 0.0, "attempt": self._attempts}
-        R = Rotation.from_quat(quat).as_matrix()
-        approach = R[:, 2]
-        pre = position - self.execution.pregrasp_offset_m * approach
-        q_pre, e_pre, r_pre = self.robot.solve_ik(pre, quat, iterations=6)
-        q_grasp, e_grasp, r_grasp = self.robot.solve_ik(position, quat, seed_q=q_pre, rest_q=q_pre, iterations=6)
-        out["ik_error_m"] = max(e_pre, e_grasp)
-        if max(e_pre, e_grasp) > self.execution.ik_tolerance_m or max(r_pre, r_grasp) > self.execution.ik_tolerance_rad:
-            out["failure_reason"] = "unreachable"
-            return out
-
-        def fail(reason):
-            out["failure_reason"] = reason
-            if reason == "physics":
-                out["physics_error"] = True
-            if reason == "collision":
-                out["collision_with"] = list(getattr(self, "_last_collisions", []))
-            out["finger_contacts"] = self.robot.finger_contacts(self._target_body)
-            out["lift_height_m"] = self._lift()
-            return out
-
-        self.robot.command_gripper(opening_m)
-        err = self._move_joints(q_pre, 1.2, check=True)
-        if err:
-            return fail(err)
-        err = self._move_line(pre, position, quat, self.execution.pregrasp_offset_m / 0.12, check=True)
-        if err:
-            return fail(err)
-        self.robot.command_gripper(0.0)
-        err = self._sim(int(0.6 / self.dt))
-        if err:
-            return fail(err)
-        if not self._grasped():
-            return fail("missed")
-        # Lift straight up in the world, whatever the approach was.
-        p_now, q_now = self.robot.grasp_pose()
-        err = self._move_line(p_now, p_now + np.array([0, 0, self.execution.lift_height_m]), q_now,
-                              self.execution.lift_height_m / 0.15, check=False)
-        if err == "physics":
-            return fail(err)
-        out["max_lift_height_m"] = self._lift()
-        if err == "unreachable" or self._lift() < self.execution.success_height_m or not self._grasped():
-            return fail("slipped" if self._lift() > 0.01 or self._grasped() else "missed")
-        held = 0.0
-        n = int(round(self.execution.hold_time_s / self.dt))
-        for k in range(0, n, 6):
-            err = self._sim(6)
-            if err:
-                return fail(err)
-            out["max_lift_height_m"] = max(out["max_lift_height_m"], self._lift())
-            if not self._grasped() or self._lift() < self.execution.success_height_m:
-                out["held_s"] = held
-                return fail("slipped")
-            held += 6 * self.dt
-        out["held_s"] = held
-        out["success"] = True
-        out["finger_contacts"] = self.robot.finger_contacts(self._target_body)
-        out["lift_height_m"] = self._lift()
-        return out
-
     # ---- end-effector delta control -------------------------------------------------------------
 
     def _step_delta(self, a: np.ndarray):
@@ -718,30 +586,26 @@ class CategoryGraspEnv(gym.Env):
         pos, quat = self.robot.grasp_pose()
         target = np.clip(pos + self.ee_step_m * a[:3], WORKSPACE_LOW, WORKSPACE_HIGH)
         rot = Rotation.from_rotvec(self.ee_rot_step_rad * a[3:6]) * Rotation.from_quat(quat)
-        q_now = self.robot.arm_q()
-        q, pos_err, _ = self.robot.solve_ik(target, rot.as_quat(), seed_q=q_now, rest_q=q_now, iterations=2)
-        self.robot.command_arm(q)
-        self.robot.command_gripper((a[6] + 1.0) / 2.0 * MAX_OPENING_M)
-        err = self._sim(int(round(0.1 / self.dt)))
-        out = {"success": False, "failure_reason": None, "physics_error": err == "physics",
-               "ik_error_m": pos_err, "collision_with": self._collisions() if not err else []}
-        lift = self._lift() if not err else 0.0
-        grasped = (not err) and self._grasped()
-        if grasped and lift >= self.execution.success_height_m:
+        res = self.executor.step_end_effector(target, rot.as_quat(), (a[6] + 1.0) / 2.0 * MAX_OPENING_M, 0.1)
+        err = res["physics_error"]
+        out = {"success": False, "failure_reason": None, "physics_error": err, "ik_error_m": res["ik_error_m"],
+               "collision_with": res["collision_with"]}
+        lift = res["lift_height_m"]
+        if res["grasped"] and lift >= self.execution.success_height_m:
             self._held_s += 0.1
         else:
             self._held_s = 0.0
         self._max_lift = max(self._max_lift, lift)
         success = self._held_s >= self.execution.hold_time_s - 1e-9
         out.update(success=success, lift_height_m=lift, max_lift_height_m=self._max_lift, held_s=self._held_s,
-                   finger_contacts=self.robot.finger_contacts(self._target_body) if not err else (0, 0))
-        if err == "physics":
+                   finger_contacts=res["finger_contacts"])
+        if err:
             out["failure_reason"] = "physics"
-        terminated = bool(success or err == "physics")
+        terminated = bool(success or err)
         truncated = bool(not terminated and self._steps >= self.max_episode_steps)
         if not success and not err:
             # What the episode has failed by if it ends here: at its own step limit, or at the
             # limit of a wrapper (gymnasium.make's max_episode_steps is its TimeLimit's, not ours).
             out["failure_reason"] = "slipped" if self._max_lift > 0.01 else "missed"
-        obs = self._observe() if err != "physics" else self._safe_observation()
+        obs = self._observe() if not err else self._safe_observation()
         return obs, float(success), terminated, truncated, self._info(out)

@@ -354,6 +354,11 @@ class GraspPlanner:
         return cls(robot_base_position=info["robot_base_position"], table_top_z_m=info["table_top_z_m"],
                    execution=info["execution"], **kwargs)
 
+    @property
+    def physics_client(self) -> int | None:
+        """The pybullet client id of the planner's scratch scene (None once closed)."""
+        return self._client
+
     def close(self):
         if self._client is not None:
             self._world.close()

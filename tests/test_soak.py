@@ -13,7 +13,7 @@ def test_episodes_leave_no_pybullet_bodies_or_shapes_behind():
     try:
         benchmark.run_episode(env, policy, "can", 9)
         policy.planner.max_scratch_shapes = 8  # rebuild the scratch world often
-        env.unwrapped._planner.max_scratch_shapes = 8
+        env.unwrapped.target_planner.max_scratch_shapes = 8
         report = benchmark.soak(env, policy, episodes=6, seed=10, warmup=2)
     finally:
         policy.close()
