@@ -68,6 +68,12 @@ class RolloutConfig:
     resamples: int = 1
     #: the env's target_in_view: targets never cut off by the image border
     target_in_view: bool = False
+    #: estimator policy: ``MODULE:NAME`` of the estimator callable (grasp_env.exchange)
+    estimator: str | None = None
+    #: replay policy: the folder of each episode's poses (grasp_env.exchange.read_episode_pose)
+    poses: str | None = None
+    #: write each episode's observation here in the NOCS layout (grasp_env.exchange.export_episode)
+    export: str | None = None
 
 
 # ---- pose errors and intervals ------------------------------------------------------------------
@@ -137,18 +143,23 @@ def make_env(cfg: RolloutConfig, category: str):
 def build_policy(cfg: RolloutConfig, policy_kwargs: dict):
     return make_policy(cfg.policy, checkpoint=cfg.checkpoint, seed=cfg.seed, device=cfg.device,
                        refine=cfg.refine, masks=cfg.masks, rotation_search=cfg.rotation_search,
-                       resamples=cfg.resamples, **policy_kwargs)
+                       resamples=cfg.resamples, estimator=cfg.estimator, poses=cfg.poses, **policy_kwargs)
 
 
 def run_episode(env, policy, category: str, seed: int, policy_kwargs: dict | None = None,
-                image: bool = False) -> dict:
+                image: bool = False, export: str | None = None) -> dict:
     """One episode (reset with ``seed``, one grasp); returns its record.
 
     With ``image`` and a failure, ``record["_image_png"]`` holds a diagnosis picture (the camera
-    view with the grasp drawn in, beside the robot at the end of the attempt).
+    view with the grasp drawn in, beside the robot at the end of the attempt). With ``export``, the
+    reset's observation is written there in the NOCS layout (:func:`grasp_env.exchange.export_episode`).
     """
     t0 = time.perf_counter()
     obs, info = env.reset(seed=seed)
+    if export:
+        from grasp_env.exchange import export_episode
+
+        export_episode(export, category, seed, obs, info)
     if hasattr(policy, "reset"):
         policy.reset(seed)
     action, meta = policy.act(obs, info)
@@ -162,6 +173,8 @@ def run_episode(env, policy, category: str, seed: int, policy_kwargs: dict | Non
         "physics_error": bool(info_after["physics_error"]), "wall_s": wall,
         **errors, **dict(policy_kwargs or {}),
     }
+    if "estimator_error" in meta:
+        rec["estimator_error"] = meta["estimator_error"]
     if image and not rec["success"]:
         rec["_image_png"] = failure_image(obs, action, env.render() if env.render_mode else None, rec)
     return rec
@@ -210,7 +223,7 @@ class _EpisodeRunner:
         if self.policy is None:
             self.policy = build_policy(self.cfg, self.policy_kwargs)
         return run_episode(self.envs[category], self.policy, category, seed, self.policy_kwargs,
-                           image=self.cfg.failure_images > 0)
+                           image=self.cfg.failure_images > 0, export=self.cfg.export)
 
     def close(self):
         if self.policy is not None:
@@ -292,6 +305,8 @@ def summarise(records: list[dict]) -> dict:
     out["failure_table"] = failure_table(records)
     out["planner_verdicts"] = dict(collections.Counter(str(r["planner"]) for r in records))
     out["median_episode_s"] = float(np.median([r["wall_s"] for r in records])) if records else None
+    if any("estimator_error" in r for r in records):
+        out["estimator_errors"] = sum("estimator_error" in r for r in records)
     keys = [k for k in ("rot_err_deg", "trans_err_cm", "size_err", "est_rot_err_deg", "est_trans_err_cm",
                         "est_size_err") if any(k in r for r in records)]
     if keys:

@@ -322,15 +322,101 @@ class SSPPosePolicy(_PlannerPolicy):
         return action, meta
 
 
-POLICIES = ("gt", "ssp", "heuristic", "noisy")
+class _CameraEstimatePolicy(_PlannerPolicy):
+    """Shared part of the policies planning on a camera-frame estimate of the target
+    (:mod:`grasp_env.exchange`'s contract): the estimate goes to the world (mugs from SPD's body
+    frame to the box), the other objects' observed boxes are the obstacles. When the estimate
+    cannot be had (the estimator raised, no pose on file, an answer breaking the contract) the
+    episode still runs: the point-cloud heuristic acts, ``meta["planner"]`` is
+    ``"estimator_error"`` and ``meta["estimator_error"]`` says why."""
+
+    def __init__(self, masks: str = "gt", planner: GraspPlanner | None = None):
+        super().__init__(planner)
+        if masks not in MASK_SOURCES:
+            raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
+        self.masks = masks
+        self.seed = 0
+
+    def reset(self, seed: int) -> None:
+        self.seed = int(seed)
+
+    def estimate(self, obs: dict, info: dict, mask: np.ndarray, category: str) -> dict:
+        raise NotImplementedError
+
+    def act(self, obs: dict, info: dict):
+        from grasp_env.exchange import check_estimate
+
+        mask, others = observed_masks(obs, self.masks)
+        category = categories.get(int(obs["target_class_id"])).name
+        try:
+            R_c, t_c, size = check_estimate(self.estimate(obs, info, mask, category))
+        except Exception as e:  # whatever the estimator raises is the episode's record, not a crash
+            action, meta = HeuristicPolicy().act(obs, info, target_mask=mask)
+            meta.update(planner="estimator_error", estimator_error=f"{type(e).__name__}: {e}"[:300])
+            return action, meta
+        T = obs["camera_pose"]
+        R = Rotation.from_matrix(T[:3, :3] @ R_c).as_matrix()
+        t = T[:3, :3] @ t_c + T[:3, 3]
+        if category == "mug":
+            R, t, size = mug_body_to_box(R, t, size)
+        obstacles = _observed_obstacles(obs, info["table_top_z_m"], others)
+        return self._plan(info, category, R, t, size, obstacles)
+
+
+class EstimatorPolicy(_CameraEstimatePolicy):
+    """Any pose estimator, live: ``estimator(rgb, depth_m, K, mask, category)`` returns the target's
+    ``{"R", "t_m", "size_m"}`` in the camera frame (:mod:`grasp_env.exchange`).
+
+    Args:
+        estimator: the callable, or ``"MODULE:NAME"`` (:func:`grasp_env.exchange.load_estimator`).
+        masks: where the target's mask comes from (``MASK_SOURCES``).
+    """
+
+    def __init__(self, estimator, masks: str = "gt", planner: GraspPlanner | None = None):
+        super().__init__(masks, planner)
+        if isinstance(estimator, str):
+            from grasp_env.exchange import load_estimator
+
+            estimator = load_estimator(estimator)
+        if not callable(estimator):
+            raise ValueError(f"estimator must be callable or MODULE:NAME, got {type(estimator).__name__}")
+        self.estimator = estimator
+
+    def estimate(self, obs, info, mask, category):
+        depth_m = np.asarray(obs["depth_mm"], dtype=np.float32) / np.float32(1000.0)
+        return self.estimator(obs["rgb"], depth_m, np.asarray(obs["K"], dtype=np.float64).copy(), mask, category)
+
+
+class ReplayPolicy(_CameraEstimatePolicy):
+    """Poses computed elsewhere, offline: each episode's target estimate is read from
+    ``poses_dir`` (:func:`grasp_env.exchange.read_episode_pose`: ``poses.json`` or a NOCS / SPD
+    results pickle of the episode's exported frame)."""
+
+    def __init__(self, poses_dir: str, masks: str = "gt", planner: GraspPlanner | None = None):
+        super().__init__(masks, planner)
+        from pathlib import Path
+
+        if not Path(poses_dir).is_dir():
+            raise ValueError(f"--poses {poses_dir}: no such folder")
+        self.poses_dir = poses_dir
+
+    def estimate(self, obs, info, mask, category):
+        from grasp_env.exchange import read_episode_pose
+
+        return read_episode_pose(self.poses_dir, category, self.seed, int(obs["target_id"]),
+                                 int(obs["target_class_id"]), mask)
+
+
+POLICIES = ("gt", "ssp", "heuristic", "noisy", "estimator", "replay")
 
 
 def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float = 0.0, noise_trans_cm: float = 0.0,
                 noise_size_frac: float = 0.0, seed: int = 0, device: str = "cpu", refine: str = "none",
                 masks: str = "gt", noise_axis: str = "random", rotation_search: bool = False,
-                resamples: int = 1):
-    """A policy by name (``POLICIES``); ``masks`` applies to the vision policies (ssp, heuristic),
-    ``refine``, ``rotation_search`` and ``resamples`` to ssp."""
+                resamples: int = 1, estimator=None, poses: str | None = None):
+    """A policy by name (``POLICIES``); ``masks`` applies to the vision policies (ssp, heuristic,
+    estimator, replay), ``refine``, ``rotation_search`` and ``resamples`` to ssp, ``estimator`` (a
+    callable or ``"MODULE:NAME"``) to estimator, ``poses`` (a folder) to replay."""
     if masks not in MASK_SOURCES:
         raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
     if name == "gt":
@@ -344,4 +430,12 @@ def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float =
             raise ValueError("the ssp policy needs a checkpoint (--checkpoint)")
         return SSPPosePolicy(checkpoint, device=device, refine=refine, masks=masks, rotation_search=rotation_search,
                              resamples=resamples)
+    if name == "estimator":
+        if estimator is None:
+            raise ValueError("the estimator policy needs an estimator (--estimator MODULE:NAME)")
+        return EstimatorPolicy(estimator, masks=masks)
+    if name == "replay":
+        if not poses:
+            raise ValueError("the replay policy needs a poses folder (--poses DIR)")
+        return ReplayPolicy(poses, masks=masks)
     raise ValueError(f"unknown policy {name!r}: expected one of {POLICIES}")

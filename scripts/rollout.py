@@ -11,6 +11,9 @@
     python scripts/rollout.py --policy noisy --sweep --noise-axis z --episodes 20 --out out/sweep
     python scripts/rollout.py --policy ssp --depth exact --episodes 24 --out out/grasp_ssp_exact    # exact depth
     python scripts/rollout.py --policy ssp --target-in-view --episodes 24 --out out/grasp_ssp_view  # targets never cut off
+    python scripts/rollout.py --policy estimator --estimator my_module:estimate --episodes 24 --out out/grasp_mine
+    python scripts/rollout.py --policy gt --export out/frames --episodes 24 --out out/grasp_gt  # frames to replay
+    python scripts/rollout.py --policy replay --poses out/poses --episodes 24 --out out/grasp_replay
 
 ``--episodes`` episodes per category (episode i of a category uses seed S + i, so every policy sees
 the same scenes; results are identical for any ``--workers``). ``--masks segment`` takes the
@@ -23,7 +26,17 @@ verdicts, median pose errors, the median episode time, the config), ``OUT/episod
 is written until every episode has run. ``--depth exact`` gives the policies the exact rendered depth
 instead of the sensor-like depth (the default). ``--target-in-view`` draws each episode's camera until
 the target is not cut off by the image border (the env's ``target_in_view``; other scenes and cameras
-than the default's where the first camera cut it off). The logic lives in :mod:`grasp_env.benchmark`.
+than the default's where the first camera cut it off).
+
+Any pose estimator (:mod:`grasp_env.exchange` has the contract): ``--policy estimator --estimator
+MODULE:NAME`` calls ``NAME(rgb, depth_m, K, mask, category)`` of module ``MODULE`` (importable: on
+``PYTHONPATH``) for each target; an error it raises is the episode's ``estimator_error`` (the
+point-cloud heuristic grasps instead). ``--export DIR`` writes every episode's observation in the
+NOCS layout (``DIR/<category>_<seed>/0000_color.png`` ...); ``--policy replay --poses DIR`` grasps
+with poses computed elsewhere from them (``DIR/<category>_<seed>/poses.json`` as
+``scripts/predict.py`` writes it, or a NOCS / SPD results pickle). Each episode records the errors
+of the pose it planned on against the ground truth (``rot_err_deg`` the NOCS way for symmetric
+classes, ``trans_err_cm``, ``size_err``). The logic lives in :mod:`grasp_env.benchmark`.
 """
 from __future__ import annotations
 
@@ -68,23 +81,23 @@ def _finite(name, lo=0.0):
     return parse
 
 
-def _check_out(ap, out: str) -> None:
-    """--out must be a writable folder, or one that can be made (its nearest existing parent a
-    writable folder); checked before any episode runs, and nothing is created yet."""
+def _check_out(ap, out: str, flag: str = "--out") -> None:
+    """``flag`` (--out, --export) must be a writable folder, or one that can be made (its nearest
+    existing parent a writable folder); checked before any episode runs, and nothing is created yet."""
     path = Path(out)
     if path.exists() and not path.is_dir():
-        ap.error(f"--out {out}: exists and is not a folder")
+        ap.error(f"{flag} {out}: exists and is not a folder")
     probe_dir = path
     while not probe_dir.exists():
         probe_dir = probe_dir.parent
     if not probe_dir.is_dir():
-        ap.error(f"--out {out}: {probe_dir} is not a folder")
+        ap.error(f"{flag} {out}: {probe_dir} is not a folder")
     try:
         fd, probe = tempfile.mkstemp(dir=probe_dir, prefix=".probe_")
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
-        ap.error(f"--out {out}: not writable ({e.strerror or e})")
+        ap.error(f"{flag} {out}: not writable ({e.strerror or e})")
 
 
 def _check_device(ap, device: str) -> None:
@@ -145,6 +158,13 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
                     help="resample the camera until the target is not cut off by the image border "
                          "(the env's target_in_view; default: as the camera frames the scene)")
     ap.add_argument("--quiet", action="store_true", help="no progress bar (there is none either when the output is not a terminal)")
+    ap.add_argument("--estimator", default=None, metavar="MODULE:NAME",
+                    help="estimator policy: the callable f(rgb, depth_m, K, mask, category) -> "
+                         "{R, t_m, size_m} (grasp_env.exchange)")
+    ap.add_argument("--poses", default=None, metavar="DIR",
+                    help="replay policy: DIR/<category>_<seed>/poses.json or a NOCS / SPD results pickle")
+    ap.add_argument("--export", default=None, metavar="DIR",
+                    help="write each episode's observation in the NOCS layout to DIR/<category>_<seed>/")
     a = ap.parse_args(argv)
     cats = tuple(c for c in a.categories.split(",") if c)
     if not cats:
@@ -165,8 +185,23 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
         ap.error(f"--resamples must be at least 1, got {a.resamples}")
     if a.resamples != 1 and a.policy != "ssp":
         ap.error("--resamples applies to --policy ssp only")
-    if a.masks != "gt" and a.policy not in ("ssp", "heuristic"):
-        ap.error(f"--masks {a.masks} applies to --policy ssp and heuristic only")
+    if a.masks != "gt" and a.policy not in ("ssp", "heuristic", "estimator", "replay"):
+        ap.error(f"--masks {a.masks} applies to --policy ssp, heuristic, estimator and replay only")
+    if (a.estimator is not None) != (a.policy == "estimator"):
+        ap.error("--policy estimator needs --estimator MODULE:NAME" if a.policy == "estimator"
+                 else "--estimator applies to --policy estimator only")
+    if a.estimator is not None:
+        from grasp_env.exchange import load_estimator
+
+        try:
+            load_estimator(a.estimator)
+        except ValueError as e:
+            ap.error(first_line(e))
+    if (a.poses is not None) != (a.policy == "replay"):
+        ap.error("--policy replay needs --poses DIR" if a.policy == "replay"
+                 else "--poses applies to --policy replay only")
+    if a.poses is not None and not Path(a.poses).is_dir():
+        ap.error(f"--poses {a.poses}: no such folder")
     sweep_pts = []
     for name, text in (("--sweep-rot", a.sweep_rot), ("--sweep-trans", a.sweep_trans)):
         try:
@@ -197,11 +232,13 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
     if a.policy == "ssp":
         _check_device(ap, a.device)
     _check_out(ap, a.out)
+    if a.export is not None:
+        _check_out(ap, a.export, "--export")
     cfg = benchmark.RolloutConfig(
         a.policy, a.episodes, a.seed, a.out, cats, a.checkpoint, a.noise_rot, a.noise_trans, a.noise_size, a.sweep,
         (lo, hi), w, h, a.device, a.refine, a.masks, a.workers, a.failure_images,
         a.noise_axis if a.policy == "noisy" else "random", sweep_pts[0], sweep_pts[1], a.depth == "sensor",
-        a.rotation_search, a.resamples, a.target_in_view)
+        a.rotation_search, a.resamples, a.target_in_view, a.estimator, a.poses, a.export)
     return cfg, a
 
 
@@ -237,7 +274,7 @@ def main(argv=None) -> dict:
     cfg, args = _parse(argv)
     out = Path(cfg.out)
     print("config:", json.dumps(dataclasses.asdict(cfg)))
-    if cfg.policy == "ssp":
+    if cfg.policy in ("ssp", "estimator", "replay"):
         _check_policy(cfg)
     out.mkdir(parents=True, exist_ok=True)  # after every check: a refused run leaves nothing behind
     bar, log = _progress(cfg, args.quiet)
