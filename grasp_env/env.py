@@ -12,37 +12,7 @@ compound of its convex ``collision_parts`` with ``meshScale = scale_m``, mass = 
 settles again, renders the camera frame with :class:`simdata.render.Renderer` and picks a target.
 The motions an action asks for run in :class:`grasp_env.execution.GraspExecutor` (``env.executor``).
 
-Control modes:
-
-* ``"grasp"`` (default): one action is one grasp, ``[x, y, z, qx, qy, qz, qw, opening_m]``: the
-  grasp frame (link 11: z = approach, y = closing axis) in the world and the pre-grasp finger gap.
-  A step runs: joint-space move to a pre-grasp pose ``pregrasp_offset_m`` back along the approach
-  axis, straight-line approach, close, lift by ``lift_height_m``, hold ``hold_time_s``. Arm links
-  touching the table, a non-target object, or the target with anything but the fingers abort the
-  motion ("collision"); an IK residual above tolerance aborts before moving ("unreachable").
-  Success or a physics blow-up terminates the episode; a failed attempt of any kind is followed by
-  the next of ``max_attempts`` (the arm back home); the last one ends it (terminated when
-  unreachable, else truncated).
-* ``"ee_delta"``: ``[dx, dy, dz, rx, ry, rz, grip]`` in [-1, 1]: a grasp-frame translation of up
-  to ``ee_step_m`` and rotation (world axis-angle) of up to ``ee_rot_step_rad`` per step, and the
-  gripper gap (-1 closed, +1 open 8 cm). The episode succeeds once the target has been held.
-
-Observation (a dict): ``rgb`` (H, W, 3) uint8, ``depth_mm`` (H, W) uint16 (0 = no depth; as an
-RGB-D sensor measures it, :func:`simdata.noise.add_depth_noise`, the noise of the generated training
-data, unless ``depth_noise=False``), ``mask``
-(H, W) uint8 instance ids (0 = table/background; privileged: a robot has none), ``K`` (3, 3),
-``camera_pose`` (4, 4) OpenCV camera -> world, ``target_id``, ``target_class_id`` (1..6),
-``target_pixel`` (2,) int64 (u, v) inside the target (the pixel farthest from its mask's border:
-how a person points at it), ``gripper_pose`` (7,) position + xyzw quaternion, ``gripper_opening_m``.
-Info: ``objects`` (ground truth of every object: ``pose_world``, ``size_m``, ...), ``target_id``,
-``target_category``, ``robot_base_position``, ``table_top_z_m``, ``execution``
-(:class:`grasp_env.robot.ExecutionParams`, what a planner must plan for) and, after a step, the
-outcome (``success``, ``failure_reason``, ``lift_height_m``, ``finger_contacts``, ...).
-Reward: 1.0 on the step that succeeds, else 0.0.
-
-Success: the target's centre of mass ends at least ``success_height_m`` above its resting height and
-stays so, held by both fingers, for ``hold_time_s`` of simulated time. ``info["failure_reason"]`` is
-one of ``FAILURE_REASONS``; a physics blow-up ends the episode with ``info["physics_error"]``.
+The spaces, rewards, episode ends and info keys: :class:`CategoryGraspEnv`.
 """
 from __future__ import annotations
 
@@ -64,10 +34,38 @@ from simdata.physics import PhysicsWorld, sample_hemisphere_pose
 from simdata.scene import MAX_INSTANCES, Scene, SceneConfig, SceneObject, sample_scene
 from simdata.utils.checks import check_bool, check_integer, check_number, check_pair
 
-CONTROL_MODES = ("grasp", "ee_delta")
-#: Workspace of the grasp position (world, metres): the table around the objects.
-WORKSPACE_LOW = np.array([-0.45, -0.45, -0.02])
+CONTROL_MODES = ("grasp", "grasp_normalised", "ee_delta")
+#: Workspace of the grasp position (world, metres): the table around the objects, from its top face
+#: up (a grasp frame below it would put the fingertips into the table).
+WORKSPACE_LOW = np.array([-0.45, -0.45, 0.0])
 WORKSPACE_HIGH = np.array([0.45, 0.45, 0.6])
+#: Bounds of the observation's poses: camera and hand positions within this distance of the table
+#: centre (m; the camera stands at most 5 m from the objects, the hand within the Panda's reach).
+POSITION_BOUND_M = 6.0
+#: The third-person view of :meth:`CategoryGraspEnv.render`: eye and look-at point (world, m).
+VIEW_EYE = (0.55, -1.05, 0.75)
+VIEW_TARGET = (-0.12, 0.0, 0.12)
+
+
+def normalised_to_grasp(action) -> np.ndarray:
+    """The grasp action ``[x, y, z, qx, qy, qz, qw, opening_m]`` of a normalised one
+    ``[x, y, z, rx, ry, rz, opening]`` in [-1, 1]: x, y, z mapped linearly onto the workspace
+    (``WORKSPACE_LOW`` .. ``WORKSPACE_HIGH``), ``pi * (rx, ry, rz)`` the grasp frame's rotation as
+    an axis-angle vector (world), the opening mapped onto 0 .. ``MAX_OPENING_M``."""
+    a = np.asarray(action, dtype=np.float64)
+    pos = WORKSPACE_LOW + (a[:3] + 1.0) / 2.0 * (WORKSPACE_HIGH - WORKSPACE_LOW)
+    quat = Rotation.from_rotvec(np.pi * a[3:6]).as_quat()
+    return np.concatenate([pos, quat, [(a[6] + 1.0) / 2.0 * MAX_OPENING_M]])
+
+
+def grasp_to_normalised(action) -> np.ndarray:
+    """The normalised action (float32, in [-1, 1]) of a grasp action: the inverse of
+    :func:`normalised_to_grasp` (the rotation's angle taken in [0, pi])."""
+    a = np.asarray(action, dtype=np.float64)
+    pos = 2.0 * (a[:3] - WORKSPACE_LOW) / (WORKSPACE_HIGH - WORKSPACE_LOW) - 1.0
+    rotvec = Rotation.from_quat(a[3:7] / np.linalg.norm(a[3:7])).as_rotvec() / np.pi
+    out = np.concatenate([pos, rotvec, [2.0 * a[7] / MAX_OPENING_M - 1.0]])
+    return np.clip(out, -1.0, 1.0).astype(np.float32)
 
 
 def _touches_border(instance: np.ndarray, instance_id: int) -> bool:
@@ -77,7 +75,64 @@ def _touches_border(instance: np.ndarray, instance_id: int) -> bool:
 
 
 class CategoryGraspEnv(gym.Env):
-    """Grasp a target object of a NOCS category with a Panda (see the module docstring).
+    """Grasp a target object of a NOCS category with a Panda (frames: the module docstring).
+
+    ## Action Space
+
+    ``control_mode="grasp"`` (default): one action is one grasp, ``Box((8,), float32)``
+    ``[x, y, z, qx, qy, qz, qw, opening_m]``: the grasp frame (link 11: z = approach, y = closing
+    axis) in the world, x, y in [-0.45, 0.45] m, z in [0, 0.6] m (``WORKSPACE_LOW`` ..
+    ``WORKSPACE_HIGH``), a quaternion (x, y, z, w; normalised by the env, not near zero) and the
+    pre-grasp finger gap in [0, 0.08] m. A step runs: joint-space move to a pre-grasp pose
+    ``pregrasp_offset_m`` back along the approach axis, straight-line approach, close, lift by
+    ``lift_height_m``, hold ``hold_time_s`` (:class:`grasp_env.execution.GraspExecutor`).
+
+    ``control_mode="grasp_normalised"``: the same grasp as ``Box(-1, 1, (7,), float32)``
+    ``[x, y, z, rx, ry, rz, opening]``: x, y, z mapped linearly onto the workspace, ``pi * (rx,
+    ry, rz)`` the grasp frame's rotation as an axis-angle vector (world), the opening mapped onto
+    [0, 0.08] m (:func:`normalised_to_grasp`; :func:`grasp_to_normalised` converts a planner's grasp).
+
+    ``control_mode="ee_delta"``: ``Box(-1, 1, (7,), float32)`` ``[dx, dy, dz, rx, ry, rz, grip]``:
+    a grasp-frame translation of up to ``ee_step_m`` (2 cm) and rotation (world axis-angle) of up to
+    ``ee_rot_step_rad`` (0.1 rad) per 0.1 s step, and the finger gap (-1 closed, +1 open 8 cm).
+
+    ## Observation Space
+
+    A ``Dict``, every bound finite: ``rgb`` (H, W, 3) uint8; ``depth_mm`` (H, W) uint16 (0 = no
+    depth; as an RGB-D sensor measures it, :func:`simdata.noise.add_depth_noise`, the noise of the
+    generated training data, unless ``depth_noise=False``); ``mask`` (H, W) uint8 instance ids (0 =
+    table/background; privileged: a robot has none); ``K`` (3, 3) intrinsics; ``camera_pose`` (4, 4)
+    OpenCV camera -> world (translation within ``POSITION_BOUND_M``); ``target_id`` Discrete(19);
+    ``target_class_id`` Discrete(7) (1..6); ``target_pixel`` (2,) int64 (u, v) inside the target
+    (the pixel farthest from its mask's border: how a person points at it); ``gripper_pose`` (7,)
+    position (within ``POSITION_BOUND_M``) + xyzw quaternion; ``gripper_opening_m`` (1,) in [0, 0.09].
+
+    ## Rewards
+
+    1.0 on the step that succeeds, else 0.0. Success: the target's centre of mass ends at least
+    ``success_height_m`` above its resting height and stays so, held by both fingers, for
+    ``hold_time_s`` of simulated time (in ee_delta mode: held and lifted over consecutive steps).
+
+    ## Episode End
+
+    Terminated on success or a physics blow-up (``info["physics_error"]``). Grasp modes: a failed
+    attempt of any kind is followed by the next of ``max_attempts`` (the arm back home); the last
+    one ends the episode (terminated when unreachable, else truncated). Arm links touching the
+    table, a non-target object, or the target with anything but the fingers abort the motion
+    ("collision"); an IK residual above tolerance aborts before moving ("unreachable"). ee_delta
+    mode: truncated after ``max_episode_steps`` steps (or gymnasium's ``TimeLimit``).
+
+    ## Info
+
+    ``objects`` (ground truth of every object: ``instance_id``, ``category``, ``class_id``,
+    ``pose_world`` (4, 4), ``size_m`` (3,), ``scale_m``), ``target_id``, ``target_category``,
+    ``robot_base_position``, ``table_top_z_m``, ``execution`` (:class:`grasp_env.robot.ExecutionParams`,
+    what a planner must plan for) and, after a step, the outcome: ``success``, ``failure_reason``
+    (None or one of ``FAILURE_REASONS``: missed, slipped, collision, unreachable, physics),
+    ``physics_error``, ``collision_with``, ``lift_height_m``, ``max_lift_height_m``,
+    ``finger_contacts``, ``ik_error_m``, ``held_s`` and (grasp modes) ``attempt``.
+
+    ## Arguments
 
     Args:
         categories: category names the objects are drawn from (``simdata.categories.NAMES``).
@@ -86,10 +141,14 @@ class CategoryGraspEnv(gym.Env):
         split: simdata instance split (the estimator was trained on others: default ``"test"``).
         instances_per_category: objects come from seeds 0..N-1 of their category in the split.
         image_width, image_height: camera image size; the intrinsics are CAMERA25's scaled to it.
-        render_mode: None or ``"rgb_array"`` (:meth:`render` returns an (H, W, 3) uint8 view). The
-            view needs pybullet visual meshes, which pybullet never frees (about 0.25 MB a
-            1,400-face can per episode): watch with it, run long soaks and benchmarks without.
-        control_mode: ``"grasp"`` or ``"ee_delta"``.
+        render_mode: None, ``"rgb_array"`` (:meth:`render` returns the third-person view now, an
+            (render_height, render_width, 3) uint8 image) or ``"rgb_array_list"`` (the views since
+            the last reset or render: one every ``1 / render_fps`` s of simulated time during the
+            motions, so a grasp step yields its whole motion). The view needs pybullet visual
+            meshes, which pybullet never frees (about 0.25 MB a 1,400-face can per episode): watch
+            with it, run long soaks and benchmarks without.
+        render_width, render_height: size of the third-person view.
+        control_mode: ``"grasp"``, ``"grasp_normalised"`` or ``"ee_delta"`` (Action Space).
         max_attempts: grasp mode: grasps per episode before it is truncated.
         max_episode_steps: ee_delta mode: steps before the episode is truncated, when the class
             is built directly. ``gymnasium.make(..., max_episode_steps=N)`` takes the keyword for
@@ -130,7 +189,7 @@ class CategoryGraspEnv(gym.Env):
             a real sensor loses at grazing angles are all there), so the default is the sensor.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata = {"render_modes": ["rgb_array", "rgb_array_list"], "render_fps": 10}
 
     def __init__(
         self,
@@ -143,6 +202,8 @@ class CategoryGraspEnv(gym.Env):
         image_height: int = 480,
         render_mode: str | None = None,
         control_mode: str = "grasp",
+        render_width: int = 320,
+        render_height: int = 240,
         max_attempts: int = 1,
         max_episode_steps: int = 200,
         placement_radius_m: float = 0.12,
@@ -186,6 +247,9 @@ class CategoryGraspEnv(gym.Env):
         image_width = check_integer(image_width, "image_width", 1)
         image_height = check_integer(image_height, "image_height", 1)
         self.render_mode = render_mode
+        self.render_width = check_integer(render_width, "render_width", 16)
+        self.render_height = check_integer(render_height, "render_height", 16)
+        self._frames: list[np.ndarray] = []
         self.min_target_pixels = int(np.ceil(min_target_fraction * image_width * image_height))
         self.control_mode = control_mode
         self.max_attempts = int(max_attempts)
@@ -213,25 +277,7 @@ class CategoryGraspEnv(gym.Env):
         self.ee_rot_step_rad = 0.1
         self.robot_base_position = np.array(robot_mod.DEFAULT_BASE_POSITION, dtype=np.float64)
 
-        if control_mode == "grasp":
-            low = np.concatenate([WORKSPACE_LOW, -np.ones(4), [0.0]]).astype(np.float32)
-            high = np.concatenate([WORKSPACE_HIGH, np.ones(4), [MAX_OPENING_M]]).astype(np.float32)
-        else:
-            low, high = -np.ones(7, dtype=np.float32), np.ones(7, dtype=np.float32)
-        self.action_space = spaces.Box(low=low, high=high, dtype=np.float32)
-        H, W = self.height, self.width
-        self.observation_space = spaces.Dict({
-            "rgb": spaces.Box(0, 255, (H, W, 3), np.uint8),
-            "depth_mm": spaces.Box(0, 65535, (H, W), np.uint16),
-            "mask": spaces.Box(0, 255, (H, W), np.uint8),
-            "K": spaces.Box(-np.inf, np.inf, (3, 3), np.float64),
-            "camera_pose": spaces.Box(-np.inf, np.inf, (4, 4), np.float64),
-            "target_id": spaces.Discrete(MAX_INSTANCES + 1),
-            "target_class_id": spaces.Discrete(categories_mod.NUM_CATEGORIES + 1),
-            "target_pixel": spaces.Box(np.zeros(2, np.int64), np.array([W - 1, H - 1], np.int64), (2,), np.int64),
-            "gripper_pose": spaces.Box(-np.inf, np.inf, (7,), np.float64),
-            "gripper_opening_m": spaces.Box(0.0, MAX_OPENING_M + 0.01, (1,), np.float64),
-        })
+        self.action_space, self.observation_space = self._spaces()
 
         self._client: int | None = None
         self._world: PhysicsWorld | None = None
@@ -242,6 +288,33 @@ class CategoryGraspEnv(gym.Env):
         self.executor: GraspExecutor | None = None  # the grasp execution of the current episode
         self._planner = None  # ground-truth feasibility of targets (graspable_targets)
         self.graspable_targets = graspable_targets
+
+    def _spaces(self) -> tuple[spaces.Box, spaces.Dict]:
+        """The action space of the control mode and the observation space (class docstring)."""
+        if self.control_mode == "grasp":
+            low = np.concatenate([WORKSPACE_LOW, -np.ones(4), [0.0]]).astype(np.float32)
+            high = np.concatenate([WORKSPACE_HIGH, np.ones(4), [MAX_OPENING_M]]).astype(np.float32)
+            action = spaces.Box(low=low, high=high, dtype=np.float32)
+        else:
+            action = spaces.Box(-1.0, 1.0, (7,), np.float32)
+        H, W = self.height, self.width
+        b = POSITION_BOUND_M
+        pose_low = np.concatenate([-b * np.ones(3), -np.ones(4)])
+        camera_low, camera_high = -np.ones((4, 4)), np.ones((4, 4))
+        camera_low[:3, 3], camera_high[:3, 3] = -b, b
+        observation = spaces.Dict({
+            "rgb": spaces.Box(0, 255, (H, W, 3), np.uint8),
+            "depth_mm": spaces.Box(0, 65535, (H, W), np.uint16),
+            "mask": spaces.Box(0, 255, (H, W), np.uint8),
+            "K": spaces.Box(0.0, 100.0 * max(H, W), (3, 3), np.float64),
+            "camera_pose": spaces.Box(camera_low, camera_high, (4, 4), np.float64),
+            "target_id": spaces.Discrete(MAX_INSTANCES + 1),
+            "target_class_id": spaces.Discrete(categories_mod.NUM_CATEGORIES + 1),
+            "target_pixel": spaces.Box(np.zeros(2, np.int64), np.array([W - 1, H - 1], np.int64), (2,), np.int64),
+            "gripper_pose": spaces.Box(pose_low, -pose_low, (7,), np.float64),
+            "gripper_opening_m": spaces.Box(0.0, MAX_OPENING_M + 0.01, (1,), np.float64),
+        })
+        return action, observation
 
     # ---------------------------------------------------------------------------------------
     # Episode
@@ -310,7 +383,11 @@ class CategoryGraspEnv(gym.Env):
         self._camera_pose, frame, self.target = chosen or fallback[1:]
         self.executor = GraspExecutor(self._client, self.robot, self._table, self._bodies,
                                       self._bodies[self.target.instance_id], self.execution, self.dt,
-                                      float(self._scene.support.top_z_m))
+                                      float(self._scene.support.top_z_m),
+                                      on_frame=self._record_frame if self.render_mode == "rgb_array_list" else None,
+                                      frame_every_s=1.0 / self.metadata["render_fps"])
+        self._frames = []
+        self._record_frame()
         self._last_target_pixel = np.zeros(2, dtype=np.int64)
         self._attempts = 0
         self._steps = 0
@@ -325,6 +402,8 @@ class CategoryGraspEnv(gym.Env):
         action = self._check_action(action)
         if self.control_mode == "grasp":
             return self._step_grasp(action)
+        if self.control_mode == "grasp_normalised":
+            return self._step_grasp(normalised_to_grasp(action))
         return self._step_delta(action)
 
     def close(self):
@@ -339,7 +418,10 @@ class CategoryGraspEnv(gym.Env):
             self._renderer = None
 
     def render(self):
-        """rgb_array: an (H, W, 3) uint8 view of robot and objects (pybullet's TinyRenderer).
+        """The third-person view of robot and objects (pybullet's TinyRenderer, from ``VIEW_EYE``):
+        ``"rgb_array"``: the view now, (render_height, render_width, 3) uint8; ``"rgb_array_list"``:
+        the views since the last reset or render, the motion's included (then cleared); None
+        without a render mode.
 
         The observation's camera images come from simdata's renderer, which draws no robot;
         this view is for people watching the robot.
@@ -348,16 +430,21 @@ class CategoryGraspEnv(gym.Env):
             return None
         if self._client is None:
             raise RuntimeError("call reset() before render()")
-        T = self._camera_pose
-        eye = T[:3, 3]
-        target = eye + 0.7 * T[:3, 2]
-        up = -T[:3, 1]
-        view = p.computeViewMatrix(eye.tolist(), target.tolist(), up.tolist())
-        fovy = 2 * np.degrees(np.arctan(self.height / 2 / self.K[1, 1]))
-        proj = p.computeProjectionMatrixFOV(fovy, self.width / self.height, 0.05, 5.0)
-        img = p.getCameraImage(self.width, self.height, view, proj, renderer=p.ER_TINY_RENDERER,
-                               physicsClientId=self._client)
-        return np.asarray(img[2], dtype=np.uint8).reshape(self.height, self.width, 4)[..., :3].copy()
+        if self.render_mode == "rgb_array":
+            return self._view()
+        frames, self._frames = self._frames, []
+        return frames
+
+    def _view(self) -> np.ndarray:
+        w, h = self.render_width, self.render_height
+        view = p.computeViewMatrix(list(VIEW_EYE), list(VIEW_TARGET), [0.0, 0.0, 1.0])
+        proj = p.computeProjectionMatrixFOV(50.0, w / h, 0.05, 5.0)
+        img = p.getCameraImage(w, h, view, proj, renderer=p.ER_TINY_RENDERER, physicsClientId=self._client)
+        return np.asarray(img[2], dtype=np.uint8).reshape(h, w, 4)[..., :3].copy()
+
+    def _record_frame(self) -> None:
+        if self.render_mode == "rgb_array_list":
+            self._frames.append(self._view())
 
     # ---------------------------------------------------------------------------------------
     # Ground truth, for privileged policies and evaluation
@@ -502,7 +589,7 @@ class CategoryGraspEnv(gym.Env):
             "target_id": int(self.target.instance_id),
             "target_class_id": int(self.target.class_id),
             "target_pixel": self._target_pixel(frame.instance),
-            "gripper_pose": np.concatenate([pos, quat]).astype(np.float64),
+            "gripper_pose": np.concatenate([np.clip(pos, -POSITION_BOUND_M, POSITION_BOUND_M), quat]),
             "gripper_opening_m": np.array([min(max(self.robot.opening(), 0.0), MAX_OPENING_M)]),
         }
 

@@ -1,10 +1,13 @@
 """CategoryGraspEnv: gymnasium API, determinism, grasp outcomes, camera/pose consistency."""
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 import grasp_env
+from grasp_env.env import WORKSPACE_HIGH, WORKSPACE_LOW, grasp_to_normalised, normalised_to_grasp
 from grasp_env.policies import GroundTruthPolicy, SSPPosePolicy, perturb_pose
 from grasp_env.robot import matrix_to_quat
 from simdata.camera import backproject
@@ -24,19 +27,113 @@ def _target(info):
     return next(o for o in info["objects"] if o["instance_id"] == info["target_id"])
 
 
-def test_env_checker():
-    e = gym.make(grasp_env.ENV_ID, categories=("can",), **SMALL)
+@pytest.mark.parametrize("control_mode", ["grasp", "grasp_normalised"])
+def test_env_checker_passes_without_warnings(control_mode):
+    e = gym.make(grasp_env.ENV_ID, categories=("can",), control_mode=control_mode, image_width=64, image_height=48)
     try:
-        check_env(e.unwrapped, skip_render_check=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            check_env(e.unwrapped, skip_render_check=True)
+        for key, space in e.observation_space.spaces.items():
+            if isinstance(space, gym.spaces.Box):
+                assert np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high)), key
     finally:
         e.close()
+
+
+def test_normalised_actions_map_onto_the_workspace_and_back():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        pos = rng.uniform(WORKSPACE_LOW, WORKSPACE_HIGH)
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        grasp = np.concatenate([pos, q, [rng.uniform(0, 0.08)]])
+        a = grasp_to_normalised(grasp)
+        assert a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+        back = normalised_to_grasp(a)
+        assert np.allclose(back[:3], pos, atol=1e-6) and abs(back[7] - grasp[7]) < 1e-6
+        assert abs(abs(np.dot(back[3:7], q)) - 1) < 1e-6  # the same rotation (q or -q)
+    corners = normalised_to_grasp(np.array([-1, -1, -1, 0, 0, 0, -1.0])), normalised_to_grasp(np.ones(7))
+    assert np.allclose(corners[0][:3], WORKSPACE_LOW) and np.allclose(corners[1][:3], WORKSPACE_HIGH)
+    assert corners[0][7] == 0 and abs(corners[1][7] - 0.08) < 1e-12
+
+
+def test_a_normalised_grasp_runs_as_the_raw_one():
+    outcomes = []
+    for mode in ("grasp", "grasp_normalised"):
+        e = gym.make(grasp_env.ENV_ID, categories=("can",), control_mode=mode, **SMALL)
+        obs, info = e.reset(seed=2)
+        action, _ = GroundTruthPolicy().act(obs, info)
+        if mode == "grasp_normalised":
+            assert e.action_space.shape == (7,) and e.action_space.low.min() == -1
+            action = grasp_to_normalised(action)
+        _, reward, _, _, info = e.step(action)
+        outcomes.append((reward, info["failure_reason"], round(info["lift_height_m"], 2)))
+        e.close()
+    assert outcomes[0] == outcomes[1] and outcomes[0][0] == 1.0
+
+
+def test_render_list_holds_the_motion_of_a_grasp_from_a_view_showing_the_robot():
+    e = gym.make(grasp_env.ENV_ID, categories=("can",), render_mode="rgb_array_list", render_width=96,
+                 render_height=72, **SMALL)
+    try:
+        obs, info = e.reset(seed=1)
+        still = e.render()
+        assert len(still) == 1 and still[0].shape == (72, 96, 3) and e.render() == []
+        action, _ = GroundTruthPolicy().act(obs, info)
+        e.step(action)
+        frames = e.render()
+        # one frame every 1 / render_fps s of the motion: the approach, close, lift and hold take > 3 s
+        assert len(frames) >= 3 * e.metadata["render_fps"]
+        # the robot is in view and moves (the hold at the end stands still)
+        diffs = [np.abs(frames[k].astype(int) - frames[k + 1].astype(int)).sum() for k in range(len(frames) - 1)]
+        assert sum(d > 0 for d in diffs) >= len(diffs) // 2
+        assert np.abs(still[0].astype(int) - frames[len(frames) // 2].astype(int)).sum() > 0
+    finally:
+        e.close()
+
+
+def test_a_video_of_a_grasp(tmp_path):
+    pytest.importorskip("moviepy")  # gymnasium's video writer (gymnasium[other])
+    from gymnasium.utils.save_video import save_video
+
+    e = gym.make(grasp_env.ENV_ID, categories=("can",), render_mode="rgb_array_list", render_width=64,
+                 render_height=48, **SMALL)
+    try:
+        obs, info = e.reset(seed=1)
+        e.step(GroundTruthPolicy().act(obs, info)[0])
+        frames = e.render()
+        save_video(frames, str(tmp_path), fps=e.metadata["render_fps"], name_prefix="grasp")
+    finally:
+        e.close()
+    import imageio.v3 as iio
+
+    video = next(tmp_path.glob("grasp*.mp4"))
+    assert len(list(iio.imiter(video))) >= len(frames) - 1  # moviepy may drop the last frame
+
+
+def test_async_vector_env_of_two():
+    # spawned workers: a fork of a process that already holds an OpenGL (OSMesa) context can hang
+    envs = gym.make_vec(grasp_env.ENV_ID, num_envs=2, vectorization_mode="async", categories=("can",),
+                        image_width=64, image_height=48, vector_kwargs={"context": "spawn"})
+    try:
+        obs, infos = envs.reset(seed=[3, 4])
+        assert obs["rgb"].shape == (2, 48, 64, 3) and obs["target_class_id"].tolist() == [4, 4]
+        assert not np.array_equal(obs["rgb"][0], obs["rgb"][1])
+        actions = np.stack([envs.single_action_space.sample() for _ in range(2)])
+        actions[:, 3:7] = [0.0, 1.0, 0.0, 0.0]  # a valid quaternion (down-pointing grasps)
+        obs, reward, terminated, truncated, infos = envs.step(actions)
+        assert reward.shape == (2,) and terminated.shape == (2,)
+        assert "failure_reason" in infos and len(infos["failure_reason"]) == 2
+    finally:
+        envs.close()
 
 
 def test_render_and_spaces(env):
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs)
     img = env.render()
-    assert img.shape == (120, 160, 3) and img.dtype == np.uint8 and img.std() > 0
+    assert img.shape == (240, 320, 3) and img.dtype == np.uint8 and img.std() > 0  # render_width x render_height
 
 
 def test_camera_sees_the_target_where_its_pose_says():
