@@ -487,6 +487,7 @@ class Renderer:
         self._mesh_cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
         self._scene: Scene | None = None
         self._key = None
+        self._background_image, self._background_of = None, None
 
     @classmethod
     def from_config(cls, config) -> "Renderer":
@@ -557,7 +558,9 @@ class Renderer:
         self._light_nodes = []
         self._lights = None
         self._set_lights(scene.lights)
-        self._background_image = None  # made on first use: a room leaves no pixel to it
+        # made on first use (a room leaves no pixel to it), and kept while only the objects move
+        if scene.background != self._background_of:
+            self._background_image, self._background_of = None, dataclasses.replace(scene.background)
 
     def _set_lights(self, lights: list[Light]) -> None:
         if lights == self._lights:
