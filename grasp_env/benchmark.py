@@ -200,7 +200,11 @@ def failure_image(obs: dict, action: np.ndarray, robot_view: np.ndarray | None, 
     cv2.line(rgb, tuple(uv[3]), tuple(uv[0]), (0, 255, 0), 2)
     if "target_pixel" in obs:
         cv2.drawMarker(rgb, tuple(int(v) for v in obs["target_pixel"]), (255, 0, 255), cv2.MARKER_CROSS, 10, 2)
-    panels = [rgb] + ([np.asarray(robot_view, dtype=np.uint8)] if robot_view is not None else [])
+    panels = [rgb]
+    if robot_view is not None:  # the third-person view, scaled to the camera image's height
+        view = np.asarray(robot_view, dtype=np.uint8)
+        w = max(1, round(view.shape[1] * rgb.shape[0] / view.shape[0]))
+        panels.append(cv2.resize(view, (w, rgb.shape[0]), interpolation=cv2.INTER_AREA))
     img = np.concatenate(panels, axis=1)
     text = f"{rec['category']} seed {rec['seed']}: {rec['failure_reason']} ({rec['template']}, planner {rec['planner']})"
     cv2.putText(img, text, (5, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)

@@ -156,3 +156,15 @@ def test_a_rerun_into_the_same_folder_leaves_no_stale_output(tmp_path):
     assert not stale.exists() and mine.exists() and not (out / "sweep.png").exists()
     assert (out / "success.png").is_file()
     assert sorted(f.name for f in (out / "failures").glob("*.png")) == sorted(summary["failure_images"])
+
+
+def test_failure_image_puts_a_robot_view_of_another_size_beside_the_camera_image():
+    import cv2
+
+    obs = {"rgb": np.zeros((120, 160, 3), np.uint8), "K": np.array([[140.0, 0, 80], [0, 140, 60], [0, 0, 1]]),
+           "camera_pose": np.eye(4), "target_pixel": np.array([80, 60])}
+    action = np.array([0.0, 0.0, 0.5, 0, 0, 0, 1, 0.04])
+    rec = {"category": "can", "seed": 1, "failure_reason": "missed", "template": "body_top", "planner": "ok"}
+    png = benchmark.failure_image(obs, action, np.full((240, 320, 3), 200, np.uint8), rec)
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (120, 160 + 160, 3) and img[60, 240].min() == 200
