@@ -22,7 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np  # noqa: E402
 
-from grasp_env.benchmark import atomic_savefig, rate  # noqa: E402
+from grasp_env.benchmark import rate  # noqa: E402
+from simdata.utils.atomic import atomic_savefig  # noqa: E402
 from simdata.utils.cli import OneLineParser  # noqa: E402
 
 ROT_BINS_DEG = (0.0, 5.0, 10.0, 20.0, 40.0, 180.0)
@@ -68,7 +69,7 @@ def plot(run_bins: dict, sweep: dict, path: Path, title: str) -> None:
     axes[0].set_ylabel("grasp success (95 % CI)")
     axes[1].legend(fontsize=7, loc="upper right")
     fig.suptitle(title, fontsize=9)
-    atomic_savefig(fig, path)
+    atomic_savefig(path, fig, bbox_inches="tight")
     plt.close(fig)
 
 

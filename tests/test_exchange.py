@@ -22,7 +22,7 @@ SIZE = ["--image-size", "160x120", "--num-objects", "1,2", "--failure-images", "
 def _docs_estimator_module(tmp_path):
     """The python block of docs/grasp_env.md, as a user would save it."""
     text = (ROOT / "docs" / "grasp_env.md").read_text()
-    code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    code = next(b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "def ssp_estimator" in b)
     assert len(code.strip().splitlines()) <= 12
     path = tmp_path / "docs_estimators.py"
     path.write_text(code)

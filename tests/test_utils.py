@@ -519,9 +519,8 @@ def test_the_attribute_scan_finds_reaches_through_objects_of_other_modules(tmp_p
     ]
 
 
-#: Reaches that their owners remove in work of their own: the grasp environment's split gives the
-#: benchmark a public interface to the planners' pybullet clients.
-KNOWN_REACHES = ("grasp_env/benchmark.py",)
+#: Reaches that their owners remove in work of their own (none left).
+KNOWN_REACHES: tuple[str, ...] = ()
 
 
 def test_no_module_reaches_a_private_attribute_of_another_modules_object():
