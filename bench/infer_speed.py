@@ -23,7 +23,11 @@ times speed options that need no model change (thread count, inference_mode vs n
 points at inference). ``--search`` times the rotation search (``ssp_pose.search``, an option of
 ours) of one unsure instance at batch 1 beside the plain direct path, for each ``--configs`` entry;
 ``--resamples 4 8`` the point-resampling ensemble (``ssp_pose.ensemble``, ours too) of one instance
-at batch 1: K draws through one forward plus their average, against one draw.
+at batch 1: K draws through one forward plus their average, against one draw. ``--refine DATA``
+times the whole pose path of the shipped checkpoint per instance, batch 1 (one mask a call), one
+thread, without and with the depth refinement (``Predictor(..., refine="icp")``, ``ssp_pose.refine``),
+on the first ``--refine-frames`` frames of ``DATA/CAMERA/{--refine-split}`` with their GT masks: the
+median wall and CPU (process) seconds per instance of each path (target: refined <= 0.1 s).
 """
 from __future__ import annotations
 
@@ -281,6 +285,46 @@ def resample_speed(cfg: Config, ks: list[int], repeats: int) -> dict:
 
 # --------------------------------------------------------------------------------------------
 
+TARGET_REFINED_S = 0.1
+
+
+def refine_speed(data: Path, split: str, n_frames: int, repeats: int) -> dict:
+    """Median seconds per instance (wall and process CPU) of the shipped pose path at batch 1,
+    without and with the refinement, on a dataset split's frames and GT masks."""
+    from ssp_pose.data.dataset import load_intrinsics
+    from ssp_pose.infer import SHIPPED_CHECKPOINT
+
+    K = load_intrinsics(data, "CAMERA", None)
+    frames = []
+    for entry in nocs_io.read_list(data / "CAMERA" / f"{split}_list.txt")[:n_frames]:
+        prefix = data / "CAMERA" / entry
+        label = nocs_io.read_label(f"{prefix}_label.pkl")
+        depth, mask = nocs_io.read_depth(f"{prefix}_depth.png"), nocs_io.read_mask(f"{prefix}_mask.png")
+        rgb = np.zeros(depth.shape + (3,), np.uint8)
+        frames += [(rgb, depth, (mask == i)[None], np.array([c])) for i, c in zip(label["instance_ids"], label["class_ids"])]
+    out = {"data": str(data), "split": split, "frames": n_frames, "instances": len(frames)}
+    for mode in ("none", "icp"):
+        predictor = Predictor.from_checkpoint(SHIPPED_CHECKPOINT, refine=mode)
+        predictor.predict(*frames[0][:4], K)  # warm-up
+        wall, cpu = [], []
+        for rgb, depth, masks, ids in frames:
+            w, c = [], []
+            for _ in range(repeats):
+                w0, c0 = time.perf_counter(), time.process_time()
+                predictor.predict(rgb, depth, masks, ids, K)
+                w.append(time.perf_counter() - w0)
+                c.append(time.process_time() - c0)
+            wall.append(min(w))
+            cpu.append(min(c))
+        out[mode] = {"median_wall_s": statistics.median(wall), "median_cpu_s": statistics.median(cpu)}
+        print(f"pose path, refine {mode}: {out[mode]['median_wall_s'] * 1000:.1f} ms wall, "
+              f"{out[mode]['median_cpu_s'] * 1000:.1f} ms CPU per instance (median of {len(frames)}, batch 1, "
+              f"{torch.get_num_threads()} thread(s))", flush=True)
+    verdict = "met" if out["icp"]["median_wall_s"] <= TARGET_REFINED_S else "NOT met"
+    print(f"  refined path {out['icp']['median_wall_s']:.3f} s/instance (target <= {TARGET_REFINED_S} s): {verdict}")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 32])
@@ -295,6 +339,10 @@ def main(argv=None) -> int:
                     help="time the rotation search of an unsure instance (ssp_pose.search)")
     ap.add_argument("--resamples", type=int, nargs="+", default=None, metavar="K",
                     help="time the point-resampling ensemble of one instance at K draws (ssp_pose.ensemble)")
+    ap.add_argument("--refine", type=Path, default=None, metavar="DATA",
+                    help="time the pose path with and without the depth refinement on this dataset's frames")
+    ap.add_argument("--refine-split", default="val")
+    ap.add_argument("--refine-frames", type=int, default=10)
     ap.add_argument("--json", default=None, help="also write the figures as JSON here")
     args = ap.parse_args(argv)
     if args.repeats < 1 or any(b < 1 for b in args.batches) or any(k < 1 for k in args.resamples or []):
@@ -335,6 +383,8 @@ def main(argv=None) -> int:
         report["search"] = [search_speed(pairs[name][0], args.repeats) for name in args.configs]
     if args.resamples:
         report["resamples"] = [resample_speed(pairs[name][0], args.resamples, args.repeats) for name in args.configs]
+    if args.refine:
+        report["refine"] = refine_speed(args.refine, args.refine_split, args.refine_frames, args.repeats)
     if args.json:
         atomic_write_json(args.json, report, indent=1)
     # A benchmark reports; it does not fail the build on a slow or busy machine.

@@ -24,14 +24,11 @@ from scipy.spatial.transform import Rotation
 
 from grasp_env.env import WORKSPACE_HIGH, WORKSPACE_LOW
 from grasp_env.planner import GraspPlanner, PlanResult, mug_body_to_box
-from grasp_env.refine import refine_pose
 from grasp_env.robot import MAX_OPENING_M, matrix_to_quat
 from simdata import categories
 from simdata.camera import backproject
 from simdata.prior import load_prior
-
-#: Depth refinement of the ssp policy's estimate: none, or the prior fit of grasp_env.refine.
-REFINE_MODES = ("none", "icp")
+from ssp_pose.refine import REFINE_MODES
 
 
 #: Where the vision policies take the target's mask from: the simulator's instance mask, or
@@ -244,8 +241,10 @@ class SSPPosePolicy(_PlannerPolicy):
         device: torch device string.
         mug_frame: ``"body"`` if the estimator returns SPD's body-centred mug poses (the contract
             of ssp_pose's training data), ``"box"`` if box-centred.
-        refine: ``"none"`` or ``"icp"``: fit the category prior to the target's depth points
-            before planning (:func:`grasp_env.refine.refine_pose`; needs ``mug_frame="body"``).
+        refine: ``"none"`` or ``"icp"``: the estimate refined on the target's depth points before
+            planning, the Predictor's own stage (``ssp_pose.Predictor(..., refine="icp")``, the
+            table plane from the depth image; needs ``mug_frame="body"``). A given ``predictor``
+            that does not refine itself gets the same stage (``ssp_pose.infer.refine_predictions``).
         masks: where the masks come from (``MASK_SOURCES``, :func:`observed_masks`).
         rotation_search: the checkpoint's predictor searches the rotation of unsure estimates
             (``ssp_pose.search``); with ``predictor``, set it on the predictor instead (an error here).
@@ -268,7 +267,7 @@ class SSPPosePolicy(_PlannerPolicy):
             raise ValueError("refine='icp' fits the shipped prior, whose mugs are body-centred: it needs "
                              "mug_frame='body'")
         self.refine = refine
-        self._prior = load_prior() if refine == "icp" else None
+        self._prior = None
         if predictor is not None and (rotation_search or resamples != 1):
             what = "rotation_search" if rotation_search else "resamples"
             raise ValueError(f"{what}: applies to a checkpoint's predictor; with predictor=..., "
@@ -278,8 +277,10 @@ class SSPPosePolicy(_PlannerPolicy):
                 raise ValueError("SSPPosePolicy needs a checkpoint (or a predictor)")
             import ssp_pose
 
-            predictor = ssp_pose.Predictor.from_checkpoint(checkpoint, device=device,
+            predictor = ssp_pose.Predictor.from_checkpoint(checkpoint, device=device, refine=refine,
                                                            rotation_search=rotation_search, resamples=resamples)
+        elif refine == "icp" and getattr(predictor, "refine", "none") != "icp":
+            self._prior = load_prior()  # the policy refines the given predictor's results itself
         self.predictor = predictor  # anything with ssp_pose.Predictor's predict()
         self.mug_frame = mug_frame
 
@@ -295,30 +296,28 @@ class SSPPosePolicy(_PlannerPolicy):
             action, meta = HeuristicPolicy().act(obs, info, target_mask=mask)
             meta["planner"] = "no_estimate"
             return action, meta
+        if self._prior is not None:
+            from ssp_pose.infer import refine_predictions
+
+            refine_predictions(preds, obs["depth_mm"], mask[None], obs["K"], self._prior)
         pred = preds[0]
         T = obs["camera_pose"]
-        R = T[:3, :3] @ np.asarray(pred["R"], dtype=np.float64)
-        t = T[:3, :3] @ np.asarray(pred["t"], dtype=np.float64) + T[:3, 3]
-        size = np.asarray(pred["size"], dtype=np.float64)
-        R = Rotation.from_matrix(R).as_matrix()
-        def to_box(R, t, size):  # the planner's frame
+
+        def to_world_box(R, t, size):  # camera -> world, and the planner's mug frame
+            R = Rotation.from_matrix(T[:3, :3] @ np.asarray(R, dtype=np.float64)).as_matrix()
+            t = T[:3, :3] @ np.asarray(t, dtype=np.float64) + T[:3, 3]
+            size = np.asarray(size, dtype=np.float64)
             return mug_body_to_box(R, t, size) if category == "mug" and self.mug_frame == "body" else (R, t, size)
 
-        R_est, t_est, size_est = to_box(R, t, size)
-        refined = None
-        if self.refine == "icp":
-            pts = observed_points_world(obs, mask)
-            refined = refine_pose(category, R, t, size, pts, self._prior[class_id - 1],
-                                  support_z=info["table_top_z_m"], viewpoint=obs["camera_pose"][:3, 3])
-            R, t, size = to_box(refined.R, refined.t, refined.size)
-        else:
-            R, t, size = R_est, t_est, size_est
+        R, t, size = to_world_box(pred["R"], pred["t"], pred["size"])
+        initial = pred.get("refine", {}).get("initial")
+        R_est, t_est, size_est = (R, t, size) if initial is None else \
+            to_world_box(initial["R"], initial["t"], initial["size"])
         action, meta = self._plan(info, category, R, t, size, obstacles)
         meta["score"] = float(pred.get("score", 1.0))
         meta["estimate_R"], meta["estimate_t"], meta["estimate_size"] = R_est, t_est, size_est
-        if refined is not None:
-            meta["refine"] = {"accepted": refined.accepted, "cost": refined.cost,
-                              "cost_initial": refined.cost_initial, "hypothesis": refined.hypothesis}
+        if "refine" in pred:
+            meta["refine"] = {k: v for k, v in pred["refine"].items() if k != "initial"}
         return action, meta
 
 

@@ -26,6 +26,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from simdata.camera import check_intrinsics
+from ssp_pose.refine import fit_table_plane
 
 
 #: Neighbouring pixels on one surface may differ in depth by this many pixel footprints (z / fx):
@@ -43,39 +44,6 @@ def _check_depth(depth_m) -> np.ndarray:
     if np.any(np.isinf(d)):
         raise ValueError("depth_m holds inf values (use 0 or NaN for no measurement)")
     return np.where(np.isfinite(d) & (d > 0), d, 0.0)
-
-
-def fit_table_plane(points: np.ndarray, threshold_m: float = 0.006, iterations: int = 200,
-                    seed: int = 0, max_points: int = 20000) -> tuple[np.ndarray, float]:
-    """Dominant plane of ``points`` (N, 3) by RANSAC: (n (3,), d) with n . p + d = 0, |n| = 1, n
-    toward the origin (the camera). Deterministic for a seed."""
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 3:
-        raise ValueError(f"points must be (N >= 3, 3), got shape {pts.shape}")
-    rng = np.random.default_rng(seed)
-    sample = pts[rng.choice(len(pts), max_points, replace=False)] if len(pts) > max_points else pts
-    best, best_count = None, -1
-    for _ in range(iterations):
-        a, b, c = sample[rng.choice(len(sample), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        norm = np.linalg.norm(n)
-        if norm < 1e-9:
-            continue
-        n /= norm
-        count = int(np.count_nonzero(np.abs(sample @ n - n @ a) < threshold_m))
-        if count > best_count:
-            best, best_count = (n, -n @ a), count
-    if best is None:
-        raise ValueError("fit_table_plane: the points are collinear, no plane")
-    n, d = best
-    inliers = pts[np.abs(pts @ n + d) < threshold_m]
-    if len(inliers) >= 3:  # least-squares refinement on the inliers
-        centre = inliers.mean(0)
-        n = np.linalg.svd(inliers - centre, full_matrices=False)[2][2]
-        d = -n @ centre
-    if d < 0:  # the camera (origin) on the positive side
-        n, d = -n, -d
-    return n, float(d)
 
 
 def segment_tabletop(depth_m: np.ndarray, K: np.ndarray, plane_threshold_m: float = 0.006,

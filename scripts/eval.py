@@ -3,7 +3,7 @@
 
     python scripts/eval.py --checkpoint CKPT --data DIR --out OUT [--masks {gt,perturbed,FILE}]
         [--split test] [--source CAMERA|Real] [--iou-mode nocs|per_axis] [--limit N] [--overlays N]
-        [--rotation-search] [--resamples K] [--quiet]
+        [--rotation-search] [--resamples K] [--refine {none,icp}] [--quiet]
     python scripts/eval.py --results DIR_OR_FILES... --out OUT [--iou-mode nocs|per_axis]
 
 Writes
@@ -45,6 +45,7 @@ import numpy as np
 from simdata import nocs_io
 from simdata.utils.cli import OneLineParser, fail
 from simdata.utils.outputs import prepare_output_dir, write_files
+from ssp_pose.refine import DEFAULT_REFINE, REFINE_MODES
 
 METRIC_KEYS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
 MASK_MODES = ("gt", "perturbed")
@@ -212,9 +213,10 @@ def run_checkpoint(args) -> dict:
     masks_arg = None if mode != "detections" else Path(args.masks)
     predictor = Predictor.from_checkpoint(args.checkpoint, device=args.device, seed=args.seed,
                                           trusted=args.trusted_checkpoint, num_threads=args.threads,
-                                          rotation_search=args.rotation_search, resamples=args.resamples)
+                                          rotation_search=args.rotation_search, resamples=args.resamples,
+                                          refine=args.refine)
     print(f"config {predictor.config.name}: direct={predictor.direct} "
-          f"n_points={predictor.n_points}; masks: {args.masks}"
+          f"n_points={predictor.n_points}; masks: {args.masks}; refine: {args.refine}"
           f"{'; rotation search' if args.rotation_search else ''}"
           f"{f'; {args.resamples} point draws averaged' if args.resamples > 1 else ''}", flush=True)
     K = load_intrinsics(data, args.source, None)
@@ -257,7 +259,7 @@ def run_checkpoint(args) -> dict:
         mode, f"detections from {args.masks}")
     extra = {"masks": args.masks, "checkpoint": str(args.checkpoint), "config": predictor.config.name,
              "data": str(data), "source": args.source, "split": args.split,
-             "rotation_search": args.rotation_search, "resamples": args.resamples,
+             "rotation_search": args.rotation_search, "resamples": args.resamples, "refine": args.refine,
              "instances": n_inst, "instances_too_few_points": n_invalid,
              "predict_s_per_image": t_predict / len(entries)}
     print(f"{len(entries)} images, {n_inst} instances ({n_invalid} with < {predictor.min_points} "
@@ -297,6 +299,9 @@ def main(argv=None) -> int:
     ap.add_argument("--resamples", type=int, default=1, metavar="K",
                     help="draw each instance's points K times and average the answers (ssp_pose.ensemble; "
                          "ours, not the paper's; default 1)")
+    ap.add_argument("--refine", default=None, choices=REFINE_MODES,
+                    help="refine each pose on its depth points (ssp_pose.refine; ours, not the paper's); "
+                         f"default: the Predictor's ({DEFAULT_REFINE})")
     ap.add_argument("--trusted-checkpoint", action="store_true",
                     help="allow full unpickling of a checkpoint that is not weights-only")
     ap.add_argument("--quiet", action="store_true", help="no progress bar (there is none either when the output is not a terminal)")
@@ -312,6 +317,9 @@ def main(argv=None) -> int:
             raise ValueError("--rotation-search applies to --checkpoint only (--results are scored as they are)")
         if args.resamples < 1:
             raise ValueError(f"--resamples must be at least 1, got {args.resamples}")
+        if args.refine is not None and not args.checkpoint:
+            raise ValueError("--refine applies to --checkpoint only (--results are scored as they are)")
+        args.refine = DEFAULT_REFINE if args.refine is None else args.refine
         if args.resamples > 1 and not args.checkpoint:
             raise ValueError("--resamples applies to --checkpoint only (--results are scored as they are)")
         prepare_output_dir(args.out, "--out")

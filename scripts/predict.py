@@ -26,6 +26,9 @@ Inputs
   --resamples K       draw each instance's points K times and average the K answers
                       (ssp_pose.ensemble; ours, not the paper's): K times the network's work, steadier
                       rotations (docs/RESULTS.md). Default 1.
+  --refine {none,icp} refine each pose on the instance's depth points (ssp_pose.refine: the
+                      category prior fitted by robust ICP, the table plane by RANSAC from the
+                      depth image; ours, not the paper's). Default: the Predictor's.
 
 Writes (each file atomically; on an error none is left half-written)
   OUT/poses.json      {"frame": the camera frame, "instances": [...]}: per instance, in instance-id
@@ -36,6 +39,10 @@ Writes (each file atomically; on an error none is left half-written)
                       ``n_points``, ``mask``; an instance with fewer than 32 mask pixels with depth
                       is kept with ``valid`` false, ``score`` 0 and null pose (a warning says so).
                       Mugs: SPD's body-centred pose (t on the body axis, the handle toward +x).
+                      With ``--refine icp`` each valid instance also has ``refine``: ``plane``
+                      (false: no table plane under it, refined without the support term),
+                      ``accepted``, ``hypothesis``, the costs and evidence shares, and ``initial``
+                      (the network's R, t, size before the refinement).
   OUT/overlay.png     the predicted 3D boxes and object axes (x red, y green, z blue) on the colour.
   OUT/poses.pkl       the NOCS results interchange (pred_class_ids, pred_bboxes, pred_RTs,
                       pred_scales, pred_scores; empty gt_*), as scripts/eval.py writes it.
@@ -71,6 +78,7 @@ from simdata import categories, nocs_io
 from simdata.camera import check_intrinsics
 from simdata.utils.cli import OneLineParser, fail
 from simdata.utils.outputs import prepare_output_dir, write_files
+from ssp_pose.refine import DEFAULT_REFINE, REFINE_MODES
 
 #: The camera frame every pose of poses.json is in.
 CAMERA_FRAME = ("camera_opencv: x right, y down, z forward (OpenCV), metres; R and T_cam_obj map "
@@ -296,6 +304,8 @@ def instance_record(instance_id: int, pred: dict, source: str) -> dict:
     T[:3, :3], T[:3, 3] = pred["R"], pred["t"]
     rec.update(R=np.asarray(pred["R"]).tolist(), t_m=np.asarray(pred["t"]).tolist(),
                size_m=np.asarray(pred["size"]).tolist(), T_cam_obj=T.tolist())
+    if "refine" in pred:
+        rec["refine"] = pred["refine"]
     return rec
 
 
@@ -365,7 +375,7 @@ def predict(args) -> Path:
     checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     predictor = Predictor.from_checkpoint(checkpoint, device=args.device, seed=args.seed,
                                           num_threads=args.threads, rotation_search=args.rotation_search,
-                                          resamples=args.resamples)
+                                          resamples=args.resamples, refine=args.refine)
     preds = predictor.predict(rgb, depth, masks, class_ids, K)
     for i, p, s in zip(ids, preds, sources):
         if not p["valid"]:
@@ -374,7 +384,7 @@ def predict(args) -> Path:
     meta = {"image_size": [int(depth.shape[1]), int(depth.shape[0])],
             "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]},
             "checkpoint": str(checkpoint), "config": predictor.config.name,
-            "rotation_search": args.rotation_search, "resamples": args.resamples,
+            "rotation_search": args.rotation_search, "resamples": args.resamples, "refine": args.refine,
             "inputs": {"rgb": str(args.rgb), "depth": str(args.depth), "masks": str(args.masks)}}
     write_files(out, build_outputs(rgb, K, preds, ids, sources, meta), "--out")
     for rec in json.loads((out / "poses.json").read_text())["instances"]:
@@ -402,6 +412,8 @@ def main(argv=None) -> int:
                     help="search the rotation of unsure estimates (ssp_pose.search; ours, not the paper's)")
     ap.add_argument("--resamples", type=int, default=1, metavar="K",
                     help="average K point draws per instance (ssp_pose.ensemble; ours, not the paper's)")
+    ap.add_argument("--refine", default=DEFAULT_REFINE, choices=REFINE_MODES,
+                    help=f"refine each pose on its depth points (ssp_pose.refine; default {DEFAULT_REFINE})")
     args = ap.parse_args(argv)
     try:
         out = predict(args)

@@ -150,7 +150,7 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
                          "paper's; default 1)")
     ap.add_argument("--refine", default="none", choices=REFINE_MODES,
                     help="ssp policy: refine the estimate on the depth image before planning "
-                         "(icp: fit the category prior to the target's points, grasp_env.refine)")
+                         "(icp: the Predictor's refinement, ssp_pose.refine)")
     ap.add_argument("--depth", default="sensor", choices=("sensor", "exact"),
                     help="the camera's depth: as an RGB-D sensor measures it (simdata.noise, the noise "
                          "of the training data; default) or the exact rendered depth")

@@ -57,10 +57,15 @@ from simdata.utils.checks import check_integer
 from ssp_pose.config import Config
 from ssp_pose.ensemble import average_draws
 from ssp_pose.model import SSPPose
+from ssp_pose.refine import DEFAULT_REFINE, REFINE_MODES, fit_table_plane, refine_pose
 from ssp_pose.search import search_uncertain
 
 #: SPD's evaluate.py gives detections with fewer foreground points than this an identity pose.
 MIN_POINTS = 32
+#: Background pixels (depth, outside every mask) sampled for the frame's table plane.
+PLANE_SAMPLE = 4000
+#: Fewer background pixels than this: no table plane (an object filling the view).
+PLANE_MIN_PIXELS = 300
 #: The checkpoint shipped with the package (model card beside it), trained on simdata scenes.
 SHIPPED_CHECKPOINT = Path(__file__).parent / "checkpoints" / "ssp_pose_d_cpu.pt"
 
@@ -232,12 +237,18 @@ class Predictor:
             and, with the prior branch (``model.prior``), the matching branch once for the end.
         resamples: point sets drawn per instance, their answers averaged (:mod:`ssp_pose.ensemble`;
             ours, not the paper's): K times the network's work; 1 (default) is the plain prediction.
+        refine: ``"icp"`` refines each valid pose on its mask's depth points after the network
+            (:func:`refine_predictions`, :mod:`ssp_pose.refine`; ours, not the paper's): the
+            category prior fitted by a robust ICP bounded to 5 degrees and 2 cm, the table plane
+            by RANSAC from the depth image, turned starts for y-symmetric classes accepted only on
+            the view's evidence; each result gains a ``refine`` dict. ``"none"``: the network's
+            pose. Default: ssp_pose.refine.DEFAULT_REFINE.
     """
 
     def __init__(self, model: SSPPose, config: Config, device="cpu", seed: int = 0,
                  min_points: int = MIN_POINTS, prior: np.ndarray | None = None,
                  num_threads: int | None = None, n_points: int | None = None,
-                 rotation_search: bool = False, resamples: int = 1):
+                 rotation_search: bool = False, resamples: int = 1, refine: str = DEFAULT_REFINE):
         if not isinstance(model, SSPPose):
             raise ValueError(f"model: expected an SSPPose, got {type(model).__name__}")
         if not isinstance(config, Config):
@@ -249,6 +260,8 @@ class Predictor:
                              "configuration solves poses from NOCS")
         check_integer(resamples, "resamples", lo=1)
         check_integer(min_points, "min_points", lo=1)
+        if refine not in REFINE_MODES:
+            raise ValueError(f"refine: expected one of {REFINE_MODES}, got {refine!r}")
         least = max(2 * config.model.pool_rate ** 2, config.model.neighbor_num + 1)
         if n_points is not None:  # two poolings by pool_rate, and a full neighbourhood
             check_integer(n_points, "n_points", lo=least)
@@ -263,11 +276,14 @@ class Predictor:
         self.direct = config.model.direct
         self.rotation_search = rotation_search
         self.resamples = resamples
+        self.refine = refine
         self._prior = None
+        if prior is None and (not self.direct or (rotation_search and config.model.prior) or refine != "none"):
+            from simdata.prior import load_prior
+            prior = load_prior()
+        # the refinement fits the full prior (shape detail), the network reads its own subsample
+        self._refine_prior = np.asarray(prior, dtype=np.float64) if refine != "none" else None
         if not self.direct or (rotation_search and config.model.prior):
-            if prior is None:
-                from simdata.prior import load_prior
-                prior = load_prior()
             from simdata.prior import subsample_prior
 
             m = config.model.n_prior_points
@@ -414,7 +430,51 @@ class Predictor:
                 for key, value in out.items():
                     v = value[j]
                     results[k][key] = v.item() if np.ndim(v) == 0 else v
+        if self.refine == "icp":
+            refine_predictions(results, depth_mm, masks, K, self._refine_prior, self.seed)
         return results
+
+
+def refine_predictions(results: list[dict], depth_mm: np.ndarray, masks: np.ndarray, K: np.ndarray,
+                       prior: np.ndarray, seed: int = 0) -> list[dict]:
+    """The ``icp`` stage of the Predictor, in place: each valid result of :meth:`Predictor.predict`
+    refined on its mask's depth points (:func:`ssp_pose.refine.refine_pose`), the frame's table
+    plane fitted once by RANSAC on its background (pixels with depth outside every mask).
+
+    Args:
+        results: the frame's results (mask order); ``R``, ``t``, ``size`` are replaced and a
+            JSON-ready ``refine`` dict added: ``plane`` (the support term was used: a plane under
+            the instance), ``accepted``, ``hypothesis``, ``num_points``, the robust costs, the
+            evidence shares (``explained``, ``free_space``; ``*_initial`` for the estimate) and
+            ``initial`` (the network's ``R``, ``t``, ``size``).
+        depth_mm: (H, W) uint16 depth; masks: (K, H, W) bool; K: (3, 3) intrinsics.
+        prior: (6, P, 3) category priors (``simdata.prior.load_prior``).
+        seed: the plane's RANSAC seed (the points' subsets are seeded per instance).
+    """
+    if not any(r["valid"] for r in results):
+        return results
+    depth_m = depth_mm.astype(np.float64) / 1000.0
+    rows, cols = np.nonzero((depth_mm > 0) & ~np.any(masks, axis=0))
+    plane = None
+    if len(rows) >= PLANE_MIN_PIXELS:
+        pick = np.random.default_rng(seed).choice(len(rows), min(PLANE_SAMPLE, len(rows)), replace=False)
+        r, c = rows[pick], cols[pick]
+        try:
+            plane = fit_table_plane(backproject_pixels(c, r, depth_m[r, c], K), iterations=100, seed=seed)
+        except ValueError:  # a collinear background: no plane
+            plane = None
+    for k, res in enumerate(results):
+        if not res["valid"]:
+            continue
+        pixels = observed_pixels(depth_mm, masks[k])
+        r, c = np.unravel_index(pixels, masks[k].shape)
+        fit = refine_pose(res["class_id"], res["R"], res["t"], res["size"],
+                          backproject_pixels(c, r, depth_m[r, c], K), prior[res["class_id"] - 1],
+                          plane=plane, depth_m=depth_m, K=K, seed=int(pixels.size))
+        summary = fit.summary()
+        summary["initial"] = {key: np.asarray(res[key], dtype=np.float64).tolist() for key in ("R", "t", "size")}
+        res.update(R=fit.R, t=fit.t, size=fit.size, refine=summary)
+    return results
 
 
 # --------------------------------------------------------------------------------------------

@@ -200,6 +200,30 @@ def test_inference_options_reach_the_predictor_and_poses_json(default_run, tmp_p
     assert json.loads((tmp_path / "rs" / "poses.json").read_text())["rotation_search"] is True
 
 
+def test_refine_icp_writes_the_refine_field_and_keeps_poses_on_the_objects(default_run, tmp_path):
+    """--refine icp: each valid instance says whether a table plane was under it and what the fit
+    did, with the network's pose as ``initial``; --refine none has no such field."""
+    out = tmp_path / "icp"
+    assert run_predict(out, **{"--refine": "icp"}) == 0
+    doc = json.loads((out / "poses.json").read_text())
+    assert doc["refine"] == "icp"
+    none = tmp_path / "none"
+    assert run_predict(none, **{"--refine": "none"}) == 0
+    assert all("refine" not in rec for rec in json.loads((none / "poses.json").read_text())["instances"])
+    for rec, truth in zip(doc["instances"], TRUTH["objects"]):
+        info = rec["refine"]
+        assert isinstance(info["plane"], bool) and isinstance(info["accepted"], bool)
+        assert set(info["initial"]) == {"R", "t", "size"}
+        # the trust region: the refined pose is within 5 degrees and 2 cm of the network's
+        R0, R1 = np.array(info["initial"]["R"]), np.array(rec["R"])
+        angle = np.degrees(np.arccos(np.clip((np.trace(R0.T @ R1) - 1) / 2, -1, 1)))
+        assert info["hypothesis"] != "none" or angle <= 5.0 + 1e-6
+        assert info["hypothesis"] != "none" or np.linalg.norm(np.subtract(rec["t_m"], info["initial"]["t"])) <= 0.02 + 1e-9
+    with pytest.raises(SystemExit) as bad:
+        run_predict(tmp_path / "bad", **{"--refine": "magic"})
+    assert bad.value.code == 2 and not (tmp_path / "bad").exists()
+
+
 @pytest.mark.parametrize("make, needle", [
     ("colour", "is it a colour image"),  # a colour PNG given as depth: CAMERA's 3-channel decoding, tens of m
     ("metres", "outside 0.05-20 m"),  # depth in whole metres in a uint16 PNG
