@@ -320,8 +320,10 @@ def refine_speed(data: Path, split: str, n_frames: int, repeats: int) -> dict:
         print(f"pose path, refine {mode}: {out[mode]['median_wall_s'] * 1000:.1f} ms wall, "
               f"{out[mode]['median_cpu_s'] * 1000:.1f} ms CPU per instance (median of {len(frames)}, batch 1, "
               f"{torch.get_num_threads()} thread(s))", flush=True)
-    verdict = "met" if out["icp"]["median_wall_s"] <= TARGET_REFINED_S else "NOT met"
-    print(f"  refined path {out['icp']['median_wall_s']:.3f} s/instance (target <= {TARGET_REFINED_S} s): {verdict}")
+    for clock in ("wall", "cpu"):  # on a shared machine wall time is CPU time times the load
+        v = out["icp"][f"median_{clock}_s"]
+        print(f"  refined path {v:.3f} s/instance {clock} (target <= {TARGET_REFINED_S} s): "
+              f"{'met' if v <= TARGET_REFINED_S else 'NOT met'}")
     return out
 
 
