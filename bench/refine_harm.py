@@ -23,7 +23,8 @@ import numpy as np
 
 from simdata import categories
 from simdata.utils.cli import OneLineParser, fail
-from ssp_pose.evaluate import load_results, rotation_translation_error
+from ssp_pose.evaluate import rotation_translation_error
+from ssp_pose.results_io import load_results
 
 WORSE_DEG, WORSE_CM = 5.0, 2.0
 

@@ -299,6 +299,7 @@ class SSPPosePolicy(_PlannerPolicy):
         if self._prior is not None:
             from ssp_pose.infer import refine_predictions
 
+            preds = [{**preds[0], "class_id": class_id}]
             refine_predictions(preds, obs["depth_mm"], mask[None], obs["K"], self._prior)
         pred = preds[0]
         T = obs["camera_pose"]

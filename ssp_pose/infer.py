@@ -451,7 +451,7 @@ def refine_predictions(results: list[dict], depth_mm: np.ndarray, masks: np.ndar
         prior: (6, P, 3) category priors (``simdata.prior.load_prior``).
         seed: the plane's RANSAC seed (the points' subsets are seeded per instance).
     """
-    if not any(r["valid"] for r in results):
+    if not any(r.get("valid", True) for r in results):
         return results
     depth_m = depth_mm.astype(np.float64) / 1000.0
     rows, cols = np.nonzero((depth_mm > 0) & ~np.any(masks, axis=0))
@@ -464,7 +464,7 @@ def refine_predictions(results: list[dict], depth_mm: np.ndarray, masks: np.ndar
         except ValueError:  # a collinear background: no plane
             plane = None
     for k, res in enumerate(results):
-        if not res["valid"]:
+        if not res.get("valid", True):
             continue
         pixels = observed_pixels(depth_mm, masks[k])
         r, c = np.unravel_index(pixels, masks[k].shape)

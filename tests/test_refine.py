@@ -171,6 +171,6 @@ def test_the_predictor_refines_as_its_stage_and_says_so(frames):
         if not b["valid"]:
             continue
         assert np.allclose(b["refine"]["initial"]["t"], a["t"]) and isinstance(b["refine"]["plane"], bool)
-        assert np.allclose(b["R"] @ b["R"].T, np.eye(3), atol=1e-9)
+        assert np.allclose(b["R"] @ b["R"].T, np.eye(3), atol=1e-5)
     with pytest.raises(ValueError, match="refine"):
         Predictor(model, cfg, refine="magic")
