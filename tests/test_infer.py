@@ -349,8 +349,8 @@ def test_resamples_average_the_draws_of_one_forward(data, tiny, monkeypatch):
 
     model, cfg = tiny
     rgb, depth, masks, ids, _, _ = load_frame(data)
-    plain = Predictor.from_model(model, cfg).predict(rgb, depth, masks, ids, K)
-    one = Predictor.from_model(model, cfg, resamples=1).predict(rgb, depth, masks, ids, K)
+    plain = Predictor.from_model(model, cfg, refine="none").predict(rgb, depth, masks, ids, K)
+    one = Predictor.from_model(model, cfg, resamples=1, refine="none").predict(rgb, depth, masks, ids, K)
     for a, b in zip(plain, one):  # one draw is the plain prediction, bit for bit
         for key in ("R", "t", "size"):
             np.testing.assert_array_equal(a[key], b[key])
@@ -361,7 +361,7 @@ def test_resamples_average_the_draws_of_one_forward(data, tiny, monkeypatch):
         return average_draws(out, class_ids, k, **kwargs)
 
     monkeypatch.setattr(infer_module, "average_draws", spy)
-    predictor = Predictor.from_model(model, cfg, resamples=3)
+    predictor = Predictor.from_model(model, cfg, resamples=3, refine="none")  # the network's answers
     counts, hooks = _count_calls(model, ("encoder", "pose_head"))
     try:
         three = predictor.predict(rgb, depth, masks, ids, K)
@@ -392,8 +392,8 @@ def test_resamples_average_the_draws_of_one_forward(data, tiny, monkeypatch):
 def test_resamples_on_the_nocs_path_and_bad_values(data, tiny, tiny_nocs_path):
     model, cfg = tiny_nocs_path
     rgb, depth, masks, ids, _, _ = load_frame(data)
-    plain = Predictor.from_model(model, cfg).predict(rgb, depth, masks, ids, K)
-    out = Predictor.from_model(model, cfg, resamples=2).predict(rgb, depth, masks, ids, K)
+    plain = Predictor.from_model(model, cfg, refine="none").predict(rgb, depth, masks, ids, K)
+    out = Predictor.from_model(model, cfg, resamples=2, refine="none").predict(rgb, depth, masks, ids, K)
     for r, p in zip(out, plain):
         check_rotation(r["R"])
         assert {"scale", "nocs_size", "success"} <= set(r) and np.all(r["size"] > 0)
