@@ -14,7 +14,9 @@ post-processing). All instances of a call go through one batched forward. With
 ``rotation_search=True`` (ours, not the paper's; off by default) the unsure estimates of the pose
 head are searched again over turned copies of their points (:mod:`ssp_pose.search`); with
 ``resamples=K`` (ours too, default 1) each instance's points are drawn K times and the K answers
-averaged (:mod:`ssp_pose.ensemble`), every draw through the same batched forward.
+averaged (:mod:`ssp_pose.ensemble`), every draw through the same batched forward. With
+``refine="icp"`` (ours, the default) each pose is then refined on its mask's depth points
+(:func:`refine_predictions`, :mod:`ssp_pose.refine`); ``refine="none"`` is the network alone.
 
 Points are sampled from each mask as the training dataset does (:mod:`ssp_pose.data.dataset`): the
 pixels of the mask with depth > 0, in row-major order, ``n_points`` of them drawn by
