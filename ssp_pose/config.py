@@ -126,6 +126,7 @@ class LossConfig:
 
 
 OPTIMIZERS = ("ranger", "adam", "adamw")
+PRECISIONS = ("fp32", "bf16")
 
 
 @dataclass
@@ -137,7 +138,11 @@ class TrainConfig:
     Warm-up (not in the paper; GPV-Pose / RBP-Pose's ``flat_and_anneal`` scheduler has one): the
     factor rises linearly from ``warmup_factor`` to 1 over the first ``warmup_steps`` steps. The
     lengths are our choice: 1000 steps (< 1 % of the paper's schedule) by default, configs for
-    short CPU runs use fewer; 0 turns it off."""
+    short CPU runs use fewer; 0 turns it off.
+
+    ``precision`` (ours, not the paper's): ``"bf16"`` runs the training forward under
+    ``torch.autocast`` in bfloat16 (the matrix products; weights, optimiser and loss stay float32),
+    ``"fp32"`` without it. Validation and inference run in float32 either way."""
 
     batch_size: int = bounded(32, lo=1, integer=True)
     lr: float = bounded(1e-4, lo=0.0, lo_open=True)
@@ -152,10 +157,12 @@ class TrainConfig:
     grad_clip: float | None = bounded(5.0, lo=0.0, optional=True)  # None: no clipping
     num_workers: int = bounded(2, lo=0, integer=True)
     seed: int = bounded(0, lo=0, integer=True)
+    precision: str = "fp32"
 
     def __post_init__(self):
         check_bounds(self, "train.")
         check_choice(self.optimizer, "train.optimizer", OPTIMIZERS)
+        check_choice(self.precision, "train.precision", PRECISIONS)
 
     @property
     def total_steps(self) -> int:

@@ -122,17 +122,31 @@ def to_device(batch: dict, device: torch.device) -> dict:
             for k, v in batch.items()}
 
 
+def autocast_forward(net: torch.nn.Module, batch: dict, precision: str = "fp32") -> dict:
+    """``net(batch)``; with ``precision`` ``"bf16"`` under ``torch.autocast`` in bfloat16 on the
+    batch's device, the floating-point outputs returned in float32 (the loss is taken in it)."""
+    if precision == "fp32":
+        return net(batch)
+    if precision != "bf16":
+        raise ValueError(f"train.precision: expected 'fp32' or 'bf16', got {precision!r}")
+    with torch.autocast(batch["points"].device.type, dtype=torch.bfloat16):
+        outputs = net(batch)
+    return {k: v.float() if isinstance(v, torch.Tensor) and v.is_floating_point() else v
+            for k, v in outputs.items()}
+
+
 def train_step(net: torch.nn.Module, model: torch.nn.Module, batch: dict, cfg: Config,
                optimizer: torch.optim.Optimizer, lr: float, step: int = 0):
-    """One optimiser step: forward (``net``, possibly DDP-wrapped ``model``), every loss term,
-    backward, gradient-norm clipping at ``train.grad_clip`` (GPV-Pose's 5; 0 = none), update.
+    """One optimiser step: forward (``net``, possibly DDP-wrapped ``model``, at ``train.precision``:
+    :func:`autocast_forward`), every loss term, backward, gradient-norm clipping at
+    ``train.grad_clip`` (GPV-Pose's 5; 0 = none), update.
 
     Returns ``(terms, grad_norm)`` (scalar tensors, not synchronised). A non-finite loss raises
     FloatingPointError naming the step and the terms.
     """
     for g in optimizer.param_groups:
         g["lr"] = lr
-    outputs = net(batch)
+    outputs = autocast_forward(net, batch, cfg.train.precision)
     terms = ssp_pose_loss(outputs, batch, cfg)
     loss = terms["total"]
     if not torch.isfinite(loss):

@@ -92,9 +92,8 @@ def _blocked_neighbour_max(dirs, support_dirs, support, neighbor_index, keep: bo
     sc = support_dirs.shape[1]
     rows = b * n
     d = dirs.reshape(rows, k, 3).transpose(0, 1)  # (K, rows, 3), a view
-    values = dirs.new_empty(rows, sc)
+    values = theta_sel = None  # allocated at the first block, in its dtype (bf16 under autocast)
     arg = torch.empty(rows, sc, dtype=torch.long, device=dirs.device) if keep else None
-    theta_sel = dirs.new_empty(rows, sc) if keep else None
     if support is not None:
         n_src = support.shape[1]
         flat_idx = (neighbor_index + torch.arange(b, device=dirs.device).view(b, 1, 1) * n_src).reshape(rows, k)
@@ -105,6 +104,9 @@ def _blocked_neighbour_max(dirs, support_dirs, support, neighbor_index, keep: bo
         j = min(rows, i + block)
         theta = torch.relu_(d[:, i:j] @ support_dirs)  # (K, r, SC)
         act = theta if support is None else theta * sup[flat_idx_t[:, i:j]]
+        if values is None:
+            values = act.new_empty(rows, sc)
+            theta_sel = theta.new_empty(rows, sc) if keep else None
         torch.amax(act, dim=0, out=values[i:j])
         if keep:
             arg[i:j] = _first_argmax0(act, values[i:j])

@@ -167,6 +167,9 @@ class PoseHead(nn.Module):
         ry = self.rot_y["global"](self.pooled("rot_y", feat, glob))
         rx = self.rot_x["global"](self.pooled("rot_x", feat, glob))
         ts = self.ts["global"](self.pooled("ts", feat, glob, centred))
+        # The unit axes and the residuals in float32 under autocast too (bf16 normalisation of the
+        # small early outputs gave NaN gradients).
+        ry, rx, ts = ry.float(), rx.float(), ts.float()
         return {
             **self.r_y_outputs(ry),
             "r_x": F.normalize(rx[:, 1:], dim=-1, eps=1e-6), "conf_x": torch.sigmoid(rx[:, 0]),

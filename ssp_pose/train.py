@@ -346,7 +346,11 @@ def _restore(cfg: Config, options: TrainOptions, last_path: Path, model, optimiz
     """Load ``last.pt`` into model, optimiser and weight average (and this process's RNG); the
     step reached."""
     ckpt = load_resume(last_path, device)
-    diff = config_diff(cfg.to_dict(), drop_removed_options(ckpt["config"], f"--resume {last_path}: config"))
+    saved = drop_removed_options(ckpt["config"], f"--resume {last_path}: config")
+    if isinstance(saved, dict) and isinstance(saved.get("train"), dict):
+        # a run written before train.precision existed trained in float32
+        saved = {**saved, "train": {"precision": "fp32", **saved["train"]}}
+    diff = config_diff(cfg.to_dict(), saved)
     if diff:
         raise ValueError(f"--resume: the config differs from the checkpoint's ({'; '.join(diff)})")
     diff = config_diff(options.data_options(), ckpt["data_options"])
