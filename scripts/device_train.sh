@@ -22,7 +22,8 @@
 # other failure stops the script with the log's tail. The better of the trained and averaged
 # weights at the last validation comes back in fp16 as $OUT/final_fp16.pt.part-aa, -ab, ... with
 # SHA256SUMS, beside log.csv, curves.png and train.log.
-# Environment: CONFIG (default configs/D.yaml: the paper's widths and 1024 points), LR (default
+# Environment: CONFIG (default configs/D.yaml: the paper's widths and 1024 points, float32; configs/D_half.yaml
+# is half of them, in bf16 autocast - train.precision, measured on CPU only), LR (default
 # 5e-4: the paper's 1e-4 is for 150,000 steps; our choice for a few thousand, not measured at this
 # width), WARMUP (100), ANNEAL (0.5), SEED (0), EMA (0.999; 0 = off), VAL_FRAMES (120), DEVICE
 # (cuda; cpu for a dry run, as tests/test_pack.py does), DEVICE_DIR (.device), PROBE_STEPS (60),
