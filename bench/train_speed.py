@@ -3,7 +3,7 @@
 
     python bench/train_speed.py [--config configs/D.yaml] [--data DIR] [--batch B] [--steps N]
                                 [--threads T] [--rounds R] [--device cpu|cuda|all] [--baseline DIR|REV|none]
-                                [--compare bf16,compile]
+                                [--bf16]
 
 Measures, on every device asked for (CPU always; CUDA when torch.cuda.is_available()):
 
@@ -23,12 +23,10 @@ tree (a folder: a checkout, e.g. ``git worktree add ../base <commit>``) or revis
 same way), or ``none``; when the default commit is not in the clone (a shallow clone, no git) the
 ratio is skipped with a note.
 
-``--compare`` times step-cost options against float32 eager steps of the same tree, in this
-process, on the same batch and initial weights, alternating ``--rounds`` rounds; it prints each
-option's samples/s beside float32 eager's and their ratio: ``bf16`` (``train.precision: bf16``:
-the forward under bfloat16 autocast, :func:`ssp_pose.engine.autocast_forward`), ``compile``
-(``torch.compile`` of the model, default inductor backend; the compilation time is printed and
-not counted).
+``--bf16`` times training steps under bfloat16 autocast (``train.precision: bf16``,
+:func:`ssp_pose.engine.autocast_forward`) against float32 eager steps of the same tree, in this
+process, on the same batch and initial weights, alternating ``--rounds`` rounds, and prints both
+rates and their ratio.
 
 Without --data a small dataset is generated into a temporary folder first (3 scenes x 2 frames,
 320 x 240). On CPU the default training batch is 8, not the config's 32 (a batch-32 step of the
@@ -210,47 +208,37 @@ def _timed_steps(step, steps: int, device) -> float:
     return time.perf_counter() - t
 
 
-COMPARE = ("bf16", "compile")
-
-
-def bench_options(cfg, batch: dict, device, steps: int, rounds: int, options) -> list[str]:
-    """One line per option of :data:`COMPARE`: its training samples/s against float32 eager steps
-    (medians over ``rounds`` alternating rounds of ``steps`` steps, the same batch and initial
-    weights, each side with its own model and optimiser)."""
+def bench_bf16(cfg, batch: dict, device, steps: int, rounds: int) -> str:
+    """Training samples/s under bf16 autocast against float32 eager steps (medians over
+    ``rounds`` alternating rounds of ``steps`` steps, the same batch and initial weights, each
+    side with its own model and optimiser), as one line."""
     batch = to(batch, device)
     b = batch["points"].shape[0]
 
-    def stepper(precision: str, compiled: bool):
+    def stepper(precision: str):
         torch.manual_seed(0)
         model = SSPPose(cfg).to(device).train()
-        net = torch.compile(model) if compiled else model
         opt = build_optimizer(model, cfg.train)
 
         def step():
-            loss = ssp_pose_loss(autocast_forward(net, batch, precision), batch, cfg)["total"]
+            loss = ssp_pose_loss(autocast_forward(model, batch, precision), batch, cfg)["total"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
             opt.step()
         return step
 
-    lines = []
-    for option in options:
-        base, other = stepper("fp32", False), stepper("bf16" if option == "bf16" else "fp32", option == "compile")
-        base()
-        t = time.perf_counter()
-        other()  # warm-up; for compile also the compilation
-        first = time.perf_counter() - t
-        times: dict[str, list[float]] = {"base": [], "other": []}
-        for _ in range(rounds):
-            times["base"].append(_timed_steps(base, steps, device))
-            times["other"].append(_timed_steps(other, steps, device))
-        sps = {k: steps * b / statistics.median(v) for k, v in times.items()}
-        what = "bf16 autocast" if option == "bf16" else f"torch.compile (first step {first:.1f} s)"
-        lines.append(f"{option:<8}: {sps['other']:8.2f} samples/s {what} vs {sps['base']:8.2f} fp32 eager: "
-                     f"{sps['other'] / sps['base']:.2f}x (median of {rounds} alternating rounds of {steps} "
-                     f"steps, batch {b}, config {cfg.name})")
-    return lines
+    fp32, bf16 = stepper("fp32"), stepper("bf16")
+    fp32()  # warm-up
+    bf16()
+    times: dict[str, list[float]] = {"fp32": [], "bf16": []}
+    for _ in range(rounds):
+        times["fp32"].append(_timed_steps(fp32, steps, device))
+        times["bf16"].append(_timed_steps(bf16, steps, device))
+    sps = {k: steps * b / statistics.median(v) for k, v in times.items()}
+    return (f"bf16  : {sps['bf16']:8.2f} samples/s bf16 autocast vs {sps['fp32']:8.2f} fp32 eager: "
+            f"{sps['bf16'] / sps['fp32']:.2f}x (median of {rounds} alternating rounds of {steps} steps, "
+            f"batch {b}, config {cfg.name})")
 
 
 def bench_against_baseline(cfg, batch: dict, baseline: Path, steps: int, rounds: int,
@@ -311,14 +299,10 @@ def main(argv=None) -> int:
                     help="the tree to time the training step against, printing the ratio: a checkout "
                          f"folder, a git revision, or none (default: the baseline commit, "
                          f"{BASELINE_COMMIT[:7]})")
-    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds with --baseline and --compare")
-    ap.add_argument("--compare", default="", metavar="OPTS",
-                    help=f"comma-separated step-cost options to time against fp32 eager: {', '.join(COMPARE)}")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds with --baseline and --bf16")
+    ap.add_argument("--bf16", action="store_true",
+                    help="also time bf16 autocast training steps against fp32 eager ones (the ratio)")
     args = ap.parse_args(argv)
-    compare = [o for o in args.compare.split(",") if o]
-    bad = [o for o in compare if o not in COMPARE]
-    if bad:
-        ap.error(f"--compare: unknown option(s) {', '.join(bad)} (choose from {', '.join(COMPARE)})")
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = load_config(args.config)
@@ -373,8 +357,8 @@ def main(argv=None) -> int:
                 print(f"loop  : {overlapped:8.2f} samples/s this tree ({cfg.train.num_workers} loader worker(s)) vs "
                       f"{serial:8.2f} baseline (data in the training process): {overlapped / serial:.2f}x "
                       f"(from the step and data rates above; spare cores assumed for the workers)")
-            for line in bench_options(cfg, batch_of(ds, b), dev, steps, args.rounds, compare):
-                print(line, flush=True)
+            if args.bf16:
+                print(bench_bf16(cfg, batch_of(ds, b), dev, steps, args.rounds), flush=True)
             inf = bench_infer(cfg, ds, dev, args.repeats)
             print(f"infer : forward_pose {inf[1]:8.1f} ms at batch 1, {inf[32]:8.1f} ms at batch 32 "
                   f"({32e3 / inf[32]:.0f} instances/s)  {name}")

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The capacity campaign (issue 31): configs/D_half.yaml - half the paper's widths, 3.3 M parameters
 # against the shipped D_cpu's 0.98 M, bf16 autocast (1.9x the float32 step on an avx512_bf16 CPU,
-# bench/train_speed.py --compare bf16) - trained from scratch in stages on a growing first part of
+# bench/train_speed.py --bf16) - trained from scratch in stages on a growing first part of
 # the shipped model's training split (seed 100, 10 frames a scene). Resumable: run the same command
 # again after an interruption and every step continues where it stopped (generation --resume,
 # training --resume from RUN/last.pt).

@@ -65,3 +65,16 @@ def test_bad_baseline_is_one_line_exit_2(tmp_path):
                          capture_output=True, text=True, cwd=str(tmp_path))
     assert out.returncode == 2
     assert "no-such-revision" in out.stderr.strip().splitlines()[-1]
+
+
+def test_bf16_line_times_both_precisions_on_one_batch():
+    import torch
+    from test_model import make_batch
+    from ssp_pose.config import Config
+
+    bench = _bench()
+    cfg = Config.from_yaml(REPO / "configs" / "tiny.yaml")
+    batch = make_batch(b=4, n=cfg.model.n_points, m=cfg.model.n_prior_points)
+    line = bench.bench_bf16(cfg, batch, torch.device("cpu"), steps=1, rounds=1)
+    assert line.startswith("bf16  :") and "fp32 eager" in line and "config tiny" in line
+    assert float(line.split("eager:")[1].split("x")[0]) > 0
