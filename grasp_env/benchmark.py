@@ -175,6 +175,10 @@ def run_episode(env, policy, category: str, seed: int, policy_kwargs: dict | Non
     }
     if "estimator_error" in meta:
         rec["estimator_error"] = meta["estimator_error"]
+    if "detection" in meta:  # masks="detect": what the detector gave the policy
+        d = meta["detection"]
+        rec.update(detection=d.get("outcome"), detection_iou=d.get("iou"), detection_score=d.get("score"),
+                   detections_of_class=d.get("n_of_class"))
     if image and not rec["success"]:
         rec["_image_png"] = failure_image(obs, action, env.render() if env.render_mode else None, rec)
     return rec
@@ -296,6 +300,34 @@ def failure_table_markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def detection_table(records: list[dict]) -> dict:
+    """``masks="detect"`` episodes by detection outcome (``grasp_env.policies.DETECTION_OUTCOMES``):
+    per category, the episodes and the failed ones of each outcome; a failure with an outcome
+    other than "ok" is a detection failure."""
+    from grasp_env.policies import DETECTION_OUTCOMES
+
+    rows = {}
+    for c in sorted({r["category"] for r in records}):
+        rs = [r for r in records if r["category"] == c and "detection" in r]
+        rows[c] = {"episodes": {k: sum(r["detection"] == k for r in rs) for k in DETECTION_OUTCOMES},
+                   "failures": {k: sum(r["detection"] == k and not r["success"] for r in rs)
+                                for k in DETECTION_OUTCOMES}}
+        rows[c]["detection_failures"] = sum(v for k, v in rows[c]["failures"].items() if k != "ok")
+    return rows
+
+
+def detection_table_markdown(table: dict) -> str:
+    """Failures by detection outcome, one row per category (episodes with that outcome in brackets)."""
+    from grasp_env.policies import DETECTION_OUTCOMES
+
+    lines = ["| category | " + " | ".join(DETECTION_OUTCOMES) + " | detection failures |",
+             "|---|" + "---|" * (len(DETECTION_OUTCOMES) + 1)]
+    for c, row in table.items():
+        cells = [f"{row['failures'][k]} ({row['episodes'][k]})" for k in DETECTION_OUTCOMES]
+        lines.append(f"| {c} | " + " | ".join(cells) + f" | {row['detection_failures']} |")
+    return "\n".join(lines) + "\n"
+
+
 def summarise(records: list[dict]) -> dict:
     """Success overall and per category (Wilson 95 %), failure reasons and table, planner verdicts,
     median pose errors per category and the median episode time."""
@@ -308,6 +340,8 @@ def summarise(records: list[dict]) -> dict:
     out["failure_reasons"] = {k: reasons.get(k, 0) for k in FAILURE_REASONS}
     out["failure_table"] = failure_table(records)
     out["planner_verdicts"] = dict(collections.Counter(str(r["planner"]) for r in records))
+    if any("detection" in r for r in records):
+        out["detection"] = detection_table(records)
     out["median_episode_s"] = float(np.median([r["wall_s"] for r in records])) if records else None
     if any("estimator_error" in r for r in records):
         out["estimator_errors"] = sum("estimator_error" in r for r in records)

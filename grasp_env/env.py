@@ -35,6 +35,9 @@ from simdata.scene import MAX_INSTANCES, Scene, SceneConfig, SceneObject, sample
 from simdata.utils.checks import check_bool, check_integer, check_number, check_pair
 
 CONTROL_MODES = ("grasp", "grasp_normalised", "ee_delta")
+#: The target pixel stands at least this high above the table top (a segmenter's table threshold
+#: is under 1 cm; a cavity's floor is a few millimetres up).
+TARGET_PIXEL_MIN_HEIGHT_M = 0.02
 #: Workspace of the grasp position (world, metres): the table around the objects, from its top face
 #: up (a grasp frame below it would put the fingertips into the table).
 WORKSPACE_LOW = np.array([-0.45, -0.45, 0.0])
@@ -104,7 +107,8 @@ class CategoryGraspEnv(gym.Env):
     table/background; privileged: a robot has none); ``K`` (3, 3) intrinsics; ``camera_pose`` (4, 4)
     OpenCV camera -> world (translation within ``POSITION_BOUND_M``); ``target_id`` Discrete(19);
     ``target_class_id`` Discrete(7) (1..6); ``target_pixel`` (2,) int64 (u, v) inside the target
-    (the pixel farthest from its mask's border: how a person points at it); ``gripper_pose`` (7,)
+    (the pixel farthest from the border of its part at least 2 cm above the table, so never a
+    cavity's floor: how a person points at it); ``gripper_pose`` (7,)
     position (within ``POSITION_BOUND_M``) + xyzw quaternion; ``gripper_opening_m`` (1,) in [0, 0.09].
 
     ## Rewards
@@ -588,24 +592,40 @@ class CategoryGraspEnv(gym.Env):
             "camera_pose": self._camera_pose.copy(),
             "target_id": int(self.target.instance_id),
             "target_class_id": int(self.target.class_id),
-            "target_pixel": self._target_pixel(frame.instance),
+            "target_pixel": self._target_pixel(frame.instance, frame.depth_m),
             "gripper_pose": np.concatenate([np.clip(pos, -POSITION_BOUND_M, POSITION_BOUND_M), quat]),
             "gripper_opening_m": np.array([min(max(self.robot.opening(), 0.0), MAX_OPENING_M)]),
         }
 
-    def _target_pixel(self, instance: np.ndarray) -> np.ndarray:
-        """(u, v) of the target pixel farthest from its mask's border: where a person would point.
-        The reset frame's pixel is kept while the target is out of view."""
+    def _target_pixel(self, instance: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+        """(u, v) of the target pixel farthest from the border of the target's part that stands at
+        least ``TARGET_PIXEL_MIN_HEIGHT_M`` above the table top (or, on a flatter view, the upper
+        half of its heights): where a person would point. A mug's or bowl's inside floor, a few
+        millimetres up, is the object's but looks like the table to a depth segmenter, so it is
+        never the pixel. The reset frame's pixel is kept while the target is out of view."""
         import cv2
 
-        mask = (np.asarray(instance) == self.target.instance_id).astype(np.uint8)
+        mask = np.asarray(instance) == self.target.instance_id
         if mask.any():
-            dist = cv2.distanceTransform(np.pad(mask, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+            height = self._height_above_table(depth_m)
+            high = mask & (height >= min(TARGET_PIXEL_MIN_HEIGHT_M, 0.5 * float(height[mask].max())))
+            part = (high if high.any() else mask).astype(np.uint8)
+            dist = cv2.distanceTransform(np.pad(part, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
             v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
             self._last_target_pixel = np.array([u, v], dtype=np.int64)
         elif not hasattr(self, "_last_target_pixel"):
             self._last_target_pixel = np.zeros(2, dtype=np.int64)
         return self._last_target_pixel.copy()
+
+    def _height_above_table(self, depth_m: np.ndarray) -> np.ndarray:
+        """(H, W) world height above the table top of each pixel of a rendered depth (metres; 0
+        where no depth)."""
+        d = np.asarray(depth_m, dtype=np.float64)
+        H, W = d.shape
+        v, u = np.mgrid[0:H, 0:W]
+        rays = np.stack([(u - self.K[0, 2]) / self.K[0, 0], (v - self.K[1, 2]) / self.K[1, 1], np.ones_like(d)], -1)
+        z_world = (rays @ self._camera_pose[2, :3]) * d + self._camera_pose[2, 3]
+        return np.where(d > 0, z_world - self._scene.support.top_z_m, 0.0)
 
     def _info(self, extra: dict) -> dict:
         info = {

@@ -8,8 +8,10 @@ it was chosen (the pose used, the planner's verdict). Policies that use a pose h
 * :class:`NoisyPolicy` — ground truth with controlled errors (rotation about a random axis by a
   fixed angle, translation by a fixed distance in a random direction, size scaled by 1 +- f);
 * :class:`SSPPosePolicy` — SSP-Pose estimates on the rendered frame, with the environment's
-  instance mask (``masks="gt"``) or a mask found in the depth image alone (``masks="segment"``,
-  :mod:`grasp_env.segment`, the target named by ``obs["target_pixel"]``);
+  instance mask (``masks="gt"``), a mask found in the depth image alone (``masks="segment"``,
+  :mod:`ssp_pose.detect`, the target named by ``obs["target_pixel"]``), or the detector's
+  (``masks="detect"``: the task names only the category, ``obs["target_class_id"]``; the policy
+  takes that category's highest-scoring detection);
 * :class:`HeuristicPolicy` — no pose: a top-down grasp at the observed point cloud's centroid.
 
 When the planner finds no feasible grasp a policy still acts: it sends the best-scoring candidate
@@ -31,9 +33,38 @@ from simdata.prior import load_prior
 from ssp_pose.refine import REFINE_MODES
 
 
-#: Where the vision policies take the target's mask from: the simulator's instance mask, or
-#: :func:`grasp_env.segment.segment_tabletop` on the depth image and the observation's ``target_pixel``.
-MASK_SOURCES = ("gt", "segment")
+#: Where the vision policies take the target's mask from: the simulator's instance mask,
+#: :func:`ssp_pose.detect.segment_tabletop` on the depth image and the observation's ``target_pixel``,
+#: or :class:`ssp_pose.detect.Detector` on colour and depth and the target's category alone.
+MASK_SOURCES = ("gt", "segment", "detect")
+
+#: Detection outcomes of a ``masks="detect"`` episode (:func:`detection_outcome`): the chosen mask
+#: covers the target (mask IoU >= 0.5), or none of the category was detected, or it covers another
+#: object ("wrong_instance": one of the same category; "wrong_class": another category or a
+#: distractor; "background": nothing), or it overlaps the target too little ("bad_mask").
+DETECTION_OUTCOMES = ("ok", "none_detected", "wrong_instance", "wrong_class", "background", "bad_mask")
+
+
+def detection_outcome(obs: dict, mask: np.ndarray, class_of: dict) -> dict:
+    """How the chosen mask relates to the simulator's (evaluation only; the policy never reads the
+    privileged mask to act): ``outcome`` (``DETECTION_OUTCOMES``), ``iou`` with the target's mask,
+    and ``covers`` (the instance id most of the mask lies on, 0 = none). ``class_of``: instance id
+    -> class id (0 = distractor)."""
+    target = obs["mask"] == int(obs["target_id"])
+    if not mask.any():
+        return {"outcome": "none_detected", "iou": 0.0, "covers": 0}
+    iou = float((mask & target).sum() / max(1, (mask | target).sum()))
+    ids, counts = np.unique(obs["mask"][mask], return_counts=True)
+    covers = int(ids[np.argmax(counts)])
+    if iou >= 0.5:
+        outcome = "ok"
+    elif covers == int(obs["target_id"]):
+        outcome = "bad_mask"
+    elif covers == 0:
+        outcome = "background"
+    else:
+        outcome = "wrong_instance" if class_of.get(covers) == int(obs["target_class_id"]) else "wrong_class"
+    return {"outcome": outcome, "iou": iou, "covers": covers}
 
 
 class _PlannerPolicy:
@@ -159,17 +190,41 @@ def observed_points_world(obs: dict, mask) -> np.ndarray:
     return pts @ T[:3, :3].T + T[:3, 3]
 
 
-def observed_masks(obs: dict, masks: str = "gt") -> tuple[np.ndarray, list[np.ndarray]]:
+def detect_target(obs: dict, detector) -> tuple[np.ndarray, list[np.ndarray], dict]:
+    """The target's (H, W) bool mask found by ``detector`` (:class:`ssp_pose.detect.Detector`)
+    from the colour, depth and intrinsics and the category ``obs["target_class_id"]`` alone: the
+    highest-scoring detection of that category (an empty mask when there is none). Also the
+    other segmenter regions (the obstacles, distractors included) and ``{"score", "n_of_class"}``
+    (the chosen detection's score, how many of the category were detected)."""
+    det, labels = detector.detect(obs["rgb"], obs["depth_mm"], obs["K"], return_labels=True)
+    mine = np.flatnonzero(np.asarray(det["class_ids"]) == int(obs["target_class_id"]))
+    if len(mine) == 0:
+        target_mask, found = np.zeros(labels.shape, bool), {"score": 0.0, "n_of_class": 0}
+    else:
+        best = mine[int(np.argmax(np.asarray(det["scores"])[mine]))]
+        target_mask = det["masks"][best]
+        found = {"score": float(det["scores"][best]), "n_of_class": int(len(mine))}
+    target = int(labels[target_mask][0]) if target_mask.any() else -1
+    others = [labels == v for v in np.unique(labels) if v != 0 and v != target]
+    return target_mask, others, found
+
+
+def observed_masks(obs: dict, masks: str = "gt", detector=None) -> tuple[np.ndarray, list[np.ndarray]]:
     """The target's (H, W) bool mask and the other objects' masks, from the simulator's instance
-    mask (``"gt"``) or from the depth image alone (``"segment"``: the tabletop segmentation and the
-    segment under ``obs["target_pixel"]``)."""
+    mask (``"gt"``), from the depth image alone (``"segment"``: the tabletop segmentation and the
+    segment under ``obs["target_pixel"]``) or from ``detector`` and the target's category
+    (``"detect"``, :func:`detect_target`)."""
     if masks not in MASK_SOURCES:
         raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
+    if masks == "detect":
+        if detector is None:
+            raise ValueError('masks="detect" needs a detector (ssp_pose.detect.Detector)')
+        return detect_target(obs, detector)[:2]
     if masks == "gt":
         labels, target = obs["mask"], int(obs["target_id"])
         target_mask = labels == target
     else:
-        from grasp_env.segment import mask_at_pixel, segment_tabletop
+        from ssp_pose.detect import mask_at_pixel, segment_tabletop
 
         labels = segment_tabletop(obs["depth_mm"].astype(np.float64) / 1000.0, obs["K"])
         target_mask = mask_at_pixel(labels, obs["target_pixel"])
@@ -191,25 +246,37 @@ def _observed_obstacles(obs: dict, table_z: float, others: list[np.ndarray]) -> 
     return out
 
 
+def _detector_for(masks: str, detector):
+    """The detector a policy with mask source ``masks`` uses (None unless ``"detect"``)."""
+    if masks not in MASK_SOURCES:
+        raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
+    if masks != "detect":
+        return None
+    if detector is None:
+        from ssp_pose.detect import Detector
+        detector = Detector.from_checkpoint()
+    return detector
+
+
 class HeuristicPolicy:
     """No pose: top-down at the target's observed centroid, closing across its narrower
     horizontal principal axis, 2 cm below its highest observed point (not below the centroid).
 
     Args:
         masks: where the target's mask comes from (``MASK_SOURCES``, :func:`observed_masks`).
+        detector: with ``masks="detect"``: a :class:`ssp_pose.detect.Detector` (default the shipped one).
     """
 
-    def __init__(self, masks: str = "gt"):
-        if masks not in MASK_SOURCES:
-            raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
+    def __init__(self, masks: str = "gt", detector=None):
         self.masks = masks
+        self.detector = _detector_for(masks, detector)
 
     def reset(self, seed: int) -> None:
         """No randomness: nothing to re-seed."""
 
     def act(self, obs: dict, info: dict, target_mask: np.ndarray | None = None):
         if target_mask is None:
-            target_mask, _ = observed_masks(obs, self.masks)
+            target_mask, _ = observed_masks(obs, self.masks, self.detector)
         pts = observed_points_world(obs, target_mask)
         if len(pts) < 3:
             centre, closing = np.array([0.0, 0.0, 0.05]), np.array([0.0, 1.0, 0.0])
@@ -250,15 +317,17 @@ class SSPPosePolicy(_PlannerPolicy):
             (``ssp_pose.search``); with ``predictor``, set it on the predictor instead (an error here).
         resamples: the checkpoint's predictor averages this many point draws per instance
             (``ssp_pose.ensemble``); with ``predictor``, likewise set it on the predictor.
+        detector: with ``masks="detect"``: a :class:`ssp_pose.detect.Detector` (default the
+            shipped one). The meta then holds ``detection`` (:func:`detect_target`'s score and
+            count); no detection of the category falls back to the heuristic ("no_detection").
     """
 
     def __init__(self, checkpoint: str | None = None, device: str = "cpu", mug_frame: str = "body",
                  planner: GraspPlanner | None = None, predictor=None, refine: str = "none", masks: str = "gt",
-                 rotation_search: bool = False, resamples: int = 1):
+                 rotation_search: bool = False, resamples: int = 1, detector=None):
         super().__init__(planner)
-        if masks not in MASK_SOURCES:
-            raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
         self.masks = masks
+        self.detector = _detector_for(masks, detector)
         if mug_frame not in ("body", "box"):
             raise ValueError(f"mug_frame must be 'body' or 'box', got {mug_frame!r}")
         if refine not in REFINE_MODES:
@@ -286,7 +355,14 @@ class SSPPosePolicy(_PlannerPolicy):
 
     def act(self, obs: dict, info: dict):
         class_id = int(obs["target_class_id"])
-        mask, others = observed_masks(obs, self.masks)
+        found = None
+        if self.masks == "detect":
+            mask, others, found = detect_target(obs, self.detector)
+            # for the report only: how the chosen mask relates to the simulator's
+            found.update(detection_outcome(obs, mask, {o["instance_id"]: o.get("class_id")
+                                                       for o in info["objects"]}))
+        else:
+            mask, others = observed_masks(obs, self.masks)
         category = categories.get(class_id).name
         obstacles = _observed_obstacles(obs, info["table_top_z_m"], others)
         preds = self.predictor.predict(obs["rgb"], obs["depth_mm"], mask[None], np.array([class_id]), obs["K"]) \
@@ -294,7 +370,9 @@ class SSPPosePolicy(_PlannerPolicy):
         if not preds or not preds[0].get("valid", True) or not np.all(np.isfinite(preds[0]["R"])):
             # no estimate: fall back to the point-cloud heuristic, and say so
             action, meta = HeuristicPolicy().act(obs, info, target_mask=mask)
-            meta["planner"] = "no_estimate"
+            meta["planner"] = "no_detection" if found is not None and not mask.any() else "no_estimate"
+            if found is not None:
+                meta["detection"] = found
             return action, meta
         if self._prior is not None:
             from ssp_pose.infer import refine_predictions
@@ -316,6 +394,8 @@ class SSPPosePolicy(_PlannerPolicy):
             to_world_box(initial["R"], initial["t"], initial["size"])
         action, meta = self._plan(info, category, R, t, size, obstacles)
         meta["score"] = float(pred.get("score", 1.0))
+        if found is not None:
+            meta["detection"] = found
         meta["estimate_R"], meta["estimate_t"], meta["estimate_size"] = R_est, t_est, size_est
         if "refine" in pred:
             meta["refine"] = {k: v for k, v in pred["refine"].items() if k != "initial"}

@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Evaluate SSP-Pose on a NOCS-layout test set (NOCS protocol), or score existing result pickles.
 
-    python scripts/eval.py --checkpoint CKPT --data DIR --out OUT [--masks {gt,perturbed,FILE}]
+    python scripts/eval.py --checkpoint CKPT --data DIR --out OUT [--masks {gt,perturbed,detect,FILE}]
         [--split test] [--source CAMERA|Real] [--iou-mode nocs|per_axis] [--limit N] [--overlays N]
         [--rotation-search] [--resamples K] [--refine {none,icp}] [--quiet]
     python scripts/eval.py --results DIR_OR_FILES... --out OUT [--iou-mode nocs|per_axis]
@@ -17,11 +17,18 @@ Writes
       IoU25, IoU50, IoU75, 5deg2cm, 5deg5cm, 10deg2cm, 10deg5cm, 10deg10cm; ``label`` says which
       masks were used ("GT masks": pred_scores 1);
   OUT/precision.png  AP against the IoU / rotation / translation thresholds;
+  OUT/mrcnn_results/results_{split}_{scene}_{frame}.pkl  with ``--masks detect``: the detector's
+      output in the detection format below (the ``--masks DIR`` reader takes the folder);
+  OUT/detection.json with ``--masks detect`` or a detection FILE / DIR: class-aware COCO mask AP
+      (AP50, AP75, AP over 0.50:0.95, per class; ``ssp_pose.detect_eval``) of the masks against
+      the labels' objects, also under ``detection`` in metrics.json;
   OUT/overlays/*.png GT (green) and predicted (red) 3D boxes and axes on the first N colour images.
 
 Masks (``--masks``): ``gt`` the dataset's instance masks (pred_scores 1, "GT masks");
 ``perturbed`` those masks degraded by ``ssp_pose.data.masks.perturb_mask`` (seeded per frame and
-instance; detector-like shapes, scores 1); or a detection FILE / DIR in the format SPD reads in its
+instance; detector-like shapes, scores 1); ``detect`` the detector's masks, classes and scores
+(``ssp_pose.detect.Detector``, ``--detector`` or the shipped one) from colour, depth and intrinsics
+alone; or a detection FILE / DIR in the format SPD reads in its
 ``evaluate.py`` (``results/mrcnn_results/{val,real_test}/results_{val,test}_{scene}_{frame}.pkl``:
 ``masks`` (H, W, K) bool, ``class_ids`` (K,), ``scores`` (K,), ``rois`` (K, 4) [y1, x1, y2, x2]);
 the scores and rois become pred_scores and pred_bboxes. A DIR is searched (and its sub-folders,
@@ -49,6 +56,7 @@ from ssp_pose.refine import DEFAULT_REFINE, REFINE_MODES
 
 METRIC_KEYS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
 MASK_MODES = ("gt", "perturbed")
+DETECT = "detect"
 
 
 # --------------------------------------------------------------------------------------------
@@ -111,6 +119,15 @@ def frame_masks(mode: str, masks_arg: Path | None, entry: str, n_frames: int, ma
     return det["masks"], det["class_ids"], det["scores"], det["rois"]
 
 
+def detection_record(det: dict) -> dict:
+    """A :meth:`ssp_pose.detect.Detector.detect` result in the detection file format the
+    ``--masks FILE/DIR`` reader takes: masks (H, W, K) bool, class_ids, scores, rois."""
+    return {"masks": np.ascontiguousarray(np.moveaxis(det["masks"], 0, -1)),
+            "class_ids": np.asarray(det["class_ids"], np.int64),
+            "scores": np.asarray(det["scores"], np.float64),
+            "rois": np.asarray(det["rois"], np.int64).reshape(-1, 4)}
+
+
 def read_color(path: Path) -> np.ndarray:
     if not path.is_file():
         raise ValueError(f"{path}: file not found")
@@ -166,7 +183,7 @@ def encode_png(rgb: np.ndarray, name: str) -> bytes:
 
 
 def finish(results: list[dict], out: Path, iou_mode: str, label: str, extra: dict,
-           files: dict[str, bytes] | None = None) -> dict:
+           files: dict[str, bytes] | None = None, detection: dict | None = None) -> dict:
     """Score ``results``, then write ``files`` (path under OUT -> bytes: the result pickles and
     overlays), metrics.json and precision.png, and print the table. Nothing is written before
     every frame has been read and scored, so a run stopped by bad input leaves no partial output."""
@@ -175,12 +192,18 @@ def finish(results: list[dict], out: Path, iou_mode: str, label: str, extra: dic
     metrics = evaluate(results, iou_mode=iou_mode)
     doc = metrics_document(metrics, label, extra)
     files = dict(files or {})
+    if detection is not None:
+        doc["detection"] = detection
+        files["detection.json"] = (json.dumps(detection, indent=1, allow_nan=False) + "\n").encode()
     files["metrics.json"] = (json.dumps(doc, indent=1, allow_nan=False) + "\n").encode()
     write_files(out, files, "--out")
     if any(rel.startswith("results/") for rel in files):  # --checkpoint: this run's pickles and overlays
         _remove_stale(out, files)
     plot_precision_curves(metrics, out / "precision.png", title=label)
     print(format_table(metrics, label))
+    if detection is not None:
+        from ssp_pose.detect_eval import format_ap
+        print(format_ap(detection, label))
     return doc
 
 
@@ -189,7 +212,7 @@ def _remove_stale(out: Path, files: dict[str, bytes]) -> list[str]:
     write (another --limit, --split or --overlays), so that ``OUT/results`` scores as ``metrics.json``
     says; other files are left alone. Returns what was removed."""
     gone = []
-    for sub, pattern in (("results", "results_*.pkl"), ("overlays", "*.png")):
+    for sub, pattern in (("results", "results_*.pkl"), ("overlays", "*.png"), ("mrcnn_results", "results_*.pkl")):
         for f in sorted((out / sub).glob(pattern)) if (out / sub).is_dir() else []:
             rel = f"{sub}/{f.name}"
             if rel not in files:
@@ -209,8 +232,12 @@ def run_checkpoint(args) -> dict:
     from ssp_pose.plots import draw_pose_overlay
 
     data, out = Path(args.data), Path(args.out)
-    mode = args.masks if args.masks in MASK_MODES else "detections"
+    mode = args.masks if args.masks in MASK_MODES + (DETECT,) else "detections"
     masks_arg = None if mode != "detections" else Path(args.masks)
+    detector = None
+    if mode == DETECT:
+        from ssp_pose.detect import Detector
+        detector = Detector.from_checkpoint(args.detector, num_threads=args.threads)
     predictor = Predictor.from_checkpoint(args.checkpoint, device=args.device, seed=args.seed,
                                           trusted=args.trusted_checkpoint, num_threads=args.threads,
                                           rotation_search=args.rotation_search, resamples=args.resamples,
@@ -221,7 +248,7 @@ def run_checkpoint(args) -> dict:
           f"{f'; {args.resamples} point draws averaged' if args.resamples > 1 else ''}", flush=True)
     K = load_intrinsics(data, args.source, None)
     entries = frame_entries(data, args.source, args.split, args.limit)
-    results, files, n_inst, n_invalid, t_predict = [], {}, 0, 0, 0.0
+    results, files, n_inst, n_invalid, t_predict, t_detect, ap_frames = [], {}, 0, 0, 0.0, 0.0, []
     from tqdm import tqdm  # off with --quiet or when the output is not a terminal
 
     for f, entry in enumerate(tqdm(entries, unit="image", desc="images", disable=True if args.quiet else None,
@@ -235,8 +262,21 @@ def run_checkpoint(args) -> dict:
         if depth.shape != mask_img.shape or rgb.shape[:2] != depth.shape:
             raise ValueError(f"{prefix}: colour {rgb.shape[:2]}, depth {depth.shape} and mask "
                              f"{mask_img.shape} differ in size")
-        masks, ids, scores, rois = frame_masks(mode, masks_arg, entry, len(entries), mask_img,
-                                               label, args.seed, f)
+        if detector is not None:
+            start = time.perf_counter()
+            det = detector.detect(rgb, depth, K)
+            t_detect += time.perf_counter() - start
+            files[f"mrcnn_results/{result_name(entry)}"] = nocs_io.dumps_pickle(detection_record(det))
+            masks, ids, scores, rois = det["masks"], det["class_ids"], det["scores"], det["rois"]
+        else:
+            masks, ids, scores, rois = frame_masks(mode, masks_arg, entry, len(entries), mask_img,
+                                                   label, args.seed, f)
+        if mode in (DETECT, "detections"):
+            gt_ids = [int(i) for i in label["instance_ids"]]
+            ap_frames.append({"gt_masks": np.stack([mask_img == i for i in gt_ids]) if gt_ids else
+                              np.zeros((0,) + mask_img.shape, bool),
+                              "gt_class_ids": np.asarray(label["class_ids"], np.int64).reshape(-1),
+                              "masks": masks, "class_ids": ids, "scores": scores})
         start = time.perf_counter()
         preds = predictor.predict(rgb, depth, masks, ids, K, scores=scores)
         t_predict += time.perf_counter() - start
@@ -255,16 +295,24 @@ def run_checkpoint(args) -> dict:
                                     result["pred_RTs"], result["pred_scales"])
             overlay = "overlays/" + result_name(entry)[len("results_"):-4] + ".png"
             files[overlay] = encode_png(img, str(out / overlay))
-    label_text = {"gt": "GT masks", "perturbed": "perturbed GT masks (simdata.noise)"}.get(
+    label_text = {"gt": "GT masks", "perturbed": "perturbed GT masks (simdata.noise)",
+                  DETECT: f"detected masks ({args.detector or 'shipped detector'})"}.get(
         mode, f"detections from {args.masks}")
     extra = {"masks": args.masks, "checkpoint": str(args.checkpoint), "config": predictor.config.name,
              "data": str(data), "source": args.source, "split": args.split,
              "rotation_search": args.rotation_search, "resamples": args.resamples, "refine": args.refine,
              "instances": n_inst, "instances_too_few_points": n_invalid,
              "predict_s_per_image": t_predict / len(entries)}
+    detection = None
+    if ap_frames:
+        from ssp_pose.detect_eval import mask_ap
+        detection = mask_ap(ap_frames)
+        if detector is not None:
+            extra["detector"] = str(args.detector or "shipped")
+            extra["detect_s_per_image"] = t_detect / len(entries)
     print(f"{len(entries)} images, {n_inst} instances ({n_invalid} with < {predictor.min_points} "
           f"depth points), {1000 * t_predict / len(entries):.1f} ms/image in Predictor.predict")
-    return finish(results, out, args.iou_mode, label_text, extra, files)
+    return finish(results, out, args.iou_mode, label_text, extra, files, detection)
 
 
 def run_results(args) -> dict:
@@ -283,7 +331,8 @@ def main(argv=None) -> int:
     src.add_argument("--results", nargs="+", help="result pickles or folders of results_*.pkl to score")
     ap.add_argument("--data", help="dataset root (NOCS / SPD layout); needed with --checkpoint")
     ap.add_argument("--out", required=True, help="output folder")
-    ap.add_argument("--masks", default="gt", help="gt, perturbed, or a detection FILE / DIR")
+    ap.add_argument("--masks", default="gt", help=f"gt, perturbed, {DETECT}, or a detection FILE / DIR")
+    ap.add_argument("--detector", default=None, help=f"--masks {DETECT}: detector checkpoint (default: the shipped one)")
     ap.add_argument("--split", default="test", choices=["train", "val", "test"])
     ap.add_argument("--source", default="CAMERA", choices=["CAMERA", "Real"])
     ap.add_argument("--iou-mode", default="nocs", choices=["nocs", "per_axis"],
@@ -322,6 +371,8 @@ def main(argv=None) -> int:
         args.refine = DEFAULT_REFINE if args.refine is None else args.refine
         if args.resamples > 1 and not args.checkpoint:
             raise ValueError("--resamples applies to --checkpoint only (--results are scored as they are)")
+        if args.detector and args.masks != DETECT:
+            raise ValueError(f"--detector applies to --masks {DETECT} only")
         prepare_output_dir(args.out, "--out")
         if args.checkpoint:
             if not args.data:

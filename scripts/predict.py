@@ -12,13 +12,17 @@ Inputs
   --intrinsics K      fx,fy,cx,cy (pixels), or a JSON file holding {"fx", "fy", "cx", "cy"}, a 3x3
                       matrix or [fx, fy, cx, cy], or one of those under "intrinsics" / "K" (our
                       meta.json).
-  --masks M           an instance-id PNG (each value one object; 0 and 255 are background), or a
-                      folder of one PNG per object (non-zero = object; files in natural name order
-                      are instances 1, 2, ...), or ``segment`` with --points: the tabletop
-                      segmenter of the grasp environment (grasp_env.segment) picks the segment
-                      under each pixel x,y.
-  --classes C [C..]   one class per instance, in increasing instance-id order: names (bottle, bowl,
-                      camera, can, laptop, mug) or ids 1..6, comma- or space-separated.
+  --masks M           ``detect`` (the default): the detector (ssp_pose.detect) finds every object
+                      of the six categories, its mask, class and score; or an instance-id PNG (each
+                      value one object; 0 and 255 are background), or a folder of one PNG per
+                      object (non-zero = object; files in natural name order are instances 1, 2,
+                      ...), or ``segment`` with --points: the tabletop segmenter (ssp_pose.detect)
+                      picks the segment under each pixel x,y.
+  --classes C [C..]   with mask files or ``segment``: one class per instance, in increasing
+                      instance-id order: names (bottle, bowl, camera, can, laptop, mug) or ids
+                      1..6, comma- or space-separated; with ``detect``: the classes to keep
+                      (default all six).
+  --detector FILE     with ``detect``: default the shipped detector (ssp_pose/checkpoints/detector.pt).
   --checkpoint FILE   default: the shipped model (ssp_pose/checkpoints/ssp_pose_d_cpu.pt), read with
                       torch.load(weights_only=True).
   --rotation-search   search the rotation of unsure estimates again (ssp_pose.search; ours, not the
@@ -43,7 +47,10 @@ Writes (each file atomically; on an error none is left half-written)
                       (false: no table plane under it, refined without the support term),
                       ``accepted``, ``hypothesis``, the costs and evidence shares, and ``initial``
                       (the network's R, t, size before the refinement).
-  OUT/overlay.png     the predicted 3D boxes and object axes (x red, y green, z blue) on the colour.
+                      With ``detect`` the instances are the detections in decreasing score
+                      (instance_id 1, 2, ...), ``score`` the detector's, ``mask`` "detected".
+  OUT/overlay.png     the predicted 3D boxes and object axes (x red, y green, z blue) on the colour,
+                      over the masks used (tinted, one colour each).
   OUT/poses.pkl       the NOCS results interchange (pred_class_ids, pred_bboxes, pred_RTs,
                       pred_scales, pred_scores; empty gt_*), as scripts/eval.py writes it.
 
@@ -51,7 +58,11 @@ Bad input (missing or corrupt files, wrong sizes, dtypes or counts, NaN / infini
 unknown classes, malformed intrinsics, an unwritable OUT) stops with a one-line error naming the
 file or argument, exit status 2.
 
-A tabletop scene without masks: one pixel x,y on each object, metric depth in a .npy:
+A tabletop scene with nothing but RGB-D (the detector names and masks the objects):
+
+    python scripts/predict.py --rgb color.png --depth depth.png --intrinsics K.json --out out/predict
+
+or one pixel x,y on each object, metric depth in a .npy:
 
     python scripts/predict.py --rgb color.png --depth depth.npy --intrinsics K.json \\
         --masks segment --points 320,260 410,250 --classes can,mug --out out/predict
@@ -91,6 +102,7 @@ MAX_DEPTH_M = 20.0
 #: ... and one below this many (5 cm, nearer than any RGB-D sensor sees) for metres in a PNG of mm.
 MIN_DEPTH_M = 0.05
 SEGMENT = "segment"
+DETECT = "detect"
 
 
 # --------------------------------------------------------------------------------------------
@@ -227,8 +239,8 @@ def read_masks(arg: str, shape: tuple[int, int]) -> tuple[np.ndarray, list[int],
             masks.append(m != 0)
         return np.stack(masks), list(range(1, len(files) + 1)), [str(f) for f in files]
     if not path.is_file():
-        raise ValueError(f"--masks {arg}: expected an instance-id PNG, a folder of PNGs or "
-                         f"'{SEGMENT}' (with --points)")
+        raise ValueError(f"--masks {arg}: expected '{DETECT}', an instance-id PNG, a folder of PNGs "
+                         f"or '{SEGMENT}' (with --points)")
     img = _read_mask_png(path)
     if img.shape != shape:
         raise ValueError(f"--masks {path}: {_size(img.shape)} differs from the depth's {_size(shape)}")
@@ -253,9 +265,9 @@ def parse_points(tokens: list[str] | None) -> list[tuple[int, int]]:
 def segment_masks(depth_mm: np.ndarray, K: np.ndarray, points: list[tuple[int, int]]):
     """One mask per --points pixel from the grasp environment's tabletop segmenter."""
     try:
-        from grasp_env.segment import mask_at_pixel, segment_tabletop
+        from ssp_pose.detect import mask_at_pixel, segment_tabletop
     except ImportError as e:
-        raise ValueError(f"--masks {SEGMENT}: the tabletop segmenter (grasp_env.segment) is not "
+        raise ValueError(f"--masks {SEGMENT}: the tabletop segmenter (ssp_pose.detect) is not "
                          f"available ({e})") from None
     h, w = depth_mm.shape
     for x, y in points:
@@ -271,11 +283,23 @@ def segment_masks(depth_mm: np.ndarray, K: np.ndarray, points: list[tuple[int, i
     return np.stack(masks), list(range(1, len(points) + 1)), [f"segment at {x},{y}" for x, y in points]
 
 
-def parse_classes(tokens: list[str], n: int, ids: list[int]) -> list[int]:
+def detect_masks(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, checkpoint: str | None,
+                 classes: list[str] | None):
+    """Masks, instance ids 1..N, sources, class ids and scores of the detector's instances (of
+    ``--classes`` only, when given), in decreasing score."""
+    from ssp_pose.detect import Detector
+
+    keep = set(class_names(classes)) if classes else None
+    det = Detector.from_checkpoint(checkpoint).detect(rgb, depth_mm, K)
+    sel = [i for i, c in enumerate(det["class_ids"]) if keep is None or int(c) in keep]
+    n = len(sel)
+    return (det["masks"][sel].reshape((n,) + depth_mm.shape), list(range(1, n + 1)), ["detected"] * n,
+            np.asarray(det["class_ids"][sel], np.int64), det["scores"][sel])
+
+
+def class_names(tokens: list[str]) -> list[int]:
+    """Class ids of --classes names or ids (comma- or space-separated)."""
     names = [t for arg in tokens for t in re.split(r"[,\s]+", arg.strip()) if t]
-    if len(names) != n:
-        raise ValueError(f"--classes: {len(names)} given for {n} instances (ids {ids}); give one "
-                         "class per instance, in increasing instance-id order")
     out = []
     for tok in names:
         try:
@@ -284,6 +308,18 @@ def parse_classes(tokens: list[str], n: int, ids: list[int]) -> list[int]:
             raise ValueError(f"--classes {tok!r}: unknown class; expected one of "
                              f"{list(categories.NAMES)} or ids 1..{categories.NUM_CATEGORIES}") from None
         out.append(cat.class_id)
+    return out
+
+
+def parse_classes(tokens: list[str] | None, n: int, ids: list[int]) -> list[int]:
+    """One class id per instance from --classes."""
+    if not tokens:
+        raise ValueError(f"--classes: give one class per instance ({n} instances, ids {ids}) with "
+                         f"mask files or --masks {SEGMENT}")
+    out = class_names(tokens)
+    if len(out) != n:
+        raise ValueError(f"--classes: {len(out)} given for {n} instances (ids {ids}); give one "
+                         "class per instance, in increasing instance-id order")
     return out
 
 
@@ -321,7 +357,26 @@ def _label_overlay(img: np.ndarray, K: np.ndarray, records: list[dict]) -> None:
                     scale, (255, 255, 255), 1, cv2.LINE_AA)
 
 
-def build_outputs(rgb, K, preds: list[dict], ids: list[int], sources: list[str], meta: dict) -> dict:
+#: Tints of the masks on the overlay (RGB), one per instance in turn.
+MASK_TINTS = ((230, 25, 75), (60, 180, 75), (255, 225, 25), (0, 130, 200), (245, 130, 48), (145, 30, 180),
+              (70, 240, 240), (240, 50, 230))
+
+
+def tint_masks(rgb: np.ndarray, masks: np.ndarray, alpha: float = 0.45) -> np.ndarray:
+    """The colour image with each (H, W) mask of ``masks`` tinted in its colour and outlined."""
+    img = rgb.astype(np.float32).copy()
+    for k, m in enumerate(masks):
+        tint = np.asarray(MASK_TINTS[k % len(MASK_TINTS)], np.float32)
+        img[m] = (1 - alpha) * img[m] + alpha * tint
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    for k, m in enumerate(masks):
+        contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(img, contours, -1, MASK_TINTS[k % len(MASK_TINTS)], 1)
+    return img
+
+
+def build_outputs(rgb, K, preds: list[dict], ids: list[int], sources: list[str], meta: dict,
+                  masks: np.ndarray | None = None) -> dict:
     """The bytes of poses.json, overlay.png and poses.pkl (nothing written yet)."""
     from ssp_pose.results_io import normalise_result
     from ssp_pose.infer import predictions_to_nocs
@@ -333,7 +388,8 @@ def build_outputs(rgb, K, preds: list[dict], ids: list[int], sources: list[str],
               "gt_handle_visibility": np.zeros(0, np.int64), **predictions_to_nocs(preds)}
     normalise_result(result, "poses.pkl")  # the scorer's own checks; stored as eval.py stores it
     valid = np.array([p["valid"] for p in preds], bool)
-    overlay = draw_pose_overlay(rgb, K, np.zeros((0, 4, 4)), np.zeros((0, 3)),
+    base = tint_masks(rgb, masks) if masks is not None and len(masks) else rgb
+    overlay = draw_pose_overlay(base, K, np.zeros((0, 4, 4)), np.zeros((0, 3)),
                                 result["pred_RTs"][valid], result["pred_scales"][valid],
                                 thickness=1 if min(rgb.shape[:2]) < 240 else 2)
     _label_overlay(overlay, K, records)
@@ -364,19 +420,30 @@ def predict(args) -> Path:
     if not (depth > 0).any():
         raise ValueError(f"--depth {args.depth}: no pixel has depth")
     K = parse_intrinsics(args.intrinsics)
-    if args.masks == SEGMENT:
-        masks, ids, sources = segment_masks(depth, K, parse_points(args.points))
+    if args.points and args.masks != SEGMENT:
+        raise ValueError(f"--points: only used with --masks {SEGMENT}")
+    if args.detector and args.masks != DETECT:
+        raise ValueError(f"--detector: only used with --masks {DETECT}")
+    scores = None
+    if args.masks == DETECT:
+        if args.classes:
+            class_names(args.classes)  # checked before the detector runs
+        masks, ids, sources, class_ids, scores = detect_masks(rgb, depth, K, args.detector, args.classes)
+        if not ids:
+            warnings.warn("the detector found no object" + (f" of --classes {' '.join(args.classes)}"
+                                                           if args.classes else ""), stacklevel=1)
     else:
-        if args.points:
-            raise ValueError(f"--points: only used with --masks {SEGMENT}")
-        masks, ids, sources = read_masks(args.masks, depth.shape)
-    class_ids = parse_classes(args.classes, len(ids), ids)
+        if args.masks == SEGMENT:
+            masks, ids, sources = segment_masks(depth, K, parse_points(args.points))
+        else:
+            masks, ids, sources = read_masks(args.masks, depth.shape)
+        class_ids = parse_classes(args.classes, len(ids), ids)
     prepare_output_dir(out, "--out")
     checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     predictor = Predictor.from_checkpoint(checkpoint, device=args.device, seed=args.seed,
                                           num_threads=args.threads, rotation_search=args.rotation_search,
                                           resamples=args.resamples, refine=args.refine)
-    preds = predictor.predict(rgb, depth, masks, class_ids, K)
+    preds = predictor.predict(rgb, depth, masks, class_ids, K, scores=scores)
     for i, p, s in zip(ids, preds, sources):
         if not p["valid"]:
             warnings.warn(f"instance {i} ({s}): {p['n_pixels']} mask pixels with depth, fewer than "
@@ -386,7 +453,9 @@ def predict(args) -> Path:
             "checkpoint": str(checkpoint), "config": predictor.config.name,
             "rotation_search": args.rotation_search, "resamples": args.resamples, "refine": args.refine,
             "inputs": {"rgb": str(args.rgb), "depth": str(args.depth), "masks": str(args.masks)}}
-    write_files(out, build_outputs(rgb, K, preds, ids, sources, meta), "--out")
+    if args.masks == DETECT:
+        meta["detector"] = str(args.detector or "shipped")
+    write_files(out, build_outputs(rgb, K, preds, ids, sources, meta, masks), "--out")
     for rec in json.loads((out / "poses.json").read_text())["instances"]:
         pose = ("no pose (too few depth points)" if not rec["valid"] else
                 "t = [" + ", ".join(f"{v:+.3f}" for v in rec["t_m"]) + "] m, size = ["
@@ -400,9 +469,12 @@ def main(argv=None) -> int:
     ap.add_argument("--rgb", required=True, help="8-bit colour image")
     ap.add_argument("--depth", required=True, help="uint16 PNG (mm) or float .npy (m)")
     ap.add_argument("--intrinsics", required=True, help="fx,fy,cx,cy or a JSON file")
-    ap.add_argument("--masks", required=True, help=f"instance-id PNG, folder of PNGs, or '{SEGMENT}'")
+    ap.add_argument("--masks", default=DETECT,
+                    help=f"'{DETECT}' (default), instance-id PNG, folder of PNGs, or '{SEGMENT}'")
     ap.add_argument("--points", nargs="+", default=None, help=f"x,y pixels, one per object (--masks {SEGMENT})")
-    ap.add_argument("--classes", nargs="+", required=True, help="one class name or id per instance")
+    ap.add_argument("--classes", nargs="+", default=None,
+                    help=f"one class name or id per instance (mask files, {SEGMENT}); the classes kept ({DETECT})")
+    ap.add_argument("--detector", default=None, help=f"--masks {DETECT}: default the shipped detector")
     ap.add_argument("--checkpoint", default=None, help="default: the shipped checkpoint")
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--device", default="cpu")

@@ -3,6 +3,7 @@
     python scripts/rollout.py --policy gt --episodes 24 --seed 0 --out out/grasp_gt --workers 2
     python scripts/rollout.py --policy ssp --episodes 24 --out out/grasp_ssp            # the shipped checkpoint
     python scripts/rollout.py --policy ssp --masks segment --episodes 24 --out out/grasp_ssp_seg
+    python scripts/rollout.py --policy ssp --masks detect --episodes 24 --out out/grasp_ssp_det  # category only
     python scripts/rollout.py --policy ssp --refine icp --episodes 24 --out out/grasp_ssp_icp
     python scripts/rollout.py --policy ssp --rotation-search --episodes 24 --out out/grasp_ssp_rs
     python scripts/rollout.py --policy ssp --resamples 4 --episodes 24 --out out/grasp_ssp_r4  # 4 draws averaged
@@ -17,8 +18,12 @@
 
 ``--episodes`` episodes per category (episode i of a category uses seed S + i, so every policy sees
 the same scenes; results are identical for any ``--workers``). ``--masks segment`` takes the
-target's mask from the depth image (``grasp_env.segment``) and the observation's ``target_pixel``
-instead of the simulator. Writes ``OUT/summary.json`` (success overall and per category with
+target's mask from the depth image (``ssp_pose.detect``) and the observation's ``target_pixel``
+instead of the simulator; ``--masks detect`` takes only the target's category: the detector
+(``ssp_pose.detect``, the shipped one) finds that category's highest-scoring instance, and each
+episode records how its mask relates to the target's (``detection``: ok, none_detected,
+wrong_instance, wrong_class, background, bad_mask); summary.json's ``detection`` and
+``OUT/failures.md`` count the detection failures. Writes ``OUT/summary.json`` (success overall and per category with
 Wilson 95 % intervals, failure reasons, the failure table category x reason x template, planner
 verdicts, median pose errors, the median episode time, the config), ``OUT/episodes.jsonl``,
 ``OUT/failures.md``, up to ``--failure-images`` pictures a category of failed grasps in
@@ -127,7 +132,8 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
     ap.add_argument("--checkpoint", default=None, help="ssp policy: checkpoint (default: the shipped one)")
     ap.add_argument("--categories", default=",".join(categories.NAMES))
     ap.add_argument("--masks", default="gt", choices=MASK_SOURCES,
-                    help="ssp / heuristic: the simulator's masks or segment (depth only + target pixel)")
+                    help="ssp / heuristic: the simulator's masks, segment (depth only + target pixel) or "
+                         "detect (the detector; the category only)")
     ap.add_argument("--workers", type=_positive_int("--workers"), default=1, help="parallel processes")
     ap.add_argument("--noise-rot", type=_finite("--noise-rot"), default=0.0, help="degrees")
     ap.add_argument("--noise-trans", type=_finite("--noise-trans"), default=0.0, help="cm")
@@ -292,7 +298,9 @@ def main(argv=None) -> dict:
         (out / "failures").mkdir(exist_ok=True)
     summary["failure_images"] = benchmark.write_failure_images(records, out / "failures", cfg.failure_images)
     atomic_write_text(out / "episodes.jsonl", "".join(json.dumps(r) + "\n" for r in records))
-    atomic_write_text(out / "failures.md", benchmark.failure_table_markdown(summary["failure_table"]))
+    atomic_write_text(out / "failures.md", benchmark.failure_table_markdown(summary["failure_table"])
+                      + ("\nBy detection outcome: failures (episodes)\n\n"
+                         + benchmark.detection_table_markdown(summary["detection"]) if "detection" in summary else ""))
     (out / ("success.png" if cfg.sweep else "sweep.png")).unlink(missing_ok=True)  # the other mode's plot
     if cfg.sweep:
         benchmark.plot_sweep(summary["sweep"], out / "sweep.png",
@@ -308,6 +316,8 @@ def main(argv=None) -> dict:
     for c, s in summary["per_category"].items():
         print(f"  {c:7s} {s['success_rate']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}] n={s['episodes']}")
     print(benchmark.failure_table_markdown(summary["failure_table"]), end="")
+    if "detection" in summary:
+        print(benchmark.detection_table_markdown(summary["detection"]), end="")
     return summary
 
 

@@ -505,3 +505,75 @@ def test_vision_policies_with_segment_masks_use_no_simulator_mask():
             HeuristicPolicy(masks="oracle")
     finally:
         e.close()
+
+
+@pytest.mark.parametrize("category", ["mug", "bowl"])
+def test_target_pixel_is_never_a_cavity_floor(category):
+    """Seed 7000 looks into the cavity: the pixel farthest from the mask's border lies on the
+    inside floor, about 1 cm up, which the depth segmenter takes for the table; the target pixel
+    stands at least 2 cm above the table, and the segment under it is the target."""
+    import cv2
+
+    from ssp_pose.detect import mask_at_pixel, segment_tabletop
+
+    e = gym.make(grasp_env.ENV_ID, categories=(category,), depth_noise=False)
+    try:
+        obs, info = e.reset(seed=7000)
+        truth = obs["mask"] == obs["target_id"]
+        pts = backproject(obs["depth_mm"] / 1000.0, obs["K"])  # (H*W, 3) camera frame
+        T = obs["camera_pose"]
+        height = (pts @ T[:3, :3].T + T[:3, 3])[:, 2].reshape(truth.shape) - info["table_top_z_m"]
+        dist = cv2.distanceTransform(np.pad(truth.astype(np.uint8), 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+        v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
+        assert height[v, u] < 0.015  # the trap is in this view
+        tu, tv = obs["target_pixel"]
+        assert truth[tv, tu] and height[tv, tu] >= 0.02 - 1e-3
+        seg = mask_at_pixel(segment_tabletop(obs["depth_mm"] / 1000.0, obs["K"]), (tu, tv))
+        assert (seg & truth).sum() / (seg | truth).sum() > 0.8
+    finally:
+        e.close()
+
+
+def test_detect_masks_policy_takes_the_categorys_best_detection():
+    """masks="detect": the policy gets no pixel and no simulator mask, only the category; it takes
+    the highest-scoring detection of that category, and reports how it relates to the target."""
+    from grasp_env.policies import DETECTION_OUTCOMES
+
+    e = gym.make(grasp_env.ENV_ID, categories=("can",), num_objects=(2, 2), depth_noise=False, **SMALL)
+    try:
+        obs, info = e.reset(seed=4)
+        truth = obs["mask"] == obs["target_id"]
+        other = (obs["mask"] != obs["target_id"]) & (obs["mask"] > 0)
+        seen = {}
+
+        class Detections:
+            def __init__(self, masks, classes, scores):
+                self.out = {"masks": np.stack(masks) if masks else np.zeros((0,) + truth.shape, bool),
+                            "class_ids": np.array(classes, np.int64), "scores": np.array(scores)}
+
+            def detect(self, rgb, depth_mm, K, return_labels=False):
+                labels = np.zeros(truth.shape, np.int32)
+                for k, m in enumerate(self.out["masks"]):
+                    labels[m] = k + 1
+                return (self.out, labels) if return_labels else self.out
+
+        class Spy(_OraclePredictor):
+            def predict(self, rgb, depth_mm, masks, class_ids, K):
+                seen["mask"] = masks[0]
+                return super().predict(rgb, depth_mm, masks, class_ids, K)
+
+        can = obs["target_class_id"]
+        policy = SSPPosePolicy(predictor=Spy(info, obs), masks="detect",
+                               detector=Detections([truth, other], [can, can], [0.9, 0.4]))
+        action, meta = policy.act(obs, info)
+        assert np.array_equal(seen["mask"], truth) and e.action_space.contains(action)
+        assert meta["detection"]["outcome"] == "ok" and meta["detection"]["n_of_class"] == 2
+        policy.detector = Detections([truth, other], [can, can], [0.3, 0.8])
+        _, meta = policy.act(obs, info)
+        assert meta["detection"]["outcome"] == "wrong_instance"
+        policy.detector = Detections([truth], [1 if can != 1 else 2], [0.9])  # another category only
+        action, meta = policy.act(obs, info)
+        assert meta["planner"] == "no_detection" and meta["detection"]["outcome"] == "none_detected"
+        assert e.action_space.contains(action) and set(DETECTION_OUTCOMES) >= {"ok", "none_detected"}
+    finally:
+        e.close()

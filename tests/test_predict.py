@@ -159,7 +159,7 @@ def test_help_shows_a_complete_example():
 
 
 def test_segment_mode_picks_the_segment_under_each_point(default_run, tmp_path):
-    segment = pytest.importorskip("grasp_env.segment", reason="grasp_env.segment (the tabletop "
+    segment = pytest.importorskip("ssp_pose.detect", reason="ssp_pose.detect (the tabletop "
                                   "segmenter) is not in this version")
     K = predict_script.parse_intrinsics(str(FRAME / "intrinsics.json"))
     depth = cv2.imread(str(FRAME / "depth.png"), cv2.IMREAD_UNCHANGED)

@@ -1,10 +1,10 @@
-"""Tabletop segmentation from depth alone (grasp_env.segment): table plane, objects, target pixel."""
+"""Tabletop segmentation from depth alone (ssp_pose.detect): table plane, objects, target pixel."""
 import gymnasium as gym
 import numpy as np
 import pytest
 
 import grasp_env
-from grasp_env.segment import fit_table_plane, mask_at_pixel, segment_tabletop
+from ssp_pose.detect import fit_table_plane, mask_at_pixel, segment_tabletop
 
 K = np.array([[100.0, 0, 39.5], [0, 100.0, 29.5], [0, 0, 1]])
 
