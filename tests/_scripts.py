@@ -27,3 +27,22 @@ def generate_frames(root: Path, split: str, scenes: int, frames: int, seed: int)
                     "--num-scenes", str(scenes), "--frames-per-scene", str(frames), "--seed", str(seed),
                     "--split", split, "--config", str(cfg), "--quiet"], check=True, capture_output=True)
     return root / "data"
+
+
+def write_tiny_detector(path: Path, class_id: int, width: int = 4) -> Path:
+    """A tiny detector checkpoint ({"width", "model"}) whose classifier names every region
+    ``class_id`` (random convolutions, a last layer of biases only)."""
+    import torch
+
+    from ssp_pose.detect import build_classifier
+
+    torch.manual_seed(0)
+    model = build_classifier(width)
+    last = model.head[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+        last.bias[class_id] = 5.0
+        last.bias[-1] = 2.2  # predicted mask IoU ~0.9
+    torch.save({"width": width, "model": model.state_dict()}, path)
+    return path

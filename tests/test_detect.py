@@ -9,29 +9,21 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from scipy import ndimage
 
 from simdata import categories
 from simdata.shapes import generate
-from ssp_pose import detect
-from ssp_pose.detect import Detector, build_classifier, mask_at_pixel, segment_tabletop
+from ssp_pose.detect import Detector, mask_at_pixel, segment_tabletop
 from ssp_pose.detect_eval import mask_ap
-from _scripts import generate_frames, load_script  # noqa: E402
+from _scripts import generate_frames, load_script, write_tiny_detector  # noqa: E402
 
 K = np.array([[200.0, 0, 79.5], [0, 200.0, 59.5], [0, 0, 1]])
 TABLE_M = 0.5  # camera height above the table
 
 
-def _biased_detector(class_id: int, width: int = 4) -> Detector:
-    """A tiny random classifier whose last layer always names ``class_id`` with IoU ~0.9."""
-    torch.manual_seed(0)
-    model = build_classifier(width)
-    last = model.head[-1]
-    with torch.no_grad():
-        last.weight.zero_()
-        last.bias.zero_()
-        last.bias[class_id] = 5.0
-        last.bias[-1] = 2.2
-    return Detector(model)
+def _biased_detector(class_id: int, tmp_path) -> Detector:
+    """A tiny random classifier that names every region ``class_id`` with IoU ~0.9."""
+    return Detector.from_checkpoint(write_tiny_detector(tmp_path / f"det{class_id}.pt", class_id))
 
 
 def _top_view(category: str, params: dict, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -51,7 +43,7 @@ def _top_view(category: str, params: dict, seed: int = 0) -> tuple[np.ndarray, n
     ok = (u >= 0) & (u < 160) & (v >= 0) & (v < 120)
     np.minimum.at(depth, (v[ok], u[ok]), cam[ok, 2])
     obj = np.isfinite(depth)
-    obj = detect.ndimage.binary_fill_holes(obj)  # sample gaps inside the silhouette
+    obj = ndimage.binary_fill_holes(obj)  # sample gaps inside the silhouette
     depth = np.where(np.isfinite(depth), depth, TABLE_M)
     return depth, obj
 
@@ -74,13 +66,13 @@ def test_a_cavity_floor_under_the_table_threshold_belongs_to_the_object(category
     assert len(np.unique(labels)) == 2  # one object, nothing else
 
 
-def test_detector_output_format():
+def test_detector_output_format(tmp_path):
     depth = np.full((120, 160), 1.0)
     depth[30:60, 20:60] = 0.9
     depth[70:100, 90:140] = 0.85
     rgb = np.full((120, 160, 3), 90, np.uint8)
     rgb[30:60, 20:60] = (200, 30, 30)
-    det = _biased_detector(categories.get("can").class_id).detect(rgb, (depth * 1000).astype(np.uint16), K)
+    det = _biased_detector(categories.get("can").class_id, tmp_path).detect(rgb, (depth * 1000).astype(np.uint16), K)
     n = len(det["class_ids"])
     assert n == 2
     assert det["masks"].shape == (n, 120, 160) and det["masks"].dtype == bool
@@ -94,7 +86,7 @@ def test_detector_output_format():
     boxes = {tuple(r) for r in det["rois"].tolist()}
     assert boxes == {(30, 20, 60, 60), (70, 90, 100, 140)}
     # "not one of the six" is left out
-    none = _biased_detector(0).detect(rgb, (depth * 1000).astype(np.uint16), K)
+    none = _biased_detector(0, tmp_path).detect(rgb, (depth * 1000).astype(np.uint16), K)
     assert len(none["class_ids"]) == 0 and none["masks"].shape == (0, 120, 160)
 
 

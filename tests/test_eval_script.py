@@ -19,7 +19,7 @@ from ssp_pose.config import Config
 from ssp_pose.evaluate import evaluate
 from ssp_pose.results_io import load_results
 from ssp_pose.model import SSPPose
-from _scripts import load_script  # noqa: E402
+from _scripts import load_script, write_tiny_detector  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"scene": {"image_width": 320, "image_height": 240, "intrinsics": [288.75, 288.75, 159.5, 119.5],
@@ -155,7 +155,11 @@ def test_external_detections_give_scores_and_boxes(data, checkpoint, tmp_path):
         r = pickle.loads((out / "results" / f"results_test_00000_{frame}.pkl").read_bytes())
         np.testing.assert_allclose(r["pred_scores"], scores[frame], rtol=1e-6)
         np.testing.assert_array_equal(r["pred_bboxes"], label_of(data, frame)["bboxes"] + [-1, -1, 1, 1])
-    assert json.loads((out / "metrics.json").read_text())["label"].startswith("detections")
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["label"].startswith("detections")
+    # the detection metric: the GT masks as detections are perfect
+    assert doc["detection"]["AP50"] == pytest.approx(100) and doc["detection"]["AP75"] == pytest.approx(100)
+    assert json.loads((out / "detection.json").read_text()) == doc["detection"]
     # One file for a one-frame run; for a longer run it is an error that says so.
     one = det / "results_test_00000_0000.pkl"
     assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out",
@@ -273,3 +277,32 @@ def test_ablation_table_gives_mean_and_spread_over_seeds(tmp_path, capsys):
     (tmp_path / "s2" / "metrics.json").write_text(json.dumps({"mean": {"IoU50": 1.0}}))
     assert mod.main([f"D={tmp_path / 's1'},{tmp_path / 's2'}"]) == 2
     assert "lacks the metric" in capsys.readouterr().err
+
+
+def test_detect_masks_write_detection_files_that_the_reader_takes(data, checkpoint, tmp_path):
+    """--masks detect: the detector's masks, classes and scores; its output in SPD's Mask R-CNN
+    format under OUT/mrcnn_results, which --masks DIR reads back to the same results; the mask AP."""
+    detector = write_tiny_detector(tmp_path / "det.pt", class_id=4)  # everything is a can
+    out = tmp_path / "out"
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
+                             "--masks", "detect", "--detector", str(detector), "--overlays", "0"]) == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["masks"] == "detect" and doc["label"].startswith("detected masks")
+    assert set(doc["detection"]) >= {"AP50", "AP75", "AP", "per_class"} and doc["detection"]["n_det"] > 0
+    assert doc["detection"]["per_class"]["bottle"] in ("absent",) or doc["detection"]["per_class"]["bottle"]["AP50"] == 0
+    for frame in FRAMES:
+        det = pickle.loads((out / "mrcnn_results" / f"results_test_00000_{frame}.pkl").read_bytes())
+        k = len(det["class_ids"])
+        assert det["masks"].shape == (240, 320, k) and det["masks"].dtype == bool
+        assert set(det["class_ids"].tolist()) <= {4} and det["scores"].shape == (k,) and det["rois"].shape == (k, 4)
+    again = tmp_path / "again"
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(again),
+                             "--masks", str(out / "mrcnn_results"), "--overlays", "0"]) == 0
+    for frame in FRAMES:
+        a = pickle.loads((out / "results" / f"results_test_00000_{frame}.pkl").read_bytes())
+        b = pickle.loads((again / "results" / f"results_test_00000_{frame}.pkl").read_bytes())
+        for key in ("pred_class_ids", "pred_scores", "pred_bboxes", "pred_RTs"):
+            np.testing.assert_allclose(a[key], b[key], err_msg=key)
+    assert json.loads((again / "metrics.json").read_text())["detection"] == doc["detection"]
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(tmp_path / "x"),
+                             "--detector", str(detector)]) == 2  # --detector without --masks detect

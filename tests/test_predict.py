@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from ssp_pose.results_io import load_results
-from _scripts import load_script  # noqa: E402
+from _scripts import load_script, write_tiny_detector  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 FRAME = ROOT / "tests" / "data" / "rgbd_frame"
@@ -238,3 +238,26 @@ def test_depth_png_in_other_units_is_refused(tmp_path, capsys, make, needle):
     assert run_predict(tmp_path / "out", **{"--depth": depth}) == 2
     err = capsys.readouterr().err
     assert "--depth" in err and needle in err and err.count("\n") == 1, err
+
+
+def test_detect_mode_is_the_default_without_masks(tmp_path):
+    """No --masks, no --classes: the detector names and masks the objects (a tiny detector that
+    calls everything a can); --classes keeps those classes only; the overlay shows the masks."""
+    detector = write_tiny_detector(tmp_path / "det.pt", class_id=4)
+    out = tmp_path / "out"
+    assert run_predict(out, **{"--masks": None, "--classes": None, "--detector": detector}) == 0
+    doc = json.loads((out / "poses.json").read_text())
+    inst = doc["instances"]
+    assert len(inst) >= 2 and doc["inputs"]["masks"] == "detect"
+    assert [r["instance_id"] for r in inst] == list(range(1, len(inst) + 1))
+    assert {r["class"] for r in inst} == {"can"} and all(r["mask"] == "detected" for r in inst)
+    scores = [r["score"] for r in inst if r["valid"]]
+    assert scores and all(0 < s <= 1 for s in scores)
+    overlay = cv2.imread(str(out / "overlay.png"))
+    rgb = cv2.imread(str(FRAME / "color.png"))
+    assert overlay.shape == rgb.shape and np.abs(overlay.astype(int) - rgb).mean() > 1  # tinted masks
+    kept = tmp_path / "kept"
+    with pytest.warns(UserWarning, match="no object"):
+        assert run_predict(kept, **{"--masks": None, "--classes": "bowl", "--detector": detector}) == 0
+    assert json.loads((kept / "poses.json").read_text())["instances"] == []
+    assert run_predict(tmp_path / "bad", **{"--masks": None, "--classes": "spoon", "--detector": detector}) == 2
