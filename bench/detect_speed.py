@@ -62,9 +62,9 @@ def main(argv=None) -> int:
         t0 = time.perf_counter()
         regions = segment_regions(depth.astype(np.float64) / 1000.0, K)
         t1 = time.perf_counter()
-        crops, feats, masks = region_inputs(rgb, depth.astype(np.float64) / 1000.0, regions)
+        crops, feats, masks, parts = region_inputs(rgb, depth.astype(np.float64) / 1000.0, regions)
         t2 = time.perf_counter()
-        out = detections_from_probs(masks, *det.classify(crops, feats), det.min_score)
+        out = detections_from_probs(masks, *det.classify(crops, feats), det.min_score, parts)
         t3 = time.perf_counter()
         if i == 0:
             continue  # warm-up

@@ -204,8 +204,8 @@ def detect_target(obs: dict, detector) -> tuple[np.ndarray, list[np.ndarray], di
         best = mine[int(np.argmax(np.asarray(det["scores"])[mine]))]
         target_mask = det["masks"][best]
         found = {"score": float(det["scores"][best]), "n_of_class": int(len(mine))}
-    target = int(labels[target_mask][0]) if target_mask.any() else -1
-    others = [labels == v for v in np.unique(labels) if v != 0 and v != target]
+    mine_regions = set(np.unique(labels[target_mask]).tolist())  # a detection may join two regions
+    others = [labels == v for v in np.unique(labels) if v != 0 and v not in mine_regions]
     return target_mask, others, found
 
 

@@ -20,12 +20,17 @@ Regions (:func:`segment_tabletop`, scipy only):
    the sensor lost inside it; regions then grow a few pixels into the pixels without depth
    around them (the sensor drops grazing surfaces at silhouettes).
 
-Classes (:class:`Detector`): each region's RGB-D crop (:func:`region_crop`: colour, depth relative
+Candidates (:func:`candidate_masks`): every region and the union of every two neighbouring
+regions (a mug seen into its opening comes apart into rim and inside at their depth jump).
+
+Classes (:class:`Detector`): each candidate's RGB-D crop (:func:`region_crop`: colour, depth relative
 to the region's median, the region's mask, at ``CROP`` x ``CROP`` pixels) and a few metric
 features of its points (:func:`region_features`: extents, height above the table, distance) go
-through :class:`RegionClassifier`; class 0 is "not one of the six" (distractors, fragments). The
-score of a region is its class's softmax probability times the predicted mask IoU (a second
-head, trained on each region's IoU with its object).
+through the classifier (:func:`build_classifier`); class 0 is "not one of the six" (distractors,
+fragments, merged objects). The score of a candidate is its class's softmax probability times the
+predicted mask IoU (a second head, trained on each candidate's IoU with its object); candidates
+are taken greedily by score, none sharing a region with one taken before
+(:func:`detections_from_probs`).
 """
 from __future__ import annotations
 
@@ -42,6 +47,12 @@ from simdata.camera import check_intrinsics
 #: Neighbouring pixels on one surface may differ in depth by this many pixel footprints (z / fx):
 #: a surface seen at up to ~70 degrees from its normal stays one region.
 GRAZING_FACTOR = 3.0
+#: Pixels nearer the table plane than this (metres) are the table's: above the sensor's noise at
+#: a metre, below most objects' bottoms seen from the side (chosen on the val split: 8 mm lost
+#: the lower parts of toppled mugs).
+MIN_HEIGHT_M = 0.005
+#: Regions this close (pixels) are neighbours: their union is a candidate too.
+NEIGHBOUR_PX = 2
 #: Pixels a region grows into the no-depth pixels around it.
 GROW_PX = 3
 #: The shipped detector (``scripts/train_detector.py``; card: checkpoints/DETECTOR_CARD.md).
@@ -106,7 +117,7 @@ class Regions:
 
 
 def segment_regions(depth_m: np.ndarray, K: np.ndarray, plane_threshold_m: float = 0.006,
-                    min_height_m: float = 0.008, max_height_m: float = 0.6, depth_jump_m: float = 0.01,
+                    min_height_m: float = MIN_HEIGHT_M, max_height_m: float = 0.6, depth_jump_m: float = 0.01,
                     min_pixels: int | None = None, ransac_iterations: int = 200, seed: int = 0,
                     grow_px: int = GROW_PX) -> Regions:
     """Segment the objects standing on the table (steps 1-4 of the module docstring).
@@ -298,17 +309,45 @@ def region_features(regions: Regions, mask: np.ndarray) -> np.ndarray:
     return np.array([*ext, top, mid, dist, np.log10(max(1, mask.sum()))], np.float32)
 
 
+def candidate_masks(labels: np.ndarray) -> tuple[np.ndarray, list[tuple[int, ...]]]:
+    """The candidate instance masks of a segmentation: every region, and the union of every two
+    neighbouring regions (within ``NEIGHBOUR_PX``; what the union encloses included): a mug seen
+    into its opening, cut into rim and inside by their depth jump, is one object again.
+
+    Returns:
+        masks (M, H, W) bool and, per candidate, the region labels it is made of.
+    """
+    n = int(labels.max())
+    H, W = labels.shape
+    parts: list[tuple[int, ...]] = [(i,) for i in range(1, n + 1)]
+    masks = [labels == i for i in range(1, n + 1)]
+    r = NEIGHBOUR_PX
+    for i in range(1, n + 1):
+        ys, xs = np.nonzero(masks[i - 1])
+        win = (slice(max(0, ys.min() - r), min(H, ys.max() + r + 1)),
+               slice(max(0, xs.min() - r), min(W, xs.max() + r + 1)))
+        near = ndimage.binary_dilation(masks[i - 1][win], np.ones((2 * r + 1, 2 * r + 1), bool))
+        for j in np.unique(labels[win][near]):
+            if j > i:
+                union = masks[i - 1] | masks[j - 1]
+                ys2, xs2 = np.nonzero(union)
+                w2 = (slice(ys2.min(), ys2.max() + 1), slice(xs2.min(), xs2.max() + 1))
+                union[w2] |= ndimage.binary_fill_holes(union[w2])
+                masks.append(union)
+                parts.append((i, int(j)))
+    return (np.stack(masks) if masks else np.zeros((0, H, W), bool)), parts
+
+
 def region_inputs(rgb: np.ndarray, depth_m: np.ndarray, regions: Regions):
-    """Crops (N, CROP_CHANNELS, CROP, CROP), features (N, NUM_FEATURES) and masks (N, H, W) of
-    every region of ``regions``."""
-    n = int(regions.labels.max())
-    masks = np.stack([regions.labels == i for i in range(1, n + 1)]) if n else \
-        np.zeros((0,) + regions.labels.shape, bool)
+    """Crops (M, CROP_CHANNELS, CROP, CROP), features (M, NUM_FEATURES), masks (M, H, W) and parts
+    (:func:`candidate_masks`) of every candidate of ``regions``."""
+    masks, parts = candidate_masks(regions.labels)
+    n = len(masks)
     crops = np.stack([region_crop(rgb, depth_m, m) for m in masks]) if n else \
         np.zeros((0, CROP_CHANNELS, CROP, CROP), np.float32)
     feats = np.stack([region_features(regions, m) for m in masks]) if n else \
         np.zeros((0, NUM_FEATURES), np.float32)
-    return crops, feats, masks
+    return crops, feats, masks, parts
 
 
 # --------------------------------------------------------------------------------------------
@@ -419,21 +458,31 @@ class Detector:
         if rgb.shape != depth_m.shape + (3,):
             raise ValueError(f"rgb {rgb.shape} and depth {depth_m.shape} differ in size (rgb must be (H, W, 3))")
         regions = segment_regions(depth_m, K)
-        crops, feats, masks = region_inputs(rgb, depth_m, regions)
+        crops, feats, masks, parts = region_inputs(rgb, depth_m, regions)
         probs, iou = self.classify(crops, feats)
-        det = detections_from_probs(masks, probs, iou, self.min_score)
+        det = detections_from_probs(masks, probs, iou, self.min_score, parts)
         return (det, regions.labels) if return_labels else det
 
 
-def detections_from_probs(masks: np.ndarray, probs: np.ndarray, iou: np.ndarray, min_score: float) -> dict:
-    """The detection dict of :meth:`Detector.detect` from region masks (N, H, W), class
-    probabilities (N, 7) and predicted IoUs (N,): each region gets its most likely object class
-    unless "not one of the six" is likelier; score = that class's probability x the IoU."""
+def detections_from_probs(masks: np.ndarray, probs: np.ndarray, iou: np.ndarray, min_score: float,
+                          parts: list[tuple[int, ...]] | None = None) -> dict:
+    """The detection dict of :meth:`Detector.detect` from candidate masks (M, H, W), class
+    probabilities (M, 7), predicted IoUs (M,) and the regions each candidate is made of
+    (``parts``; None: disjoint candidates). A candidate whose likeliest class is an object class
+    scores that class's probability times its IoU; these are taken greedily by score, each only
+    if none of its regions is taken yet, down to ``min_score``. Candidates likeliest "not one of
+    the six" take nothing: a union of two objects leaves its parts free."""
     H, W = masks.shape[1:]
-    cls = np.argmax(probs, 1) if len(probs) else np.zeros(0, np.int64)
-    score = probs[np.arange(len(cls)), cls] * iou if len(cls) else np.zeros(0)
-    keep = np.flatnonzero((cls > 0) & (score >= min_score))
-    keep = keep[np.argsort(-score[keep], kind="stable")]
+    m = len(probs)
+    parts = [(k,) for k in range(m)] if parts is None else parts
+    cls = np.argmax(probs, 1) if m else np.zeros(0, np.int64)
+    score = probs[np.arange(m), cls] * iou if m else np.zeros(0)
+    taken, keep = set(), []
+    for k in np.argsort(-score, kind="stable"):
+        if cls[k] > 0 and score[k] >= min_score and taken.isdisjoint(parts[k]):
+            taken.update(parts[k])
+            keep.append(int(k))
+    keep = np.array(keep, np.int64)
     return {"masks": masks[keep].astype(bool).reshape(len(keep), H, W),
             "class_ids": cls[keep].astype(np.int64), "scores": score[keep].astype(np.float64),
-            "rois": np.stack([region_box(m) for m in masks[keep]]) if len(keep) else np.zeros((0, 4), np.int64)}
+            "rois": np.stack([region_box(mk) for mk in masks[keep]]) if len(keep) else np.zeros((0, 4), np.int64)}

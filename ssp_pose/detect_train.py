@@ -1,8 +1,9 @@
 """Training data and loop of the region classifier (:mod:`ssp_pose.detect`).
 
-A split's frames become region samples (:func:`frame_samples`): the segmenter's regions of the
-frame with their crop, features, class (the class of the object they cover with mask IoU >= 0.5,
-else 0: distractors, fragments, merged objects) and IoU target (their best IoU with any object).
+A split's frames become region samples (:func:`frame_samples`): the detector's candidates
+(:func:`ssp_pose.detect.candidate_masks`) of the frame with their crop, features, class (the class
+of the object they cover with mask IoU >= 0.5, else 0: distractors, fragments, merged objects)
+and IoU target (their best IoU with any object).
 The samples of a split are cached in one ``.npz`` (:func:`load_or_build_cache`), with each
 region's mask and the frame's ground-truth masks as COCO RLEs so that the mask AP of a
 checkpoint on the split needs no segmentation again (:func:`cache_ap`).
@@ -48,7 +49,7 @@ def frame_samples(root: Path, source: str, entry: str, K: np.ndarray) -> dict:
     label = nocs_io.read_label(f"{prefix}_label.pkl")
     meta = {m.instance_id: m.class_id for m in nocs_io.read_meta(f"{prefix}_meta.txt")}
     regions = segment_regions(depth_m, K)
-    crops, feats, masks = region_inputs(rgb, depth_m, regions)
+    crops, feats, masks, parts = region_inputs(rgb, depth_m, regions)
     ids = [i for i in np.unique(inst) if i != 0 and i != 255]
     objs = np.stack([inst == i for i in ids]) if ids else np.zeros((0,) + inst.shape, bool)
     obj_cls = np.array([meta.get(int(i), 0) for i in ids], np.int64)
@@ -58,7 +59,7 @@ def frame_samples(root: Path, source: str, entry: str, K: np.ndarray) -> dict:
     cls = np.where(best_iou >= MATCH_IOU, obj_cls[best] if len(ids) else 0, 0)
     gt_ids = [int(i) for i in label["instance_ids"]]
     return {"crops": crops.astype(np.float16), "feats": feats, "cls": cls.astype(np.int64),
-            "iou": best_iou.astype(np.float32), "rle": [_rle(m) for m in masks],
+            "iou": best_iou.astype(np.float32), "rle": [_rle(m) for m in masks], "parts": parts,
             "gt_rle": [_rle(inst == i) for i in gt_ids], "gt_cls": [int(c) for c in label["class_ids"]]}
 
 
@@ -68,6 +69,21 @@ def _read_rgb(path: Path) -> np.ndarray:
     if img is None:
         raise ValueError(f"{path}: not a readable colour image")
     return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def _regions_code_hash() -> str:
+    """A hash of the code that makes the region samples: a cache built by other code is rebuilt."""
+    import hashlib
+    import inspect
+
+    from ssp_pose import detect
+    funcs = (detect._check_depth, detect.fit_table_plane, detect.segment_regions, detect._fill_enclosed,
+             detect._grow_into, detect.candidate_masks, detect.region_box, detect.region_crop,
+             detect.region_features, detect.region_inputs, frame_samples)
+    consts = [getattr(detect, k) for k in ("GRAZING_FACTOR", "MIN_HEIGHT_M", "NEIGHBOUR_PX", "GROW_PX", "CROP",
+                                           "CROP_MARGIN", "DEPTH_SCALE_M")]
+    src = "".join(inspect.getsource(f) for f in funcs) + repr(consts)
+    return hashlib.sha256(src.encode()).hexdigest()[:16]
 
 
 def _frame_job(args):
@@ -83,7 +99,8 @@ def load_or_build_cache(root: Path, source: str, split: str, cache: Path, worker
     entries = nocs_io.read_list(root / source / f"{split}_list.txt")[:limit]
     if not entries:
         raise ValueError(f"{root / source / f'{split}_list.txt'}: lists no frames")
-    key = json.dumps({"root": str(root.resolve()), "source": source, "entries": entries})
+    key = json.dumps({"root": str(root.resolve()), "source": source, "entries": entries,
+                      "regions": _regions_code_hash()})
     if cache.is_file():
         z = np.load(cache, allow_pickle=False)
         if str(z["key"]) == key:
@@ -107,6 +124,7 @@ def load_or_build_cache(root: Path, source: str, split: str, cache: Path, worker
         "iou": np.concatenate([f["iou"] for f in frames]),
         "frame": np.repeat(np.arange(len(frames)), n),
         "rle": np.array(json.dumps([f["rle"] for f in frames])),
+        "parts": np.array(json.dumps([f["parts"] for f in frames])),
         "gt": np.array(json.dumps([[f["gt_rle"], f["gt_cls"]] for f in frames])),
     }
     atomic_save(cache, lambda f: np.savez(f, **data))
@@ -120,13 +138,13 @@ def cache_ap(data: dict, probs: np.ndarray, iou: np.ndarray, min_score: float) -
     from pycocotools import mask as mask_util
     from ssp_pose.detect_eval import mask_ap
 
-    rles, gts = json.loads(str(data["rle"])), json.loads(str(data["gt"]))
+    rles, gts, parts = (json.loads(str(data[k])) for k in ("rle", "gt", "parts"))
     frames = []
-    for f, (frame_rles, (gt_rles, gt_cls)) in enumerate(zip(rles, gts)):
+    for f, (frame_rles, (gt_rles, gt_cls), frame_parts) in enumerate(zip(rles, gts, parts)):
         sel = np.flatnonzero(data["frame"] == f)
         dec = lambda r: mask_util.decode({"size": r["size"], "counts": r["counts"].encode()}).astype(bool)
         masks = np.stack([dec(r) for r in frame_rles]) if frame_rles else np.zeros((0, 1, 1), bool)
-        det = detections_from_probs(masks, probs[sel], iou[sel], min_score)
+        det = detections_from_probs(masks, probs[sel], iou[sel], min_score, [tuple(p) for p in frame_parts])
         gm = np.stack([dec(r) for r in gt_rles]) if gt_rles else np.zeros((0,) + masks.shape[1:], bool)
         frames.append({"gt_masks": gm, "gt_class_ids": gt_cls, **det})
     return mask_ap(frames)
@@ -136,8 +154,8 @@ def cache_ap(data: dict, probs: np.ndarray, iou: np.ndarray, min_score: float) -
 class DetectorTrainConfig:
     """The classifier's training recipe."""
 
-    width: int = 32
-    epochs: int = 12
+    width: int = 16
+    epochs: int = 8
     batch_size: int = 64
     lr: float = 2e-3
     weight_decay: float = 1e-4

@@ -13,7 +13,7 @@ from scipy import ndimage
 
 from simdata import categories
 from simdata.shapes import generate
-from ssp_pose.detect import Detector, mask_at_pixel, segment_tabletop
+from ssp_pose.detect import MIN_HEIGHT_M, Detector, detections_from_probs, mask_at_pixel, segment_tabletop
 from ssp_pose.detect_eval import mask_ap
 from _scripts import generate_frames, load_script, write_tiny_detector  # noqa: E402
 
@@ -49,15 +49,15 @@ def _top_view(category: str, params: dict, seed: int = 0) -> tuple[np.ndarray, n
 
 
 @pytest.mark.parametrize("category,params", [
-    ("mug", {"base_thickness": 0.006, "height": 0.09, "radius_bottom": 0.04, "radius_top": 0.045}),
-    ("bowl", {"foot_height": 0.003, "wall_thickness": 0.003, "radius": 0.07, "height": 0.05}),
+    ("mug", {"base_thickness": 0.003, "height": 0.09, "radius_bottom": 0.04, "radius_top": 0.045}),
+    ("bowl", {"foot_height": 0.002, "wall_thickness": 0.002, "radius": 0.07, "height": 0.05}),
 ])
 def test_a_cavity_floor_under_the_table_threshold_belongs_to_the_object(category, params):
     depth, obj = _top_view(category, params)
     ys, xs = np.nonzero(obj)
     centre = (int(round(xs.mean())), int(round(ys.mean())))
     floor_height = TABLE_M - depth[centre[1], centre[0]]
-    assert 0 < floor_height < 0.008  # the trap: the inside floor looks like the table by height
+    assert 0 < floor_height < MIN_HEIGHT_M  # the trap: the inside floor looks like the table by height
     labels = segment_tabletop(depth, K)
     assert labels[centre[1], centre[0]] != 0
     mask = mask_at_pixel(labels, centre)  # a user clicking inside the cavity gets the whole object
@@ -88,6 +88,21 @@ def test_detector_output_format(tmp_path):
     # "not one of the six" is left out
     none = _biased_detector(0, tmp_path).detect(rgb, (depth * 1000).astype(np.uint16), K)
     assert len(none["class_ids"]) == 0 and none["masks"].shape == (0, 120, 160)
+
+
+def test_a_union_of_two_regions_replaces_them_when_it_scores_higher():
+    a, b = np.zeros((1, 20, 20), bool), np.zeros((1, 20, 20), bool)
+    a[0, 2:10, 2:10], b[0, 10:18, 2:10] = True, True
+    masks, parts = np.concatenate([a, b, a | b]), [(1,), (2,), (1, 2)]
+    probs = np.zeros((3, 7))
+    probs[:, 6] = [0.6, 0.6, 0.9]  # mug
+    probs[:, 0] = 1 - probs[:, 6]
+    det = detections_from_probs(masks, probs, np.full(3, 0.9), 0.05, parts)
+    assert len(det["scores"]) == 1 and np.array_equal(det["masks"][0], (a | b)[0])
+    assert det["scores"][0] == pytest.approx(0.81) and det["class_ids"].tolist() == [6]
+    probs[2] = [0.95, 0, 0, 0, 0, 0, 0.05]  # the union is no mug (two objects): the two parts are
+    det = detections_from_probs(masks, probs, np.full(3, 0.9), 0.05, parts)
+    assert sorted(det["masks"].sum((1, 2)).tolist()) == [64, 64] and det["class_ids"].tolist() == [6, 6]
 
 
 def _box(y, x, h=10, w=10):
