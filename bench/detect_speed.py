@@ -56,7 +56,7 @@ def main(argv=None) -> int:
             frames.append((np.ascontiguousarray(rgb[:, :, ::-1]), nocs_io.read_depth(f"{p}_depth.png")))
     except ValueError as e:
         return fail(e)
-    total, parts = [], {"segment": [], "crops": [], "classify": []}
+    total, stage_s = [], {"segment": [], "crops": [], "classify": []}
     n_det = 0
     for i, (rgb, depth) in enumerate(frames):
         t0 = time.perf_counter()
@@ -70,12 +70,12 @@ def main(argv=None) -> int:
             continue  # warm-up
         n_det += len(out["class_ids"])
         total.append(t3 - t0)
-        for k, dt in zip(parts, (t1 - t0, t2 - t1, t3 - t2)):
-            parts[k].append(dt)
+        for k, dt in zip(stage_s, (t1 - t0, t2 - t1, t3 - t2)):
+            stage_s[k].append(dt)
     med = statistics.median(total)
     doc = {"frames": len(total), "size": [int(frames[0][0].shape[1]), int(frames[0][0].shape[0])],
            "threads": args.threads, "median_s": med, "mean_s": statistics.fmean(total), "fps": 1.0 / med,
-           "share": {k: sum(v) / sum(total) for k, v in parts.items()},
+           "share": {k: sum(v) / sum(total) for k, v in stage_s.items()},
            "detections_per_frame": n_det / len(total), "target_fps": TARGET_FPS}
     print(f"detector, {doc['size'][0]}x{doc['size'][1]}, batch 1, {args.threads} thread(s), {len(total)} frames: "
           f"median {1000 * med:.0f} ms, mean {1000 * doc['mean_s']:.0f} ms, {doc['fps']:.1f} frames/s "

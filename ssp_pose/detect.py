@@ -71,6 +71,11 @@ def _check_depth(depth_m) -> np.ndarray:
     return np.where(np.isfinite(d) & (d > 0), d, 0.0)
 
 
+def _dot3(p: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """p (..., 3) . n (3,), elementwise (no BLAS threads)."""
+    return p[..., 0] * n[0] + p[..., 1] * n[1] + p[..., 2] * n[2]
+
+
 def fit_table_plane(points: np.ndarray, threshold_m: float = 0.006, iterations: int = 200,
                     seed: int = 0, max_points: int = 20000) -> tuple[np.ndarray, float]:
     """Dominant plane of ``points`` (N, 3) by RANSAC: (n (3,), d) with n . p + d = 0, |n| = 1, n
@@ -80,24 +85,25 @@ def fit_table_plane(points: np.ndarray, threshold_m: float = 0.006, iterations: 
         raise ValueError(f"points must be (N >= 3, 3), got shape {pts.shape}")
     rng = np.random.default_rng(seed)
     sample = pts[rng.choice(len(pts), max_points, replace=False)] if len(pts) > max_points else pts
-    best, best_count = None, -1
-    for _ in range(iterations):
-        a, b, c = sample[rng.choice(len(sample), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        norm = np.linalg.norm(n)
-        if norm < 1e-9:
-            continue
-        n /= norm
-        count = int(np.count_nonzero(np.abs(sample @ n - n @ a) < threshold_m))
-        if count > best_count:
-            best, best_count = (n, -n @ a), count
-    if best is None:
+    tri = np.stack([sample[rng.choice(len(sample), 3, replace=False)] for _ in range(iterations)])
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm >= 1e-9
+    if not ok.any():
         raise ValueError("fit_table_plane: the points are collinear, no plane")
-    n, d = best
-    inliers = pts[np.abs(pts @ n + d) < threshold_m]
-    if len(inliers) >= 3:  # least-squares refinement on the inliers
+    n, a = n[ok] / norm[ok, None], tri[ok, 0]
+    # every hypothesis's inliers at once; the first of the best counts wins
+    # (elementwise, not a BLAS product: on a busy machine BLAS threads cost more than they give)
+    dist = sample[:, :1] * n[:, 0] + sample[:, 1:2] * n[:, 1] + sample[:, 2:] * n[:, 2] - np.sum(n * a, 1)
+    counts = np.count_nonzero(np.abs(dist) < threshold_m, axis=0)
+    k = int(np.argmax(counts))
+    n, d = n[k], -n[k] @ a[k]
+    inliers = pts[np.abs(_dot3(pts, n) + d) < threshold_m]
+    if len(inliers) >= 3:  # least-squares refinement: the normal of least spread of the inliers
         centre = inliers.mean(0)
-        n = np.linalg.svd(inliers - centre, full_matrices=False)[2][2]
+        c = inliers - centre
+        cov = np.array([[np.sum(c[:, i] * c[:, j]) for j in range(3)] for i in range(3)])
+        n = np.linalg.eigh(cov)[1][:, 0]
         d = -n @ centre
     if d < 0:  # the camera (origin) on the positive side
         n, d = -n, -d
@@ -140,7 +146,7 @@ def segment_regions(depth_m: np.ndarray, K: np.ndarray, plane_threshold_m: float
     v, u = np.mgrid[0:H, 0:W]
     pts = np.stack([(u - K[0, 2]) * d / K[0, 0], (v - K[1, 2]) * d / K[1, 1], d], axis=-1)
     n, off = fit_table_plane(pts[valid], plane_threshold_m, ransac_iterations, seed)
-    height = np.where(valid, pts @ n + off, 0.0)  # > 0 toward the camera: above the table
+    height = np.where(valid, _dot3(pts, n) + off, 0.0)  # > 0 toward the camera: above the table
     fg = valid & (height > min_height_m) & (height < max_height_m)
     # 8-connected regions whose neighbours' depths differ by less than the jump: a nearer object in
     # front of a farther one is cut apart, a mug's rim stays joined to its inside through its walls
@@ -283,7 +289,9 @@ def region_crop(rgb: np.ndarray, depth_m: np.ndarray, mask: np.ndarray) -> np.nd
     flags = dict(dsize=(CROP, CROP), borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     col = cv2.warpAffine(np.ascontiguousarray(rgb), M, flags=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR,
                          **flags).astype(np.float32) / 255.0
-    med = float(np.median(depth_m[mask & (depth_m > 0)])) if np.any(mask & (depth_m > 0)) else 0.0
+    win_d, win_m = depth_m[y1:y2, x1:x2], mask[y1:y2, x1:x2]
+    seen = win_d[win_m & (win_d > 0)]
+    med = float(np.median(seen)) if len(seen) else 0.0
     d = cv2.warpAffine(depth_m.astype(np.float32), M, flags=cv2.INTER_NEAREST, **flags)
     ok = d > 0
     rel = np.where(ok, np.clip((d - med) / DEPTH_SCALE_M, -2, 2), 0).astype(np.float32)
@@ -295,8 +303,10 @@ def region_features(regions: Regions, mask: np.ndarray) -> np.ndarray:
     """(NUM_FEATURES,) float32 metric features of a region: its points' extents along their three
     principal axes (5-95 % spread, metres), their highest and median height above the table,
     their median distance to the camera (metres) and log10 of its pixel count."""
-    sel = mask & (regions.points[..., 2] > 0)
-    pts = regions.points[sel]
+    y1, x1, y2, x2 = region_box(mask)
+    win = (slice(y1, y2), slice(x1, x2))
+    sel = mask[win] & (regions.points[win][..., 2] > 0)
+    pts = regions.points[win][sel]
     if len(pts) < 3:
         ext, top, mid, dist = np.zeros(3), 0.0, 0.0, 0.0
     else:
@@ -304,9 +314,9 @@ def region_features(regions: Regions, mask: np.ndarray) -> np.ndarray:
         axes = np.linalg.svd(c[:: max(1, len(c) // 2000)], full_matrices=False)[2]
         proj = c @ axes.T
         ext = np.percentile(proj, 95, 0) - np.percentile(proj, 5, 0)
-        h = regions.height_m[sel]
+        h = regions.height_m[win][sel]
         top, mid, dist = np.percentile(h, 98), np.median(h), np.median(pts[:, 2])
-    return np.array([*ext, top, mid, dist, np.log10(max(1, mask.sum()))], np.float32)
+    return np.array([*ext, top, mid, dist, np.log10(max(1, mask[win].sum()))], np.float32)
 
 
 def candidate_masks(labels: np.ndarray) -> tuple[np.ndarray, list[tuple[int, ...]]]:
@@ -365,8 +375,8 @@ def _torch():
 
 
 def build_classifier(width: int = 32):
-    """:class:`RegionClassifier`: four stride-2 3x3 conv blocks (width, 2w, 4w, 4w channels;
-    BatchNorm, ReLU) on the (B, CROP_CHANNELS, CROP, CROP) crop, global average pooling, the
+    """:class:`RegionClassifier`: the (B, CROP_CHANNELS, CROP, CROP) crop averaged down 2x, four
+    stride-2 3x3 conv blocks (width, 2w, 4w, 4w channels; BatchNorm, ReLU), global average pooling, the
     normalised metric features concatenated, one hidden layer, then ``1 + NUM_CATEGORIES`` class
     logits (0 = not one of the six) and one mask-IoU logit. Returns ``(B, 7)``, ``(B,)``."""
     torch = _torch()
@@ -381,7 +391,8 @@ def build_classifier(width: int = 32):
             for a, b in zip(chans[:-1], chans[1:]):
                 layers += [nn.Conv2d(a, b, 3, 2, 1, bias=False), nn.BatchNorm2d(b), nn.ReLU(inplace=True),
                            nn.Conv2d(b, b, 3, 1, 1, bias=False), nn.BatchNorm2d(b), nn.ReLU(inplace=True)]
-            self.encoder = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(1), nn.Flatten())
+            # the crop is averaged down 2x first: on this CPU the classifier's work is the budget
+            self.encoder = nn.Sequential(nn.AvgPool2d(2), *layers, nn.AdaptiveAvgPool2d(1), nn.Flatten())
             self.register_buffer("feat_mean", torch.tensor(FEATURE_MEAN))
             self.register_buffer("feat_std", torch.tensor(FEATURE_STD))
             self.head = nn.Sequential(nn.Linear(chans[-1] + NUM_FEATURES, 128), nn.ReLU(inplace=True),

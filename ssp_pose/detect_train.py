@@ -155,13 +155,13 @@ class DetectorTrainConfig:
     """The classifier's training recipe."""
 
     width: int = 16
-    epochs: int = 8
+    epochs: int = 6
     batch_size: int = 64
     lr: float = 2e-3
     weight_decay: float = 1e-4
     iou_weight: float = 1.0
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
 
 
 def _augment(crops, feats, g):
