@@ -2,10 +2,10 @@
 """Train the region classifier of the detector (ssp_pose.detect) on generated scenes.
 
     python scripts/train_detector.py --data ROOT --split train --out DIR [--val-data ROOT
-        --val-split val] [--epochs 12] [--seed 0] [--workers 2]
+        --val-split val] [--epochs 30] [--width 16] [--seed 0] [--workers 2]
 
 The split's frames are segmented once and their region samples cached in DIR/regions_{split}.npz
-(reused when the frames are the same); the classifier trains from scratch, writes DIR/last.pt
+(reused when the frames and the code that makes the samples are the same); the classifier trains from scratch, writes DIR/last.pt
 every epoch (a stopped run resumes from it with the same command) and DIR/detector.pt at the end
 (the shipped form: ssp_pose/checkpoints/detector.pt), and DIR/run.json (recipe, losses, time,
 and with --val-data the mask AP of the val split's detections).

@@ -155,7 +155,7 @@ class DetectorTrainConfig:
     """The classifier's training recipe."""
 
     width: int = 16
-    epochs: int = 6
+    epochs: int = 30
     batch_size: int = 64
     lr: float = 2e-3
     weight_decay: float = 1e-4
