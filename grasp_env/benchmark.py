@@ -137,7 +137,8 @@ def make_env(cfg: RolloutConfig, category: str):
     # pybullet's view of failures needs visual meshes (never freed by pybullet): only when asked
     return gym.make(ENV_ID, categories=(category,), num_objects=cfg.num_objects, image_width=cfg.image_width,
                     image_height=cfg.image_height, render_mode="rgb_array" if cfg.failure_images > 0 else None,
-                    depth_noise=cfg.depth_noise, target_in_view=cfg.target_in_view)
+                    depth_noise=cfg.depth_noise, target_in_view=cfg.target_in_view,
+                    task="category" if cfg.masks == "detect" else "instance")
 
 
 def build_policy(cfg: RolloutConfig, policy_kwargs: dict):
@@ -303,8 +304,8 @@ def failure_table_markdown(rows: list[dict]) -> str:
 def detection_table(records: list[dict]) -> dict:
     """``masks="detect"`` episodes by detection outcome (``grasp_env.policies.DETECTION_OUTCOMES``):
     per category, the episodes and the failed ones of each outcome; a failure with an outcome
-    other than "ok" is a detection failure."""
-    from grasp_env.policies import DETECTION_OUTCOMES
+    not in ``DETECTION_OK`` is a detection failure."""
+    from grasp_env.policies import DETECTION_OK, DETECTION_OUTCOMES
 
     rows = {}
     for c in sorted({r["category"] for r in records}):
@@ -312,7 +313,7 @@ def detection_table(records: list[dict]) -> dict:
         rows[c] = {"episodes": {k: sum(r["detection"] == k for r in rs) for k in DETECTION_OUTCOMES},
                    "failures": {k: sum(r["detection"] == k and not r["success"] for r in rs)
                                 for k in DETECTION_OUTCOMES}}
-        rows[c]["detection_failures"] = sum(v for k, v in rows[c]["failures"].items() if k != "ok")
+        rows[c]["detection_failures"] = sum(v for k, v in rows[c]["failures"].items() if k not in DETECTION_OK)
     return rows
 
 

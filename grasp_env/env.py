@@ -35,6 +35,9 @@ from simdata.scene import MAX_INSTANCES, Scene, SceneConfig, SceneObject, sample
 from simdata.utils.checks import check_bool, check_integer, check_number, check_pair
 
 CONTROL_MODES = ("grasp", "grasp_normalised", "ee_delta")
+#: What counts as success: lifting the target ("instance"), or any object of the target's category
+#: ("category": the task names only a category, as ``rollout.py --masks detect`` runs it).
+TASKS = ("instance", "category")
 #: The target pixel stands at least this high above the table top (a segmenter's table threshold
 #: is under 1 cm; a cavity's floor is a few millimetres up).
 TARGET_PIXEL_MIN_HEIGHT_M = 0.02
@@ -176,6 +179,9 @@ class CategoryGraspEnv(gym.Env):
             tries, then 20 aimed at a random candidate; then the default rule's first choice).
             Off by default: a large laptop framed with the others is then often cut off, and its
             pose is estimated from part of it.
+        task: ``"instance"``: success is lifting the target; ``"category"``: lifting any object of
+            the target's category (the task names a category, not an object: the fingers may touch
+            each of them, and the one held is ``info["grasped_id"]``).
         graspable_targets: offer only targets on which :class:`grasp_env.planner.GraspPlanner`
             finds a feasible grasp from the true pose (reachable, fits the hand, no collision);
             a scene without one is resampled (5 tries). Objects that settled where no grasp of
@@ -229,6 +235,7 @@ class CategoryGraspEnv(gym.Env):
         mix: str | None = None,
         depth_noise: bool = True,
         target_in_view: bool = False,
+        task: str = "instance",
     ):
         super().__init__()
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -245,6 +252,9 @@ class CategoryGraspEnv(gym.Env):
             raise ValueError(f"min_target_fraction must be in [0, 1), got {min_target_fraction!r}")
         self.depth_noise = check_bool(depth_noise, "depth_noise")
         self.target_in_view = check_bool(target_in_view, "target_in_view")
+        if task not in TASKS:
+            raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+        self.task = task
         shadows = check_bool(shadows, "shadows")
         graspable_targets = check_bool(graspable_targets, "graspable_targets")
         # the image size is checked (an integer >= 1 each) before anything is computed from it
@@ -389,7 +399,11 @@ class CategoryGraspEnv(gym.Env):
                                       self._bodies[self.target.instance_id], self.execution, self.dt,
                                       float(self._scene.support.top_z_m),
                                       on_frame=self._record_frame if self.render_mode == "rgb_array_list" else None,
-                                      frame_every_s=1.0 / self.metadata["render_fps"])
+                                      frame_every_s=1.0 / self.metadata["render_fps"],
+                                      alternatives=[self._bodies[o.instance_id] for o in self._scene.objects
+                                                    if o.class_id == self.target.class_id
+                                                    and o.instance_id != self.target.instance_id]
+                                      if self.task == "category" else ())
         self._frames = []
         self._record_frame()
         self._last_target_pixel = np.zeros(2, dtype=np.int64)

@@ -47,6 +47,9 @@ class GraspExecutor:
         table_top_z_m: objects whose base falls 0.3 m below it left the table (not a blow-up).
         on_frame: called every ``frame_every_s`` of simulated time during the motions (e.g. to
             record video frames); None: nothing is called.
+        alternatives: body ids that may be grasped instead of the target (a task that names only
+            a category: its other objects): the fingers may touch them, and one held by both
+            fingers once they close becomes the target of the rest of the grasp.
 
     The target's resting height is read when the executor is built (the task builds one per
     episode, after the scene has settled).
@@ -54,7 +57,8 @@ class GraspExecutor:
 
     def __init__(self, client: int, robot: Panda, table: int, bodies: dict[int, int], target_body: int,
                  execution: ExecutionParams, time_step_s: float, table_top_z_m: float,
-                 on_frame: Callable[[], None] | None = None, frame_every_s: float = 0.1):
+                 on_frame: Callable[[], None] | None = None, frame_every_s: float = 0.1,
+                 alternatives=()):
         self.client, self.robot, self.table = int(client), robot, int(table)
         self.bodies, self.target_body = dict(bodies), int(target_body)
         self.execution, self.dt = execution, float(time_step_s)
@@ -62,6 +66,7 @@ class GraspExecutor:
         self.on_frame = on_frame
         self.frame_every_steps = max(1, int(round(frame_every_s / self.dt)))
         self.rest_z_m = self.com_z(self.target_body)
+        self.alternatives = {int(b): self.com_z(int(b)) for b in alternatives}  # body -> resting height
         self.last_collisions: list[str] = []
         self._steps_since_frame = 0
 
@@ -101,7 +106,8 @@ class GraspExecutor:
         if self.robot.touching(self.table, all_links):
             hits.append("table")
         for iid, body in self.bodies.items():
-            links = robot_mod.ARM_LINKS if body == self.target_body else all_links
+            graspable = body == self.target_body or body in self.alternatives
+            links = robot_mod.ARM_LINKS if graspable else all_links
             if self.robot.touching(body, links):
                 hits.append(f"object {iid}")
         self.last_collisions = hits
@@ -163,7 +169,8 @@ class GraspExecutor:
         w; unit), the hand opened to ``opening_m`` before the approach. Returns the outcome:
         ``success``, ``failure_reason`` (None or one of ``FAILURE_REASONS``), ``physics_error``,
         ``collision_with``, ``lift_height_m``, ``max_lift_height_m``, ``finger_contacts``,
-        ``ik_error_m``, ``held_s``, ``attempt``."""
+        ``ik_error_m``, ``held_s``, ``attempt`` and, once the fingers have closed, ``grasped_id``
+        (the instance id of the object grasped: the target's, or an alternative's)."""
         ex = self.execution
         out = {"success": False, "failure_reason": None, "physics_error": False, "collision_with": [],
                "lift_height_m": 0.0, "max_lift_height_m": 0.0, "finger_contacts": (0, 0),
@@ -198,6 +205,15 @@ class GraspExecutor:
         err = self.simulate(int(CLOSE_S / self.dt))
         if err:
             return fail(err)
+        if not self.grasped():  # another object that may be grasped instead, held?
+            for body, rest_z in self.alternatives.items():
+                left, right = self.robot.finger_contacts(body)
+                if left > 0 and right > 0:
+                    self.alternatives[self.target_body] = self.rest_z_m
+                    self.target_body, self.rest_z_m = body, rest_z
+                    del self.alternatives[body]
+                    break
+        out["grasped_id"] = next((iid for iid, b in self.bodies.items() if b == self.target_body), None)
         if not self.grasped():
             return fail("missed")
         # lift straight up in the world, whatever the approach was

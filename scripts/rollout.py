@@ -20,10 +20,11 @@
 the same scenes; results are identical for any ``--workers``). ``--masks segment`` takes the
 target's mask from the depth image (``ssp_pose.detect``) and the observation's ``target_pixel``
 instead of the simulator; ``--masks detect`` takes only the target's category: the detector
-(``ssp_pose.detect``, the shipped one) finds that category's highest-scoring instance, and each
-episode records how its mask relates to the target's (``detection``: ok, none_detected,
-wrong_instance, wrong_class, background, bad_mask); summary.json's ``detection`` and
-``OUT/failures.md`` count the detection failures. Writes ``OUT/summary.json`` (success overall and per category with
+(``ssp_pose.detect``, the shipped one) finds that category's highest-scoring instance, the
+environment's category task counts lifting any object of the category as success, and each
+episode records how the chosen mask relates to the simulator's (``detection``: ok,
+other_instance, none_detected, wrong_class, background, bad_mask); summary.json's ``detection``
+and ``OUT/failures.md`` count the detection failures. Writes ``OUT/summary.json`` (success overall and per category with
 Wilson 95 % intervals, failure reasons, the failure table category x reason x template, planner
 verdicts, median pose errors, the median episode time, the config), ``OUT/episodes.jsonl``,
 ``OUT/failures.md``, up to ``--failure-images`` pictures a category of failed grasps in

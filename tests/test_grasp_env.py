@@ -570,7 +570,7 @@ def test_detect_masks_policy_takes_the_categorys_best_detection():
         assert meta["detection"]["outcome"] == "ok" and meta["detection"]["n_of_class"] == 2
         policy.detector = Detections([truth, other], [can, can], [0.3, 0.8])
         _, meta = policy.act(obs, info)
-        assert meta["detection"]["outcome"] == "wrong_instance"
+        assert meta["detection"]["outcome"] == "other_instance"
         policy.detector = Detections([truth], [1 if can != 1 else 2], [0.9])  # another category only
         action, meta = policy.act(obs, info)
         assert meta["planner"] == "no_detection" and meta["detection"]["outcome"] == "none_detected"
