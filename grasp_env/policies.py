@@ -70,6 +70,118 @@ def detection_outcome(obs: dict, mask: np.ndarray, class_of: dict) -> dict:
     return {"outcome": outcome, "iou": iou, "covers": covers}
 
 
+class _PlannerPolicy:
+    """Shared part: plan on a world-frame (R, t, size) and fall back to the best candidate."""
+
+    def __init__(self, planner: GraspPlanner | None = None):
+        self.planner = planner
+
+    def _plan(self, info, category, R, t, size, obstacles) -> tuple[np.ndarray, dict]:
+        if self.planner is None:
+            self.planner = GraspPlanner.for_env(info)
+        result: PlanResult = self.planner.plan(category, R, t, size, obstacles)
+        meta = {"planner": result.reason, "num_candidates": result.num_candidates,
+                "num_checked": len(result.evaluated), "pose_R": np.asarray(R), "pose_t": np.asarray(t),
+                "pose_size": np.asarray(size)}
+        grasp = result.grasp
+        if grasp is None:
+            cands = self.planner.candidates(category, R, t, size)
+            fitting = [g for g in cands if g.width_m <= MAX_OPENING_M] or cands
+            grasp = fitting[0]
+        meta.update(template=grasp.template, part=grasp.part)
+        action = grasp.action()
+        action[:3] = np.clip(action[:3], WORKSPACE_LOW, WORKSPACE_HIGH)  # keep inside the action space
+        return action, meta
+
+    def reset(self, seed: int) -> None:
+        """Start an episode: policies with randomness re-seed it from ``seed``, so an episode's
+        outcome depends on its seed alone (not on the episodes before it)."""
+
+    def close(self):
+        if self.planner is not None:
+            self.planner.close()
+
+
+def gt_target_and_obstacles(info: dict):
+    """Ground-truth boxes from an environment ``info``: the target's (R (3, 3), t (3,), size (3,)),
+    world frame, metres, and the list of the other objects' boxes."""
+    target, obstacles = None, []
+    for o in info["objects"]:
+        T = np.asarray(o["pose_world"])
+        box = (T[:3, :3], T[:3, 3], np.asarray(o["size_m"]))
+        if o["instance_id"] == info["target_id"]:
+            target = box
+        else:
+            obstacles.append(box)
+    return target, obstacles
+
+
+class GroundTruthPolicy(_PlannerPolicy):
+    """Plans on the simulator's ground-truth pose and size of the target."""
+
+    def act(self, obs: dict, info: dict):
+        (R, t, size), obstacles = gt_target_and_obstacles(info)
+        return self._plan(info, info["target_category"], R, t, size, obstacles)
+
+
+#: Axes a rotation error can be drawn about: a uniformly random one, or one of the object's own.
+NOISE_AXES = ("random", "x", "y", "z")
+
+
+def perturb_pose(R, t, size, rot_deg: float, trans_m: float, size_frac: float, rng: np.random.Generator,
+                 axis: str = "random"):
+    """GT pose with controlled errors: rotation by exactly ``rot_deg`` about a uniformly random
+    axis (``axis="random"``) or about the object's own x, y or z axis (random sign), translation by
+    exactly ``trans_m`` in a uniformly random direction, size scaled by 1 + f or 1 - f (random sign,
+    one factor for all three axes)."""
+    for name, v in (("rot_deg", rot_deg), ("trans_m", trans_m), ("size_frac", size_frac)):
+        if not np.isfinite(v) or v < 0:
+            raise ValueError(f"{name} must be a non-negative number, got {v!r}")
+    if size_frac >= 1:
+        raise ValueError(f"size_frac must be < 1, got {size_frac!r}")
+    if axis not in NOISE_AXES:
+        raise ValueError(f"axis must be one of {NOISE_AXES}, got {axis!r}")
+    if axis == "random":
+        axis_w = rng.normal(size=3)
+        axis_w /= np.linalg.norm(axis_w)
+    else:
+        axis_w = np.asarray(R, dtype=np.float64)[:, "xyz".index(axis)] * (1.0 if rng.uniform() < 0.5 else -1.0)
+    dR = Rotation.from_rotvec(np.deg2rad(rot_deg) * axis_w).as_matrix()
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    scale = 1.0 + size_frac * (1.0 if rng.uniform() < 0.5 else -1.0)
+    return dR @ np.asarray(R), np.asarray(t) + trans_m * d, np.asarray(size) * scale
+
+
+class NoisyPolicy(_PlannerPolicy):
+    """Ground truth with controlled errors (see :func:`perturb_pose`).
+
+    Args:
+        rot_deg: rotation error (degrees); trans_cm: translation error (cm); size_frac: size error.
+        seed: seed of the error directions (reproducible); :meth:`reset` re-seeds from (seed,
+            episode seed), so an episode's errors depend on that episode alone.
+        axis: ``"random"`` or the object axis the rotation error is about (:func:`perturb_pose`).
+    """
+
+    def __init__(self, rot_deg: float = 0.0, trans_cm: float = 0.0, size_frac: float = 0.0, seed: int = 0,
+                 planner: GraspPlanner | None = None, axis: str = "random"):
+        super().__init__(planner)
+        self.rot_deg, self.trans_m, self.size_frac = float(rot_deg), float(trans_cm) / 100.0, float(size_frac)
+        self.axis = axis
+        perturb_pose(np.eye(3), np.zeros(3), np.ones(3), self.rot_deg, self.trans_m, self.size_frac,
+                     np.random.default_rng(0), axis)  # validates the arguments
+        self.seed = int(seed)
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, seed: int) -> None:
+        self.rng = np.random.default_rng([self.seed, int(seed)])
+
+    def act(self, obs: dict, info: dict):
+        (R, t, size), obstacles = gt_target_and_obstacles(info)
+        R, t, size = perturb_pose(R, t, size, self.rot_deg, self.trans_m, self.size_frac, self.rng, self.axis)
+        return self._plan(info, info["target_category"], R, t, size, obstacles)
+
+
 def observed_points_world(obs: dict, mask) -> np.ndarray:
     """(N, 3) world points of ``mask`` ((H, W) bool, or an instance id of ``obs["mask"]``) from the
     observation's depth."""
