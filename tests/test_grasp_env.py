@@ -577,3 +577,23 @@ def test_detect_masks_policy_takes_the_categorys_best_detection():
         assert e.action_space.contains(action) and set(DETECTION_OUTCOMES) >= {"ok", "none_detected"}
     finally:
         e.close()
+
+
+def test_category_task_accepts_any_object_of_the_category():
+    """task="category": a grasp of another can than the target lifts a can, which succeeds; the
+    same grasp in the instance task touches a non-target object and fails."""
+    results = {}
+    for task in ("instance", "category"):
+        e = gym.make(grasp_env.ENV_ID, categories=("can",), num_objects=(2, 2), task=task, **SMALL)
+        try:
+            obs, info = e.reset(seed=3)
+            other = next(o["instance_id"] for o in info["objects"] if o["instance_id"] != info["target_id"])
+            action, _ = GroundTruthPolicy().act(obs, dict(info, target_id=other))  # plan on the other can
+            _, _, _, _, out = e.step(action)
+            results[task] = (out["success"], out.get("grasped_id"))
+        finally:
+            e.close()
+    assert results["category"] == (True, other)
+    assert results["instance"][0] is False
+    with pytest.raises(ValueError, match="task"):
+        gym.make(grasp_env.ENV_ID, task="any")
