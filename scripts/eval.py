@@ -119,15 +119,6 @@ def frame_masks(mode: str, masks_arg: Path | None, entry: str, n_frames: int, ma
     return det["masks"], det["class_ids"], det["scores"], det["rois"]
 
 
-def detection_record(det: dict) -> dict:
-    """A :meth:`ssp_pose.detect.Detector.detect` result in the detection file format the
-    ``--masks FILE/DIR`` reader takes: masks (H, W, K) bool, class_ids, scores, rois."""
-    return {"masks": np.ascontiguousarray(np.moveaxis(det["masks"], 0, -1)),
-            "class_ids": np.asarray(det["class_ids"], np.int64),
-            "scores": np.asarray(det["scores"], np.float64),
-            "rois": np.asarray(det["rois"], np.int64).reshape(-1, 4)}
-
-
 def read_color(path: Path) -> np.ndarray:
     if not path.is_file():
         raise ValueError(f"{path}: file not found")
@@ -237,6 +228,7 @@ def run_checkpoint(args) -> dict:
     detector = None
     if mode == DETECT:
         from ssp_pose.detect import Detector
+        from ssp_pose.results_io import detections_to_file
         detector = Detector.from_checkpoint(args.detector, num_threads=args.threads)
     predictor = Predictor.from_checkpoint(args.checkpoint, device=args.device, seed=args.seed,
                                           trusted=args.trusted_checkpoint, num_threads=args.threads,
@@ -266,7 +258,7 @@ def run_checkpoint(args) -> dict:
             start = time.perf_counter()
             det = detector.detect(rgb, depth, K)
             t_detect += time.perf_counter() - start
-            files[f"mrcnn_results/{result_name(entry)}"] = nocs_io.dumps_pickle(detection_record(det))
+            files[f"mrcnn_results/{result_name(entry)}"] = nocs_io.dumps_pickle(detections_to_file(det))
             masks, ids, scores, rois = det["masks"], det["class_ids"], det["scores"], det["rois"]
         else:
             masks, ids, scores, rois = frame_masks(mode, masks_arg, entry, len(entries), mask_img,

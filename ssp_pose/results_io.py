@@ -185,3 +185,13 @@ def read_detections(path: Path, shape: tuple[int, int]) -> dict:
         raise ValueError(f"{path}: class ids {bad} are not object classes 1..{categories.NUM_CATEGORIES}")
     return {"masks": np.ascontiguousarray(np.moveaxis(masks, -1, 0)), "class_ids": ids.astype(np.int64),
             "scores": scores, "rois": rois}
+
+
+def detections_to_file(det: dict) -> dict:
+    """Detections as :class:`ssp_pose.detect.Detector` returns them (masks (K, H, W)) in the
+    Mask R-CNN pickle layout that :func:`read_detections` reads: masks (H, W, K) bool, class_ids
+    (K,) int64, scores (K,) float64, rois (K, 4) int64 [y1, x1, y2, x2]."""
+    return {"masks": np.ascontiguousarray(np.moveaxis(np.asarray(det["masks"], bool), 0, -1)),
+            "class_ids": np.asarray(det["class_ids"], np.int64),
+            "scores": np.asarray(det["scores"], np.float64),
+            "rois": np.asarray(det["rois"], np.int64).reshape(-1, 4)}
