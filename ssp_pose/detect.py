@@ -4,7 +4,7 @@ small CNN that names each region's category (or "not one of the six") and scores
 Frames and units: ``depth_m`` (H, W) metres, 0 = no measurement; ``K`` the (3, 3) pinhole
 intrinsics (OpenCV camera frame: x right, y down, z forward); pixels (u, v) = (column, row).
 
-Regions (:func:`segment_tabletop`, scipy only):
+Regions (:func:`segment_regions`, scipy only):
 
 1. back-project every valid pixel; fit the dominant plane by RANSAC (3-point hypotheses, inliers
    within ``plane_threshold_m``), refined by least squares on its inliers, its normal turned
