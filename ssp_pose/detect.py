@@ -348,6 +348,17 @@ def candidate_masks(labels: np.ndarray) -> tuple[np.ndarray, list[tuple[int, ...
     return (np.stack(masks) if masks else np.zeros((0, H, W), bool)), parts
 
 
+def candidates_code() -> str:
+    """The source of everything that makes a frame's candidates and their inputs, and its
+    constants: what a cache of region samples must have been built with."""
+    import inspect
+
+    funcs = (_check_depth, _dot3, fit_table_plane, segment_regions, _fill_enclosed, _grow_into, candidate_masks,
+             region_box, region_crop, region_features, region_inputs)
+    consts = (GRAZING_FACTOR, MIN_HEIGHT_M, NEIGHBOUR_PX, GROW_PX, CROP, CROP_MARGIN, DEPTH_SCALE_M)
+    return "".join(inspect.getsource(f) for f in funcs) + repr(consts)
+
+
 def region_inputs(rgb: np.ndarray, depth_m: np.ndarray, regions: Regions):
     """Crops (M, CROP_CHANNELS, CROP, CROP), features (M, NUM_FEATURES), masks (M, H, W) and parts
     (:func:`candidate_masks`) of every candidate of ``regions``."""

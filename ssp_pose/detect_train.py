@@ -76,14 +76,8 @@ def _regions_code_hash() -> str:
     import hashlib
     import inspect
 
-    from ssp_pose import detect
-    funcs = (detect._check_depth, detect.fit_table_plane, detect.segment_regions, detect._fill_enclosed,
-             detect._grow_into, detect.candidate_masks, detect.region_box, detect.region_crop,
-             detect.region_features, detect.region_inputs, frame_samples)
-    consts = [getattr(detect, k) for k in ("GRAZING_FACTOR", "MIN_HEIGHT_M", "NEIGHBOUR_PX", "GROW_PX", "CROP",
-                                           "CROP_MARGIN", "DEPTH_SCALE_M")]
-    src = "".join(inspect.getsource(f) for f in funcs) + repr(consts)
-    return hashlib.sha256(src.encode()).hexdigest()[:16]
+    from ssp_pose.detect import candidates_code
+    return hashlib.sha256((candidates_code() + inspect.getsource(frame_samples)).encode()).hexdigest()[:16]
 
 
 def _frame_job(args):
