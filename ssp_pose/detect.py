@@ -42,6 +42,7 @@ from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 from simdata.camera import check_intrinsics
+from ssp_pose.refine import fit_table_plane
 
 
 #: Neighbouring pixels on one surface may differ in depth by this many pixel footprints (z / fx):
@@ -74,40 +75,6 @@ def _check_depth(depth_m) -> np.ndarray:
 def _dot3(p: np.ndarray, n: np.ndarray) -> np.ndarray:
     """p (..., 3) . n (3,), elementwise (no BLAS threads)."""
     return p[..., 0] * n[0] + p[..., 1] * n[1] + p[..., 2] * n[2]
-
-
-def fit_table_plane(points: np.ndarray, threshold_m: float = 0.006, iterations: int = 200,
-                    seed: int = 0, max_points: int = 20000) -> tuple[np.ndarray, float]:
-    """Dominant plane of ``points`` (N, 3) by RANSAC: (n (3,), d) with n . p + d = 0, |n| = 1, n
-    toward the origin (the camera). Deterministic for a seed."""
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 3:
-        raise ValueError(f"points must be (N >= 3, 3), got shape {pts.shape}")
-    rng = np.random.default_rng(seed)
-    sample = pts[rng.choice(len(pts), max_points, replace=False)] if len(pts) > max_points else pts
-    tri = np.stack([sample[rng.choice(len(sample), 3, replace=False)] for _ in range(iterations)])
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    norm = np.linalg.norm(n, axis=1)
-    ok = norm >= 1e-9
-    if not ok.any():
-        raise ValueError("fit_table_plane: the points are collinear, no plane")
-    n, a = n[ok] / norm[ok, None], tri[ok, 0]
-    # every hypothesis's inliers at once; the first of the best counts wins
-    # (elementwise, not a BLAS product: on a busy machine BLAS threads cost more than they give)
-    dist = sample[:, :1] * n[:, 0] + sample[:, 1:2] * n[:, 1] + sample[:, 2:] * n[:, 2] - np.sum(n * a, 1)
-    counts = np.count_nonzero(np.abs(dist) < threshold_m, axis=0)
-    k = int(np.argmax(counts))
-    n, d = n[k], -n[k] @ a[k]
-    inliers = pts[np.abs(_dot3(pts, n) + d) < threshold_m]
-    if len(inliers) >= 3:  # least-squares refinement: the normal of least spread of the inliers
-        centre = inliers.mean(0)
-        c = inliers - centre
-        cov = np.array([[np.sum(c[:, i] * c[:, j]) for j in range(3)] for i in range(3)])
-        n = np.linalg.eigh(cov)[1][:, 0]
-        d = -n @ centre
-    if d < 0:  # the camera (origin) on the positive side
-        n, d = -n, -d
-    return n, float(d)
 
 
 @dataclass
