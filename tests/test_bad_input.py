@@ -193,7 +193,7 @@ def test_predict_checkpoint_that_would_run_code_is_refused(tmp_path, capfd):
 
 
 def test_predict_point_outside_the_image(tmp_path, capfd):
-    pytest.importorskip("ssp_pose.detect", reason="grasp_env.segment is not in this version")
+    pytest.importorskip("ssp_pose.detect", reason="ssp_pose.detect is not in this version")
     expect_cli_error(capfd, predict_script.main,
                      _predict_argv(tmp_path / "out", **{"--masks": "segment", "--points": ["500,10"], "--classes": "can"}),
                      "--points 500,10", "outside the 160x120 image", out=tmp_path / "out")
