@@ -445,7 +445,7 @@ def _pybullet_census(client: int) -> tuple[int, int]:
 
 def soak(env, policy, episodes: int, seed: int = 0, warmup: int = 5, log=None) -> dict:
     """Run ``episodes`` episodes (reset + act + step) in one environment and report memory and
-    pybullet resources: RSS after ``warmup`` episodes and at the end (MB); per pybullet client
+    pybullet resources (an environment with a ``render_mode`` renders each episode's end): RSS after ``warmup`` episodes and at the end (MB); per pybullet client
     (the environment's, its target check's, the policy's planner) the most bodies and the highest
     collision-shape id seen after any episode, and for the environment the bodies it should hold
     (table, robot, objects) against those it holds."""
@@ -465,6 +465,8 @@ def soak(env, policy, episodes: int, seed: int = 0, warmup: int = 5, log=None) -
     category = unwrapped.scene_config.categories[0]
     for i in range(episodes):
         run_episode(env, policy, category, seed + i)
+        if env.render_mode is not None:  # the view a watching user gets (pybullet's renderer)
+            env.render()
         for k, c in clients().items():
             census = _pybullet_census(c)
             most[k] = (max(most[k][0], census[0]), max(most[k][1], census[1]))

@@ -25,6 +25,7 @@ Public API::
     mass_properties(shape, density=None) -> (mass kg, com (3,), inertia (3, 3))
     write_piece_files(shape, folder, prefix) -> [OBJ path per convex piece]
     shape_piece_files(shape) -> the same, written once per shape and process (cached)
+    visual_mesh_args(shape) -> createVisualShape mesh kwargs, built once per distinct mesh
     convex_body_args(client, piece_files, scale) -> createMultiBody kwargs
     sample_hemisphere_pose(rng, centre, distance_m, elevation_deg, ...) -> (4, 4) camera pose
     MAX_COMPOUND_CHILDREN, DENSITY_KG_M3, MASS_RANGE_KG
@@ -42,6 +43,7 @@ centre of mass and inertia of the convex pieces (closed by construction).
 from __future__ import annotations
 
 import atexit
+import hashlib
 import itertools
 import os
 import shutil
@@ -77,6 +79,9 @@ MASS_RANGE_KG = (0.02, 3.0)
 _PIECE_FILES: "weakref.WeakKeyDictionary[ShapeInstance, list[str]]" = weakref.WeakKeyDictionary()
 _PIECE_DIR: list[str] = []
 _PIECE_COUNTER = itertools.count()
+# Visual-mesh arguments per mesh hash, and each shape's hash (visual_mesh_args).
+_VISUAL_ARGS: dict[str, dict[str, Any]] = {}
+_VISUAL_KEYS: "weakref.WeakKeyDictionary[ShapeInstance, str]" = weakref.WeakKeyDictionary()
 
 
 def _piece_dir() -> str:
@@ -103,6 +108,32 @@ def shape_piece_files(shape: ShapeInstance) -> list[str]:
         _PIECE_FILES[shape] = names
         weakref.finalize(shape, _remove_files, list(names))
     return names
+
+
+def visual_mesh_args(shape: ShapeInstance) -> dict[str, Any]:
+    """``p.createVisualShape`` mesh arguments of ``shape``'s render mesh (``vertices``,
+    ``indices``, ``rgbaColor``: its median face colour), built once per distinct mesh and process.
+
+    pybullet keeps a reference to the vertex and index lists it is given and never releases it
+    (the leak of bullet3 issues #2086 / #2898 / #3319): fresh lists per body grow the process by
+    about 0.6 MB a can-sized mesh, resets included. The same list objects handed in again cost
+    nothing, so one set is kept per mesh, keyed by a hash of its vertices, faces and colours (a
+    shape rebuilt from its id reuses the lists of the first build).
+    """
+    key = _VISUAL_KEYS.get(shape)
+    if key is None:
+        mesh = shape.mesh
+        colors = np.asarray(mesh.visual.face_colors, dtype=np.float64)[:, :4] / 255.0
+        rgba = np.median(colors, axis=0)
+        h = hashlib.blake2b(digest_size=16)
+        for a in (np.ascontiguousarray(mesh.vertices, dtype=np.float64), np.ascontiguousarray(mesh.faces, dtype=np.int64), rgba):
+            h.update(a.tobytes())
+        key = h.hexdigest()
+        _VISUAL_KEYS[shape] = key
+        if key not in _VISUAL_ARGS:
+            _VISUAL_ARGS[key] = {"vertices": mesh.vertices.tolist(), "indices": mesh.faces.reshape(-1).tolist(),
+                                 "rgbaColor": rgba.tolist()}
+    return _VISUAL_ARGS[key]
 
 
 def mass_properties(shape: ShapeInstance, density: float | None = None):
@@ -239,11 +270,16 @@ class PhysicsWorld:
         self.shapes: dict[int, ShapeInstance] = {}
         self._link_to_com: dict[int, np.ndarray] = {}  # body -> (4, 4) T_link_com
         self.tables: list[int] = []
+        # (mesh hash, scale) -> visual shape id of this client; resetSimulation frees the shapes
+        # and restarts their ids, so the map lives until the next reset.
+        self._visual_shapes: dict[tuple[str, float], int] = {}
 
     def reset(self) -> None:
         """Remove every body (``p.resetSimulation``) and re-apply gravity and engine settings.
 
-        Piece files stay cached (:func:`shape_piece_files`), so re-adding a shape writes nothing.
+        Piece files stay cached (:func:`shape_piece_files`), so re-adding a shape writes nothing;
+        so do the visual meshes' arguments (:func:`visual_mesh_args`); the visual shape ids of
+        this client are dropped with the shapes pybullet frees.
         """
         self.p.resetSimulation(physicsClientId=self.client)
         self._apply_settings()
@@ -349,11 +385,7 @@ class PhysicsWorld:
         q_inertial = Rotation.from_matrix(evecs).as_quat()
         extra = {}
         if visual:
-            colors = np.asarray(shape.mesh.visual.face_colors, dtype=np.float64)[:, :4] / 255.0
-            extra["baseVisualShapeIndex"] = p.createVisualShape(
-                p.GEOM_MESH, vertices=shape.mesh.vertices.tolist(), indices=shape.mesh.faces.reshape(-1).tolist(),
-                meshScale=[s, s, s], rgbaColor=np.median(colors, axis=0).tolist(), physicsClientId=c,
-            )
+            extra["baseVisualShapeIndex"] = self._visual_shape(shape)
         body = p.createMultiBody(
             baseMass=body_mass,
             **convex_body_args(c, names, s),
@@ -381,6 +413,17 @@ class PhysicsWorld:
         self.shapes[body] = shape
         self._link_to_com[body] = T_link_com
         return body
+
+    def _visual_shape(self, shape: ShapeInstance) -> int:
+        """The visual shape of ``shape``'s render mesh in this client, made once per mesh and
+        scale until the next :meth:`reset` and shared by every body of it."""
+        args = visual_mesh_args(shape)
+        key = (_VISUAL_KEYS[shape], float(shape.scale_m))
+        if key not in self._visual_shapes:
+            s = key[1]
+            self._visual_shapes[key] = self.p.createVisualShape(
+                self.p.GEOM_MESH, **args, meshScale=[s, s, s], physicsClientId=self.client)
+        return self._visual_shapes[key]
 
     def remove(self, body: int) -> None:
         self.p.removeBody(body, physicsClientId=self.client)
