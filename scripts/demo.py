@@ -315,6 +315,14 @@ def main(argv=None) -> None:
         ap.error(f"--out {out}: exists and is not a folder")
     if args.checkpoint is not None and not Path(args.checkpoint).is_file():
         ap.error(f"--checkpoint {args.checkpoint}: no such file")
+    from ssp_pose.infer import SHIPPED_CHECKPOINT, load_model
+
+    checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
+    if checkpoint.exists():
+        try:  # read (weights_only=True) and fitted to its config before minutes of work
+            load_model(checkpoint)
+        except ValueError as e:
+            ap.error(f"--checkpoint {e}")
     out.mkdir(parents=True, exist_ok=True)
     start = time.time()
     manifest = contact_sheet(out, args.per_category, args.seed)
@@ -326,9 +334,6 @@ def main(argv=None) -> None:
     print(f"[scenes] {result['frames']} frames of {args.scenes} test scenes -> {data} "
           f"({result['fps']:.2f} frames/s); preview {out / 'scenes_preview.png'}", flush=True)
 
-    from ssp_pose.infer import SHIPPED_CHECKPOINT
-
-    checkpoint = Path(args.checkpoint) if args.checkpoint else SHIPPED_CHECKPOINT
     metrics = None
     policies = ["gt", "heuristic"]
     if checkpoint.exists():

@@ -4,13 +4,16 @@ A resume checkpoint (``RUN_DIR/last.pt``) is ``{"version", "config", "data_optio
 "optimizer", "step", "epoch", "batch_in_epoch", "total_steps", "world_size", "rng"}``; a final one
 (``final.pt``, read by :class:`ssp_pose.infer.Predictor`) is ``{"config", "model", "step",
 "total_steps"}``. Both are written atomically (:func:`atomic_torch_save`). Checkpoints written
-by this project's trainer are loaded with ``weights_only=False`` (they hold RNG states); weights
-from elsewhere (``--init``) with ``weights_only=True``, so such a file cannot run code.
+hold only tensors, numbers, strings and plain containers (the RNG states too: :func:`rng_state`),
+and every loader reads them with ``torch.load(weights_only=True)`` - the resume of a run folder
+(``--resume``) as much as weights from elsewhere (``--init``) - so no checkpoint can run code.
 """
 from __future__ import annotations
 
 import os
+import pickle
 import random
+import re
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +60,16 @@ def set_rng_state(state: dict[str, Any]) -> None:
     random.setstate(state["python"])
 
 
+def weights_only_reason(e: BaseException) -> str:
+    """torch.load's reason on one line: for weights-only refusals, the unpickler's own words
+    (which global or opcode it refused), not the paragraphs of advice around them."""
+    paras = [p for p in re.split(r"\n\s*\n", str(e)) if p.strip()]
+    reason = [p for p in paras if not p.lstrip().startswith(("Weights only load failed", "Check the documentation"))]
+    text = " ".join(reason or paras)
+    text = " ".join(text.split("WeightsUnpickler error:", 1)[-1].split())
+    return text if len(text) <= 300 else text[:297] + "..."
+
+
 def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
     """``"key: old -> new"`` for every (nested) key whose value differs between ``b`` and ``a``."""
     out = []
@@ -70,11 +83,15 @@ def config_diff(a: dict, b: dict, prefix: str = "") -> list[str]:
 
 
 def load_resume(path: Path, device) -> dict:
-    """This trainer's own ``last.pt``. Read without ``weights_only``: the files of earlier code
-    hold numpy's RNG state as an array (:func:`rng_state` now writes plain types); an unreadable
-    file raises ValueError naming it."""
+    """This trainer's own ``last.pt``, read with ``torch.load(weights_only=True)``: a run folder may
+    come from someone else, and a file that names any other global (code it would run) is refused
+    before anything is called. An unreadable or refused file raises ValueError naming it."""
     try:
-        ckpt = torch.load(path, map_location=device, weights_only=False)
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError as e:  # a global the weights-only unpickler refuses
+        raise ValueError(f"--resume {path}: not loadable with torch.load(weights_only=True): it holds objects other "
+                         f"than tensors and plain containers ({weights_only_reason(e)}); a last.pt of this "
+                         "trainer holds none: remove it to start the run again") from None
     except Exception as e:  # noqa: BLE001 - truncated, corrupt, not a torch file
         raise ValueError(f"--resume {path}: not a readable checkpoint ({type(e).__name__}: {first_line(e)}); "
                          "remove it to start the run again, or restore it") from None
@@ -95,7 +112,7 @@ def init_weights(path, cfg: Config, model: torch.nn.Module, device) -> dict:
         ckpt = torch.load(path, map_location=device, weights_only=True)
     except Exception as e:  # noqa: BLE001 - any unreadable or unsafe file
         raise ValueError(f"--init {path}: not a readable checkpoint or not weights only "
-                         f"({type(e).__name__}: {first_line(e)})") from None
+                         f"({type(e).__name__}: {weights_only_reason(e)})") from None
     if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
         raise ValueError(f"--init {path}: not an ssp_pose checkpoint (no 'model' and 'config')")
     mine = {k: v for k, v in cfg.to_dict()["model"].items() if k not in _FREE_MODEL_KEYS}

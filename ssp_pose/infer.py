@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import os
 import pickle
-import re
 import warnings
 from pathlib import Path
 
@@ -56,6 +55,8 @@ import torch
 from simdata import categories
 from simdata.camera import backproject_pixels, check_intrinsics, observed_pixels, sample_points
 from simdata.utils.checks import check_integer
+from simdata.utils.cli import first_line
+from ssp_pose.checkpoint import weights_only_reason
 from ssp_pose.config import Config
 from ssp_pose.ensemble import average_draws
 from ssp_pose.model import SSPPose
@@ -141,27 +142,17 @@ def _load_checkpoint(path: Path, trusted: bool) -> dict:
         ckpt = torch.load(path, map_location="cpu", weights_only=not trusted)
     except pickle.UnpicklingError as e:
         if trusted:
-            raise ValueError(f"{path}: corrupt checkpoint ({_one_line(e)})") from None
+            raise ValueError(f"{path}: corrupt checkpoint ({weights_only_reason(e)})") from None
         raise ValueError(f"{path}: cannot be read with torch.load(weights_only=True): it is corrupt, "
-                         f"or holds objects other than tensors and plain containers ({_one_line(e)}); "
+                         f"or holds objects other than tensors and plain containers ({weights_only_reason(e)}); "
                          "if it is a checkpoint you trust, load it with trusted=True "
                          "(scripts/eval.py --trusted-checkpoint)") from None
     except Exception as e:  # truncated zip, not a torch file at all, ...
-        raise ValueError(f"{path}: cannot read checkpoint ({type(e).__name__}: {_one_line(e)})") from None
+        raise ValueError(f"{path}: cannot read checkpoint ({type(e).__name__}: {weights_only_reason(e)})") from None
     if not isinstance(ckpt, dict) or "config" not in ckpt or "model" not in ckpt:
         keys = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"{path}: expected a dict with 'config' and 'model' (state dict), got {keys}")
     return ckpt
-
-
-def _one_line(e: Exception) -> str:
-    """torch.load's reason on one line: for weights-only refusals, the unpickler's own words
-    (which global or opcode it refused), not the paragraphs of advice around them."""
-    paras = [p for p in re.split(r"\n\s*\n", str(e)) if p.strip()]
-    reason = [p for p in paras if not p.lstrip().startswith(("Weights only load failed", "Check the documentation"))]
-    text = " ".join(reason or paras)
-    text = " ".join(text.split("WeightsUnpickler error:", 1)[-1].split())
-    return text if len(text) <= 300 else text[:297] + "..."
 
 
 def _float32_state(state: dict, where: str) -> dict:
@@ -208,7 +199,7 @@ def check_device(device) -> torch.device:
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError, ValueError) as e:
-        raise ValueError(f"device: not a torch device: {device!r} ({_one_line(e)})") from None
+        raise ValueError(f"device: not a torch device: {device!r} ({first_line(e)})") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ValueError(f"device {device!r}: CUDA is not available on this machine (torch {torch.__version__})")
     return dev
