@@ -28,6 +28,7 @@ import dataclasses
 import fcntl
 import json
 import os
+import shutil
 import subprocess
 import time
 from collections import deque
@@ -39,8 +40,10 @@ from typing import Any
 import numpy as np
 
 from simdata import categories, nocs_io, shapes
-from simdata.utils.atomic import atomic_write_json
+from simdata.utils.atomic import atomic_write_bytes, atomic_write_json
+from simdata.utils.checks import check_fits_memory, check_workers
 from simdata.utils.cli import first_line
+from simdata.utils.lock import exclusive_lock
 from simdata.noise import DepthNoiseConfig, add_depth_noise
 from simdata.scene import SceneConfig, mesh_pool, sample_camera_poses, sample_scene
 
@@ -467,31 +470,48 @@ def run(
         raise ValueError(f"--num-scenes must be at least 1, got {num_scenes}")
     if not 1 <= frames_per_scene <= MAX_FRAMES_PER_SCENE:
         raise ValueError(f"--frames-per-scene must be in 1..{MAX_FRAMES_PER_SCENE} (the public loaders' limit), got {frames_per_scene}")
-    if workers < 1:
-        raise ValueError(f"--workers must be at least 1, got {workers}")
+    check_workers(workers, "--workers")
     if seed < 0:
         raise ValueError(f"--seed must be non-negative, got {seed}")
     config = config or GenerateConfig()
     mesh_pool(config.scene, split)  # a bad meshes folder fails here, before anything is written
     if not str(out).strip():
         raise ValueError("--out: an empty path (name the dataset root folder)")
+    # The run's bookkeeping (a task and a record per scene, the finished frames' list) before any of it.
+    check_fits_memory(num_scenes * (len(json.dumps(config.to_dict())) + 512.0)
+                      + num_scenes * frames_per_scene * 256.0, f"--num-scenes {num_scenes}")
     root = Path(out)
-    check_output_dir(root, split, resume)
+    missing = [p for p in [root, *root.parents] if not p.exists()]
+    check_output_dir(root, split, resume)  # bad folders refused before the lock is taken
     run_info = {"seed": seed, "num_scenes": num_scenes, "frames_per_scene": frames_per_scene,
                 "config": config.to_dict(), "status": "running"}
-    check_run_matches(root, split, run_info, resume)
-    write_dataset_meta(root, split, run_info)
-    todo = [i for i in range(num_scenes) if not (resume and scene_complete(root, split, i, frames_per_scene))]
-    tasks = [(str(root), split, i, seed, frames_per_scene, config.to_dict()) for i in todo]
-    start = time.perf_counter()
-    stats = list(_execute(tasks, workers, ray_address, progress))
-    wall = time.perf_counter() - start
-    models = {k: v for st in stats for k, v in st.pop("models").items()}
-    counts = finalize(root, split, num_scenes, frames_per_scene, config, models)
-    written = sum(s["frames_written"] for s in stats)
-    breakdown = {k: sum(s[k] for s in stats) for k in ("physics", "render", "noise", "write")}
-    run_info.update(status="complete", **counts)
-    write_dataset_meta(root, split, run_info)
+    undo = _Undo(root, split, missing[-1] if missing else None)
+    split_dir = root / "CAMERA" / split
+    split_dir.mkdir(parents=True, exist_ok=True)
+    # One writer per split for the whole run, on the split's folder (no lock file in the dataset).
+    with exclusive_lock(split_dir, f"--out {root} --split {split}"):
+        try:  # again under the lock: a writer that finished meanwhile left scenes this run must not mix with
+            check_output_dir(root, split, resume)
+            check_run_matches(root, split, run_info, resume)
+        except ValueError:
+            undo.refused()
+            raise
+        try:
+            write_dataset_meta(root, split, run_info)
+            todo = [i for i in range(num_scenes) if not (resume and scene_complete(root, split, i, frames_per_scene))]
+            tasks = [(str(root), split, i, seed, frames_per_scene, config.to_dict()) for i in todo]
+            start = time.perf_counter()
+            stats = list(_execute(tasks, workers, ray_address, progress))
+            wall = time.perf_counter() - start
+            models = {k: v for st in stats for k, v in st.pop("models").items()}
+            counts = finalize(root, split, num_scenes, frames_per_scene, config, models)
+        except Exception as e:
+            undo(run_info, resume, e)
+            raise
+        written = sum(s["frames_written"] for s in stats)
+        breakdown = {k: sum(s[k] for s in stats) for k in ("physics", "render", "noise", "write")}
+        run_info.update(status="complete", **counts)
+        write_dataset_meta(root, split, run_info)
     return {"frames_written": written, "scenes_done": len(stats), "wall_s": wall,
             "fps": written / wall if wall > 0 else 0.0, "breakdown_s": breakdown, **counts}
 
@@ -515,6 +535,56 @@ def _init_worker(threads: int) -> None:
     from simdata.threads import apply_caps
 
     apply_caps(threads)
+
+
+class _Undo:
+    """What a failed run does to the root it found (the state is read when the run starts).
+
+    A fresh split's run that fails (a corrupt background image, a mesh of the wrong unit, an
+    unreachable Ray address) takes back everything it wrote: its scene folder, list file and model
+    pickle, ``meta.json`` as it was (or none), and the root itself when the run made it. A
+    ``--resume`` keeps its complete frames for the next resume and records ``status: failed``
+    with the reason in the split's ``meta.json`` record. An interrupted run (Ctrl-C, SIGKILL)
+    stays ``running``: ``--resume`` completes it.
+    """
+
+    def __init__(self, root: Path, split: str, created: Path | None):
+        self.root, self.split, self.created = root, split, created
+        self.meta = (root / "meta.json").read_bytes() if (root / "meta.json").is_file() else None
+        self.mine = [root / "CAMERA" / split, root / "CAMERA" / f"{split}_list.txt",
+                     root / "obj_models" / f"camera_{split}.pkl", root / "obj_models" / "mug_meta.pkl",
+                     root / "CAMERA", root / "obj_models"]
+        self.mine = [p for p in self.mine if not p.exists()]  # what this run will have made
+
+    def refused(self) -> None:
+        """A run refused before it wrote anything: the (empty) folders it made go again."""
+        if self.created is not None:
+            shutil.rmtree(self.created, ignore_errors=True)
+            return
+        for path in self.mine:
+            if path.is_dir() and not any(path.rglob("*")):
+                path.rmdir()
+
+    def __call__(self, run_info: dict, resume: bool, error: BaseException) -> None:
+        if resume:
+            write_dataset_meta(self.root, self.split, {**run_info, "status": "failed",
+                                                       "error": f"{type(error).__name__}: {first_line(error)}"})
+            return
+        if self.created is not None:
+            shutil.rmtree(self.created, ignore_errors=True)
+            return
+        split_dir = self.root / "CAMERA" / self.split
+        for path in self.mine + [split_dir]:  # a fresh run's split folder held no file when it started
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+        if split_dir not in self.mine:
+            split_dir.mkdir()  # the empty folder it found
+        if self.meta is None:
+            (self.root / "meta.json").unlink(missing_ok=True)
+        else:
+            atomic_write_bytes(self.root / "meta.json", self.meta)
 
 
 def _execute(tasks, workers: int, ray_address: str | None, progress: bool):

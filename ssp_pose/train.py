@@ -47,10 +47,12 @@ schedule, epoch batches, one step); :mod:`ssp_pose.train_log` the logging helper
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import random
+import shutil
 import signal
 import sys
 import threading
@@ -67,9 +69,10 @@ import torch.distributed as dist
 from ssp_pose.data.dataset import DEPTH_MODES, SOURCES, AugmentConfig, MixedSampler, PoseDataset
 from ssp_pose.data.pack import PackDataset, is_pack, read_manifest
 from simdata.prior import load_prior, subsample_prior
-from simdata.utils.atomic import atomic_write_text
+from simdata.utils.atomic import TMP_SUFFIX, atomic_write_json, atomic_write_text
 from simdata.utils.checks import check_choice, check_integer
 from simdata.utils.config import bounded, check_bounds
+from simdata.utils.lock import exclusive_lock
 from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_diff, init_weights,
                                  load_resume, rng_state, set_rng_state)
 from ssp_pose.config import Config, drop_removed_options, load_config, parse_ratio
@@ -324,10 +327,76 @@ def train(cfg: Config, options: TrainOptions) -> TrainResult:
     use_cuda = options.device == "cuda" or (options.device == "auto" and torch.cuda.is_available())
     dd = _init_distributed(use_cuda)
     try:
-        return _train(cfg, options, dd, use_cuda)
+        with _claimed_run_dir(options, dd.rank == 0):
+            return _train(cfg, options, dd, use_cuda)
     finally:
         if dd.owns_group and dist.is_initialized():
             dist.destroy_process_group()
+
+
+#: What a run writes into its folder (and nothing else): a folder holding other files is not taken
+#: over; :data:`RUN_MARKER` records that this trainer made it, :data:`RUN_LOCK` is its writer's lock.
+RUN_FILES = ("config.yaml", "run.json", "log.csv", "curves.png", "last.pt", "final.pt", "final_ema.pt", "tb")
+RUN_MARKER, RUN_LOCK = ".ssp_pose_run.json", ".lock"
+
+
+def _stray_temporaries(run_dir: Path) -> list[Path]:
+    """The atomic writers' temporaries (``.{name}.{random}.tmp``) of this run's own files that a
+    killed run left behind."""
+    return [f for name in RUN_FILES for f in run_dir.glob(f".{name}.*{TMP_SUFFIX}") if f.is_file()]
+
+
+@contextlib.contextmanager
+def _claimed_run_dir(options: TrainOptions, main: bool):
+    """The run folder, held by this run alone (:func:`simdata.utils.lock.exclusive_lock`) from
+    before its checks to the end: a second ``train`` on the same ``--out`` is refused at once.
+
+    Refused before anything is written: an ``--out`` that is a file, and one holding files this
+    trainer did not write (a folder without :data:`RUN_MARKER`, or with names outside
+    :data:`RUN_FILES`) unless ``--resume``. A resume first removes the temporaries a kill left.
+    A run that fails before its first checkpoint leaves the folder as it found it (a folder it
+    created is removed again); one with a ``last.pt`` keeps it for ``--resume``.
+    """
+    if not main:  # rank 0 owns the folder
+        yield
+        return
+    run_dir = Path(options.out)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"--out {run_dir}: exists and is not a folder (name the run folder)")
+    missing = [p for p in [run_dir, *run_dir.parents] if not p.exists()]
+    created = missing[-1] if missing else None  # the outermost folder this run makes
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--out {run_dir}: cannot create the folder ({e.strerror or e})") from None
+    held = False
+    try:
+        with exclusive_lock(run_dir / RUN_LOCK, f"--out {run_dir}"):
+            held = True
+            before = set(os.listdir(run_dir)) - {RUN_LOCK}
+            foreign = sorted(n for n in before if n not in RUN_FILES and n != RUN_MARKER
+                             and not (n.startswith(".") and n.endswith(TMP_SUFFIX)))
+            if (before and RUN_MARKER not in before and not options.resume) or foreign:
+                names = foreign or sorted(before)
+                raise ValueError(f"--out {run_dir}: holds files scripts/train.py did not write "
+                                 f"({', '.join(names[:5])}{' ...' if len(names) > 5 else ''}): choose a new or "
+                                 "empty folder")
+            _checked_run_dir(options)
+            for tmp in _stray_temporaries(run_dir):
+                tmp.unlink()
+            atomic_write_json(run_dir / RUN_MARKER, {"written_by": "ssp_pose.train", "files": list(RUN_FILES)})
+            try:
+                yield
+            except BaseException:
+                if not (run_dir / "last.pt").is_file():  # nothing to resume: undo what this run wrote
+                    for name in set(os.listdir(run_dir)) - before - {RUN_LOCK}:
+                        target = run_dir / name
+                        shutil.rmtree(target) if target.is_dir() and not target.is_symlink() else target.unlink()
+                raise
+    except BaseException:
+        if held and created is not None and not (run_dir / "last.pt").is_file():
+            shutil.rmtree(created, ignore_errors=True)  # a folder this run made (the other writer's is kept)
+        raise
 
 
 def _checked_run_dir(options: TrainOptions) -> tuple[Path, Path, Path]:
@@ -515,8 +584,6 @@ def _train(cfg: Config, options: TrainOptions, dd: _Dist, use_cuda: bool) -> Tra
         if len(validation) < options.val_frames:
             print(f"note: --val-frames {options.val_frames}, but the {options.val_split} split of "
                   f"{options.val_data} holds {len(validation)} frames: all {len(validation)} are scored", flush=True)
-    if dd.rank == 0:
-        run_dir.mkdir(parents=True, exist_ok=True)
     model, optimizer = _build_model(cfg, options, dd, device)
     ema = build_ema(model, options.ema) if options.ema else None
     step = _restore(cfg, options, last_path, model, optimizer, dd, device, ema) if options.resume else 0

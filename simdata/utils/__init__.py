@@ -11,5 +11,6 @@ Nothing here imports cv2, torch, pybullet or another module of this project, so 
   ``check_bounds``) loaded from YAML / JSON dicts with unknown-key errors (``from_dict``);
 * :mod:`simdata.utils.pickles`: the restricted pickle loader;
 * :mod:`simdata.utils.outputs`: output folders proven writable, filled all at once;
-* :mod:`simdata.utils.cli`: the scripts' one-line errors (``OneLineParser``, ``fail``).
+* :mod:`simdata.utils.cli`: the scripts' one-line errors (``OneLineParser``, ``fail``);
+* :mod:`simdata.utils.lock`: one writer per output (``exclusive_lock``, an ``fcntl.flock`` held for a run).
 """

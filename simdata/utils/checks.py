@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["describe_interval", "check_number", "check_integer", "check_bool", "check_choice",
-           "check_pair", "check_shape", "check_finite", "check_array"]
+           "check_pair", "check_shape", "check_finite", "check_array", "machine_memory_bytes",
+           "check_fits_memory", "check_workers"]
 
 _REPR = reprlib.Repr()
 _REPR.maxstring, _REPR.maxother, _REPR.maxlist, _REPR.maxtuple = 60, 60, 8, 8
@@ -189,3 +190,34 @@ def check_array(x: Any, name: str, shape: Sequence[int | str | None] | None = No
     if shape is not None:
         check_shape(arr, name, shape)
     return check_finite(arr, name) if finite else arr
+
+
+def machine_memory_bytes() -> int:
+    """This machine's physical memory in bytes (the ceiling of what any one run can hold)."""
+    import os
+
+    return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+
+
+def check_fits_memory(nbytes: float, name: str, share: float = 0.5) -> float:
+    """Refuse, before any work, a size whose estimated memory ``nbytes`` exceeds ``share`` of
+    this machine's memory (:func:`machine_memory_bytes`): a one-line ``ValueError`` starting with
+    ``name`` and giving the estimate, instead of a run the kernel's OOM killer ends."""
+    limit = share * machine_memory_bytes()
+    if not math.isfinite(nbytes) or nbytes > limit:
+        raise ValueError(f"{name} needs about {_gib(nbytes)} of memory, more than this machine can give one run "
+                         f"({share:.0%} of its {_gib(machine_memory_bytes())}): choose a smaller value")
+    return nbytes
+
+
+def _gib(nbytes: float) -> str:
+    if not math.isfinite(nbytes):
+        return "an unbounded amount"
+    return f"{nbytes / 2**30:,.1f} GiB" if nbytes >= 2**30 else f"{nbytes / 2**20:,.0f} MiB"
+
+
+def check_workers(value: Any, name: str = "--workers") -> int:
+    """A worker-process count: an integer in [1, CPU cores x 4]."""
+    import os
+
+    return check_integer(value, name, 1, 4 * (os.cpu_count() or 1))
