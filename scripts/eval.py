@@ -18,6 +18,9 @@ Writes
       masks were used ("GT masks": pred_scores 1);
   OUT/precision.png  AP against the IoU / rotation / translation thresholds;
   OUT/overlays/*.png GT (green) and predicted (red) 3D boxes and axes on the first N colour images.
+  OUT/.eval_written.json  the pickles and overlays this run wrote: a later run into OUT removes those
+                     it does not write again, and no other file (a symlinked results/ or overlays/
+                     is refused).
 
 Masks (``--masks``): ``gt`` the dataset's instance masks (pred_scores 1, "GT masks");
 ``perturbed`` those masks degraded by ``ssp_pose.data.masks.perturb_mask`` (seeded per frame and
@@ -35,6 +38,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -43,6 +47,7 @@ import cv2
 import numpy as np
 
 from simdata import nocs_io
+from simdata.utils.atomic import atomic_write_json
 from simdata.utils.cli import OneLineParser, fail
 from simdata.utils.outputs import prepare_output_dir, write_files
 from ssp_pose.refine import DEFAULT_REFINE, REFINE_MODES
@@ -176,25 +181,58 @@ def finish(results: list[dict], out: Path, iou_mode: str, label: str, extra: dic
     doc = metrics_document(metrics, label, extra)
     files = dict(files or {})
     files["metrics.json"] = (json.dumps(doc, indent=1, allow_nan=False) + "\n").encode()
+    check_own_folders(out)
+    earlier = written_by_earlier_runs(out)
     write_files(out, files, "--out")
     if any(rel.startswith("results/") for rel in files):  # --checkpoint: this run's pickles and overlays
-        _remove_stale(out, files)
+        mine = sorted(rel for rel in files if _OWN_FILE.fullmatch(rel))
+        atomic_write_json(out / WRITTEN, {"written_by": "scripts/eval.py", "files": mine})
+        _remove_stale(out, earlier, files)
     plot_precision_curves(metrics, out / "precision.png", title=label)
     print(format_table(metrics, label))
     return doc
 
 
-def _remove_stale(out: Path, files: dict[str, bytes]) -> list[str]:
-    """Remove the result pickles and overlays an earlier run left in ``out`` that this run did not
-    write (another --limit, --split or --overlays), so that ``OUT/results`` scores as ``metrics.json``
-    says; other files are left alone. Returns what was removed."""
+#: The record of the result pickles and overlays a --checkpoint run wrote into OUT: the next run
+#: removes those it does not write again, and nothing else (a user's own files stay).
+WRITTEN = ".eval_written.json"
+_OWN_FILE = re.compile(r"(results/results_[^/]+\.pkl|overlays/[^/]+\.png)")
+
+
+def check_own_folders(out: Path) -> None:
+    """Refuse an ``OUT/results`` or ``OUT/overlays`` that is a symbolic link (or not a folder): this
+    command writes and removes files there, and never through a link into someone else's folder."""
+    for sub in ("results", "overlays"):
+        path = out / sub
+        if path.is_symlink():
+            raise ValueError(f"--out {out}: {path} is a symbolic link; eval.py writes and removes its own files "
+                             "there and follows no link: remove the link or choose another --out")
+        if path.exists() and not path.is_dir():
+            raise ValueError(f"--out {out}: {path} exists and is not a folder")
+
+
+def written_by_earlier_runs(out: Path) -> list[str]:
+    """The files (relative to OUT) the last --checkpoint run into OUT recorded in :data:`WRITTEN`;
+    only names of its own patterns (``results/results_*.pkl``, ``overlays/*.png``) count, and an
+    unreadable record counts as none (nothing is removed on its word)."""
+    try:
+        doc = json.loads((out / WRITTEN).read_text())
+    except (OSError, ValueError):
+        return []
+    files = doc.get("files") if isinstance(doc, dict) else None
+    return [f for f in files if isinstance(f, str) and _OWN_FILE.fullmatch(f)] if isinstance(files, list) else []
+
+
+def _remove_stale(out: Path, earlier: list[str], files: dict[str, bytes]) -> list[str]:
+    """Remove what an earlier run recorded writing (``earlier``) and this run did not write again
+    (another --limit, --split or --overlays), so that ``OUT/results`` scores as ``metrics.json``
+    says; any other file, and anything that is a link, is left alone. Returns what was removed."""
     gone = []
-    for sub, pattern in (("results", "results_*.pkl"), ("overlays", "*.png")):
-        for f in sorted((out / sub).glob(pattern)) if (out / sub).is_dir() else []:
-            rel = f"{sub}/{f.name}"
-            if rel not in files:
-                f.unlink()
-                gone.append(rel)
+    for rel in earlier:
+        f = out / rel
+        if rel not in files and f.is_file() and not f.is_symlink() and not f.parent.is_symlink():
+            f.unlink()
+            gone.append(rel)
     return gone
 
 
@@ -323,6 +361,7 @@ def main(argv=None) -> int:
         if args.resamples > 1 and not args.checkpoint:
             raise ValueError("--resamples applies to --checkpoint only (--results are scored as they are)")
         prepare_output_dir(args.out, "--out")
+        check_own_folders(Path(args.out))
         if args.checkpoint:
             if not args.data:
                 raise ValueError("--data is required with --checkpoint")

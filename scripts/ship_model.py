@@ -27,17 +27,19 @@ last stage's ``run.json`` "instances") or its first ``--frames`` frames.
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import platform
+import sys
 from pathlib import Path
 
 import torch
 
 from simdata import nocs_io
-from simdata.utils.cli import first_line
 from simdata.utils.atomic import atomic_save, atomic_write_text
-from ssp_pose.checkpoint import half_weights
+from simdata.utils.cli import OneLineParser, fail
+from ssp_pose.checkpoint import half_weights, weights_only_reason
 
 METRICS = ("IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm", "10deg10cm")
 
@@ -96,9 +98,9 @@ def run_chain(run: Path) -> tuple[list[Path], list[dict]]:
         if not (parent / "run.json").exists() or not (parent / "log.csv").exists():
             history = []
             if Path(init).is_file():
-                history = torch.load(init, map_location="cpu", weights_only=True).get("history") or []
+                history = read_checkpoint(Path(init), f"{chain[-1] / 'run.json'}: its --init").get("history") or []
             if not history:
-                raise SystemExit(f"error: {chain[-1] / 'run.json'}: its --init {init} is neither in a run folder "
+                raise ValueError(f"{chain[-1] / 'run.json'}: its --init {init} is neither in a run folder "
                                  f"with run.json and log.csv nor a shipped checkpoint with a history")
             # Shipping into the file the chain started from overwrites it with this chain's stages:
             # a second shipping of the same chain reads them back; they are counted once.
@@ -106,33 +108,90 @@ def run_chain(run: Path) -> tuple[list[Path], list[dict]]:
             cut = next((k for k, h in enumerate(history) if h.get("run") in names), len(history))
             return chain[::-1], list(history[:cut])
         if parent in chain:
-            raise SystemExit(f"error: {chain[-1] / 'run.json'}: --init chain loops at {parent}")
+            raise ValueError(f"{chain[-1] / 'run.json'}: --init chain loops at {parent}")
         chain.append(parent)
 
 
 def read_metrics(folder: Path, flag: str, keys=("data", "split", "n_images", "n_gt", "mean", "per_class")) -> dict:
-    """``folder/metrics.json`` as ``scripts/eval.py --data ...`` writes it; SystemExit naming
+    """``folder/metrics.json`` as ``scripts/eval.py --data ...`` writes it; ValueError naming
     ``flag`` and the file when it is missing, unreadable or lacks what the card reports."""
     path = Path(folder) / "metrics.json"
     try:
         metrics = json.loads(path.read_text())
     except FileNotFoundError:
-        raise SystemExit(f"error: {flag} {folder}: {path} is missing (the folder of a scripts/eval.py run)") from None
+        raise ValueError(f"{flag} {folder}: {path} is missing (the folder of a scripts/eval.py run)") from None
     except (OSError, json.JSONDecodeError) as e:
-        raise SystemExit(f"error: {flag} {folder}: {path} is unreadable ({e})") from None
-    missing = [k for k in keys if not isinstance(metrics, dict) or k not in metrics]
+        raise ValueError(f"{flag} {folder}: {path} is unreadable ({e})") from None
+    if not isinstance(metrics, dict):
+        raise ValueError(f"{flag} {folder}: {path} is not a JSON object (a {type(metrics).__name__})")
+    missing = [k for k in keys if k not in metrics]
     if missing:
-        raise SystemExit(f"error: {flag} {folder}: {path} has no {', '.join(missing)} (write it with "
+        raise ValueError(f"{flag} {folder}: {path} has no {', '.join(missing)} (write it with "
                          f"scripts/eval.py --data DATA --split test, not --results)")
+    check_metrics(metrics, flag, path, full="data" in keys)
     return metrics
+
+
+def read_checkpoint(path: Path, what: str) -> dict:
+    """A checkpoint of scripts/train.py read with ``torch.load(weights_only=True)`` (no code runs);
+    ValueError naming ``what`` and the file when it is unreadable, refused or not one."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # whatever a broken or hostile file raises: one line naming it
+        raise ValueError(f"{what} {path}: not a checkpoint of scripts/train.py loadable with weights_only=True "
+                         f"({type(e).__name__}: {weights_only_reason(e)})") from None
+    if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
+        raise ValueError(f"{what} {path}: not a checkpoint of scripts/train.py (no 'model' and 'config' entries)")
+    return ckpt
+
+
+def check_metrics(metrics: dict, flag: str, path: Path, full: bool = True) -> None:
+    """What the card reads of an eval.py ``metrics.json``, checked before anything is written:
+    ``mean`` and each ``per_class`` row (a dict, or null for an absent class) with a number for
+    every metric; with ``full`` also ``data`` (a folder), ``split``, ``n_images`` and ``n_gt``."""
+    def numbers(row, where):
+        bad = [m for m in METRICS if not isinstance(row.get(m), (int, float)) or isinstance(row.get(m), bool)]
+        if bad:
+            raise ValueError(f"{flag} {path}: {where} has no number for {', '.join(bad)}")
+    if not isinstance(metrics.get("mean"), dict):
+        raise ValueError(f"{flag} {path}: 'mean' is not an object of metrics")
+    numbers(metrics["mean"], "'mean'")
+    if not isinstance(metrics.get("per_class"), dict):
+        raise ValueError(f"{flag} {path}: 'per_class' is not an object of classes")
+    for name, row in metrics["per_class"].items():
+        if row is not None:
+            if not isinstance(row, dict):
+                raise ValueError(f"{flag} {path}: per_class {name!r} is neither an object nor null")
+            numbers(row, f"per_class {name!r}")
+    if not full:
+        return
+    if not isinstance(metrics["data"], str) or not isinstance(metrics["split"], str):
+        raise ValueError(f"{flag} {path}: 'data' and 'split' must be strings")
+    if isinstance(metrics["n_images"], bool) or not isinstance(metrics["n_images"], int):
+        raise ValueError(f"{flag} {path}: 'n_images' must be an integer")
+    n_gt = metrics["n_gt"]
+    if not isinstance(n_gt, dict) or not all(isinstance(v, int) and not isinstance(v, bool) for v in n_gt.values()):
+        raise ValueError(f"{flag} {path}: 'n_gt' must be an object of integer counts")
+    classes = metrics.get("classes", [])
+    if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
+        raise ValueError(f"{flag} {path}: 'classes' must be a list of names")
+
+
+def check_name(name: str) -> str:
+    """``--name``: a plain file name (no folder part, no ``..``), so every file stays in ``--out``."""
+    if not name or name in (".", "..") or Path(name).name != name or "/" in name or os.sep in name \
+            or name.startswith("."):
+        raise ValueError(f"--name {name!r}: must be a plain file name (no folder, no '..', not hidden): "
+                         "the files are written into --out")
+    return name
 
 
 def _fmt(v) -> str:
     return f"{v:.1f}" if isinstance(v, (int, float)) else str(v)
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv=None) -> int:
+    ap = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--run", default=None, help="training run folder (final.pt, run.json, log.csv)")
     ap.add_argument("--checkpoint", default=None,
                     help="the weights to ship (default RUN/final.pt); without --run, a checkpoint with a history")
@@ -149,34 +208,40 @@ def main(argv=None) -> None:
     ap.add_argument("--previous-eval", default=None,
                     help="scripts/eval.py output of the previous shipped model on the same test split")
     args = ap.parse_args(argv)
+    try:
+        ship(args)
+    except ValueError as e:
+        return fail(e)
+    except (OSError, KeyError, TypeError, AttributeError) as e:  # a run.json / meta.json of another shape
+        return fail(f"an input file of --run / --data / --eval is not what scripts/train.py, generate_scenes.py "
+                    f"and eval.py write ({type(e).__name__}: {e})")
+    return 0
+
+
+def ship(args: argparse.Namespace) -> None:
+    """Read and check every input, build the checkpoint and its card in memory, then write them."""
+    check_name(args.name)
     if args.run is None and args.checkpoint is None:
-        raise SystemExit("error: give --run (a training run folder) or --checkpoint (a shipped checkpoint)")
+        raise ValueError("give --run (a training run folder) or --checkpoint (a shipped checkpoint)")
     run = Path(args.run) if args.run else None
     source = Path(args.checkpoint) if args.checkpoint else run / "final.pt"
     data, ev, out = Path(args.data), Path(args.eval), Path(args.out)
     needed = [source, ev / "metrics.json", data / "meta.json"] + ([run / "run.json"] if run else [])
     for path in needed:
         if not path.exists():
-            raise SystemExit(f"error: {path} is missing")
+            raise ValueError(f"{path} is missing")
     # every input read and checked before anything is written: a refused run leaves the shipped
     # checkpoint and its card as they were
     metrics = read_metrics(ev, "--eval")
     previous = read_metrics(Path(args.previous_eval), "--previous-eval", ("mean", "per_class")) \
         if args.previous_eval else None
-    try:
-        ckpt = torch.load(source, map_location="cpu", weights_only=True)
-        if not isinstance(ckpt, dict) or "model" not in ckpt or "config" not in ckpt:
-            raise ValueError("no 'model' and 'config' entries")
-    except Exception as e:  # whatever a broken file raises: one line naming it
-        raise SystemExit(f"error: {source}: not a checkpoint of scripts/train.py "
-                         f"({type(e).__name__}: {first_line(e)})") from None
+    ckpt = read_checkpoint(source, "--checkpoint" if args.checkpoint else "--run")
     ckpt["model"] = half_weights(ckpt["model"])
     cfg = ckpt["config"]
     if run is not None:
         chain, history = run_chain(run)
         for r in chain:
-            fin = ckpt if r == run and args.checkpoint is None else \
-                torch.load(r / "final.pt", map_location="cpu", weights_only=True)
+            fin = ckpt if r == run and args.checkpoint is None else read_checkpoint(r / "final.pt", "--run chain:")
             run_json = json.loads((r / "run.json").read_text())
             history.append({"run": r.name, "steps": int(fin["step"]), "seed": fin["config"]["train"]["seed"],
                             "batch_size": fin["config"]["train"]["batch_size"],
@@ -189,34 +254,43 @@ def main(argv=None) -> None:
     else:
         history = list(ckpt.get("history") or [])
         if not history:
-            raise SystemExit(f"error: --checkpoint {source}: no history (not a shipped checkpoint); give --run")
+            raise ValueError(f"--checkpoint {source}: no history (not a shipped checkpoint); give --run")
         stats = ckpt.get("training_data")
         if stats is None:
             for name in ("instances", "frames"):
                 if getattr(args, name) is not None and getattr(args, name) < 1:
-                    raise SystemExit(f"error: --{name} must be at least 1, got {getattr(args, name)}")
+                    raise ValueError(f"--{name} must be at least 1, got {getattr(args, name)}")
             if (args.instances is None) == (args.frames is None):
-                raise SystemExit(f"error: --checkpoint {source} has no training_data record: give --instances "
+                raise ValueError(f"--checkpoint {source} has no training_data record: give --instances "
                                  f"(the observations its last stage trained on) or --frames (its training frames)")
             stats = training_data_stats(data, instances=args.instances, max_frames=args.frames)
             if args.instances is not None and stats["observations"] < args.instances:
-                raise SystemExit(f"error: --data {data}: its train split holds {stats['observations']} "
+                raise ValueError(f"--data {data}: its train split holds {stats['observations']} "
                                  f"observations, fewer than --instances {args.instances}")
             if args.frames is not None and stats["frames"] < args.frames:
-                raise SystemExit(f"error: --data {data}: its train split holds {stats['frames']} frames, "
+                raise ValueError(f"--data {data}: its train split holds {stats['frames']} frames, "
                                  f"fewer than --frames {args.frames}")
     ckpt["history"] = history
     ckpt["training_data"] = stats
-    atomic_save(out / f"{args.name}.pt", lambda f: torch.save(ckpt, f), fsync=True)
+    # Everything is built in memory first; the files are written only once all of it is.
+    buffer = io.BytesIO()
+    torch.save(ckpt, buffer)
+    weights = buffer.getvalue()
     chain_dirs = reversed(chain) if run is not None else []
     curves = next((r / "curves.png" for r in chain_dirs if (r / "curves.png").exists()), None)
-    if curves is not None:
-        atomic_save(out / "curves.png", lambda f: f.write(curves.read_bytes()))
-    elif (out / "curves.png").exists():
+    curves_bytes = curves.read_bytes() if curves is not None else None
+    if curves is None and (out / "curves.png").exists():
         curves = out / "curves.png"  # re-shipped: the last stage's curves, already there
 
     test_meta = Path(metrics["data"]) / "meta.json"  # the set eval.py scored
-    test = json.loads(test_meta.read_text())["splits"].get(metrics["split"], {}) if test_meta.exists() else {}
+    test = {}
+    if test_meta.is_file():
+        try:
+            splits = json.loads(test_meta.read_text()).get("splits", {})
+            test = splits.get(metrics["split"]) or {}
+        except (OSError, ValueError, AttributeError):  # unreadable or not this generator's: no details
+            test = {}
+        test = test if isinstance(test, dict) else {}
     n_params = sum(v.numel() for v in ckpt["model"].values())
     steps = sum(h["steps"] for h in history)
     samples = sum(h["steps"] * h["batch_size"] for h in history)
@@ -240,7 +314,7 @@ def main(argv=None) -> None:
         f"- training time: {wall / 3600:.2f} h (summed from log.csv; data loading included)",
         f"- hardware: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores, no GPU"
         f" (torch {torch.__version__})",
-        f"- parameters: {n_params / 1e6:.2f} M, stored in fp16 ({(out / f'{args.name}.pt').stat().st_size / 1e6:.1f} MB)",
+        f"- parameters: {n_params / 1e6:.2f} M, stored in fp16 ({len(weights) / 1e6:.1f} MB)",
         f"- config: {json.dumps(cfg['model'])}",
     ]
     if ckpt.get("ema"):
@@ -272,9 +346,17 @@ def main(argv=None) -> None:
               f" paper's 150 epochs x 1000 batches, at a quarter of its width and {cfg['model']['n_points']}"
               " points; it is a working baseline, not a reproduction of the paper's numbers. Continue it with"
               " `scripts/train.py --init`.", ""]
-    atomic_write_text(out / "MODEL_CARD.md", "\n".join(lines))
+    card = "\n".join(lines)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_save(out / f"{args.name}.pt", lambda f: f.write(weights), fsync=True)
+        if curves_bytes is not None:
+            atomic_save(out / "curves.png", lambda f: f.write(curves_bytes))
+        atomic_write_text(out / "MODEL_CARD.md", card)
+    except OSError as e:
+        raise ValueError(f"--out {out}: cannot write ({e.strerror or e})") from None
     print(f"wrote {out / (args.name + '.pt')} and {out / 'MODEL_CARD.md'}")
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

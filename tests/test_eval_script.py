@@ -191,6 +191,50 @@ def test_a_reused_out_holds_only_this_runs_results(data, checkpoint, tmp_path):
     assert json.loads((out / "metrics.json").read_text())["n_images"] == len(load_results(out / "results")) == 1
 
 
+def test_a_reused_out_keeps_files_no_eval_run_wrote(data, checkpoint, tmp_path, capsys):
+    """Only what an earlier eval.py run recorded writing goes: a user's own overlays/*.png and a
+    results_*.pkl that no run wrote stay."""
+    out = tmp_path / "reused"
+    (out / "overlays").mkdir(parents=True)
+    (out / "results").mkdir()
+    (out / "overlays" / "holiday_photo.png").write_bytes(b"png")
+    (out / "results" / "results_other_run_0000.pkl").write_bytes(b"pkl")
+    common = ["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out)]
+    assert eval_script.main([*common, "--overlays", "2"]) == 0
+    assert eval_script.main([*common, "--limit", "1", "--overlays", "0"]) == 0
+    assert sorted(f.name for f in (out / "overlays").iterdir()) == ["holiday_photo.png"]
+    assert sorted(f.name for f in (out / "results").iterdir()) == ["results_other_run_0000.pkl",
+                                                                   "results_test_00000_0000.pkl"]
+    # a record naming files outside its own patterns is not followed
+    (out / ".eval_written.json").write_text(json.dumps({"files": ["../x.pkl", "metrics.json",
+                                                                  "overlays/holiday_photo.png"]}))
+    (tmp_path / "x.pkl").write_bytes(b"x")
+    assert eval_script.main([*common, "--limit", "1", "--overlays", "0"]) == 0
+    assert (tmp_path / "x.pkl").exists() and (out / "metrics.json").exists()
+    assert not (out / "overlays" / "holiday_photo.png").exists()  # named by the record: eval's own name
+
+
+@pytest.mark.parametrize("sub", ["results", "overlays"])
+def test_a_symlinked_results_or_overlays_folder_is_refused(sub, data, checkpoint, tmp_path, capsys):
+    """eval.py never writes or removes through a link: another run's folder linked in stays whole."""
+    other = tmp_path / "other_run"
+    other.mkdir()
+    for name in ("results_test_00000_0000.pkl", "results_test_00000_0001.pkl", "a.png"):
+        (other / name).write_bytes(b"theirs")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / sub).symlink_to(other, target_is_directory=True)
+    capsys.readouterr()
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
+                             "--overlays", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "symbolic link" in err and str(out / sub) in err and err.count("\n") == 1, err
+    assert sorted(f.name for f in other.iterdir()) == ["a.png", "results_test_00000_0000.pkl",
+                                                       "results_test_00000_0001.pkl"]
+    assert all(f.read_bytes() == b"theirs" for f in other.iterdir())
+    assert sorted(f.name for f in out.iterdir()) == [sub]
+
+
 def test_rotation_search_is_recorded(data, checkpoint, tmp_path):
     out = tmp_path / "rs"
     assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),

@@ -478,7 +478,7 @@ def _bn_reference(model: SSPPose, batches: list[dict]) -> dict[tuple[str, bool],
     return {k: tuple(torch.stack(v).mean(0)) for k, v in calls.items()}
 
 
-def test_reship_a_shipped_checkpoint_from_its_history(straight_run, data_root, tmp_path):
+def test_reship_a_shipped_checkpoint_from_its_history(straight_run, data_root, tmp_path, capsys):
     """ship_model.py --checkpoint re-ships a shipped checkpoint without the run folders: the stages
     from its history, the training data from its record (or, for a file without the record, counted
     from --data with --instances or --frames); bad input is refused with the argument named."""
@@ -503,14 +503,14 @@ def test_reship_a_shipped_checkpoint_from_its_history(straight_run, data_root, t
     # a shipped file from before the training_data record needs --instances
     old = tmp_path / "old.pt"
     torch.save({k: v for k, v in a.items() if k != "training_data"}, old)
-    with pytest.raises(SystemExit, match="--instances"):
-        ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out)])
-    with pytest.raises(SystemExit, match="--instances must be at least 1"):
-        ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
-                       "--instances", "0"])
-    with pytest.raises(SystemExit, match="fewer than --frames 7"):
-        ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
-                       "--frames", "7"])
+    assert ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out)]) == 2
+    assert "--instances" in capsys.readouterr().err
+    assert ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
+                          "--instances", "0"]) == 2
+    assert "--instances must be at least 1" in capsys.readouterr().err
+    assert ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
+                          "--frames", "7"]) == 2
+    assert "fewer than --frames 7" in capsys.readouterr().err
     ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
                    "--frames", "4"])
     assert torch.load(out / "ssp_pose_d_cpu.pt", weights_only=True)["training_data"]["frames"] == 4
