@@ -9,6 +9,7 @@ import argparse
 import time
 
 from simdata import prior
+from simdata.utils.checks import check_fits_memory
 from simdata.utils.cli import OneLineParser
 from simdata.utils.outputs import check_output_file
 
@@ -27,6 +28,10 @@ def main(argv=None) -> None:
             ap.error(f"--{name} must be at least 1")
     if args.seed < 0:
         ap.error(f"--seed must be non-negative, got {args.seed}")
+    try:  # one category's (instances, samples, 3) float64 stack, twice (sampling), held at once
+        check_fits_memory(2.0 * 24 * args.instances * args.samples, f"--instances {args.instances} x --samples {args.samples}")
+    except ValueError as e:
+        ap.error(str(e))
     if args.out is not None:
         try:
             check_output_file(args.out, "--out")

@@ -57,7 +57,7 @@ import numpy as np
 
 from simdata import categories, nocs_io
 from simdata.camera import CAMERA25_K, REAL275_K, backproject
-from simdata.utils.checks import check_integer
+from simdata.utils.checks import check_workers
 from ssp_pose.align import AlignmentError, ransac_umeyama
 
 N_MODEL_POINTS = 1024
@@ -402,7 +402,7 @@ def prepare(root, subsets=tuple(SUBSETS), seed: int = 0, strict: bool = False, w
     if gts_dir is not None and not Path(gts_dir).is_dir():
         # named on purpose: a typo must not quietly fall back to RANSAC poses
         raise ValueError(f"--gts-dir {gts_dir}: not a folder")
-    check_integer(workers, "--workers", lo=1)
+    check_workers(workers, "--workers")
     gts_dir = Path(gts_dir) if gts_dir is not None else root / "gts"
     obj_dir = root / "obj_models"
     mug_meta_path = obj_dir / "mug_meta.pkl"

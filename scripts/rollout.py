@@ -54,6 +54,7 @@ from grasp_env import benchmark  # noqa: E402
 from grasp_env.policies import MASK_SOURCES, NOISE_AXES, POLICIES, REFINE_MODES  # noqa: E402
 from simdata import categories  # noqa: E402
 from simdata.utils.atomic import atomic_write_json, atomic_write_text  # noqa: E402
+from simdata.utils.checks import check_workers  # noqa: E402
 from simdata.utils.cli import OneLineParser, fail, first_line, image_size  # noqa: E402
 
 
@@ -213,6 +214,14 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
         sweep_pts.append(vals)
     if a.noise_size >= 1:
         ap.error(f"--noise-size must be < 1, got {a.noise_size}")
+    if not 0 <= a.noise_rot <= 180:
+        ap.error(f"--noise-rot must be degrees in [0, 180], got {a.noise_rot:g}")
+    if not 0 <= a.noise_trans < 1e3:
+        ap.error(f"--noise-trans must be centimetres in [0, 1000), got {a.noise_trans:g}")
+    try:
+        check_workers(a.workers, "--workers")
+    except ValueError as e:
+        ap.error(str(e))
     if a.failure_images < 0:
         ap.error(f"--failure-images must be >= 0, got {a.failure_images}")
     try:

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from simdata import categories, nocs_io, shapes
-from simdata.utils.atomic import atomic_write_bytes, atomic_write_json
+from simdata.utils.atomic import TMP_SUFFIX, atomic_write_bytes, atomic_write_json
 from simdata.utils.checks import check_fits_memory, check_workers
 from simdata.utils.cli import first_line
 from simdata.utils.lock import exclusive_lock
@@ -496,6 +496,8 @@ def run(
         except ValueError:
             undo.refused()
             raise
+        if resume:
+            _remove_stray_temporaries(root, split)
         try:
             write_dataset_meta(root, split, run_info)
             todo = [i for i in range(num_scenes) if not (resume and scene_complete(root, split, i, frames_per_scene))]
@@ -537,6 +539,17 @@ def _init_worker(threads: int) -> None:
     apply_caps(threads)
 
 
+def _remove_stray_temporaries(root: Path, split: str) -> None:
+    """The atomic writers' temporaries of the root's own files that a killed run left
+    (``.meta.json.{random}.tmp`` ...; a frame's are its scene's business: ``nocs_io``). The shared
+    files are written under :func:`root_lock`, so holding it no other split's write is in flight."""
+    with root_lock(root):
+        for folder, name in ((root, "meta.json"), (root / "CAMERA", f"{split}_list.txt"),
+                             (root / "obj_models", f"camera_{split}.pkl"), (root / "obj_models", "mug_meta.pkl")):
+            for tmp in folder.glob(f".{name}.*{TMP_SUFFIX}") if folder.is_dir() else []:
+                tmp.unlink(missing_ok=True)
+
+
 class _Undo:
     """What a failed run does to the root it found (the state is read when the run starts).
 
@@ -553,7 +566,7 @@ class _Undo:
         self.meta = (root / "meta.json").read_bytes() if (root / "meta.json").is_file() else None
         self.mine = [root / "CAMERA" / split, root / "CAMERA" / f"{split}_list.txt",
                      root / "obj_models" / f"camera_{split}.pkl", root / "obj_models" / "mug_meta.pkl",
-                     root / "CAMERA", root / "obj_models"]
+                     root / "obj_models" / split, root / "CAMERA", root / "obj_models"]
         self.mine = [p for p in self.mine if not p.exists()]  # what this run will have made
 
     def refused(self) -> None:

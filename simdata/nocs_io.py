@@ -711,8 +711,23 @@ def write_list(path: PathLike, entries: Iterable[str]) -> None:
 
 
 def read_list(path: PathLike) -> list[str]:
-    """Read a list file: the non-empty lines, stripped."""
+    """Read a list file: the non-empty lines, stripped. An entry names a frame below the list's
+    folder (``train/00000/0000``): an absolute one or one with a ``..`` part, which would lead a
+    reader out of the dataset root, is refused with a ValueError naming the file and line."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: list file not found")
-    return [line.strip() for line in path.read_text().splitlines() if line.strip()]
+    try:
+        lines = path.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: unreadable list file ({e})") from None
+    entries = []
+    for number, line in enumerate(lines, 1):
+        entry = line.strip()
+        if not entry:
+            continue
+        if entry.startswith(("/", "\\")) or ".." in entry.replace("\\", "/").split("/") or "\x00" in entry:
+            raise ValueError(f"{path}: line {number}: entry {entry!r} leads out of the dataset root "
+                             "(an absolute path or a '..' part)")
+        entries.append(entry)
+    return entries

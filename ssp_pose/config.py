@@ -90,6 +90,14 @@ class ModelConfig:
             raise ValueError(f"model: n_points={self.n_points} / n_prior_points={self.n_prior_points} "
                              f"too small for two poolings by {self.pool_rate}")
 
+    def step_memory_bytes(self, batch: int) -> float:
+        """A rough peak memory (bytes) of a training step on ``batch`` samples, to refuse sizes no
+        machine here can hold before any work: the neighbour search's (B, N, N) float32 distance
+        matrices over the observed and the prior points (twice: the matrix and ``topk``'s work)
+        and the first graph convolution's (B, N, k, C) float32 neighbourhood features."""
+        n, m = float(self.n_points), float(self.n_prior_points)
+        return 8.0 * batch * (n * n + m * m) + 4.0 * batch * (n + m) * self.neighbor_num * max(self.gcn_widths)
+
 
 @dataclass
 class LossConfig:

@@ -70,7 +70,7 @@ from ssp_pose.data.dataset import DEPTH_MODES, SOURCES, AugmentConfig, MixedSamp
 from ssp_pose.data.pack import PackDataset, is_pack, read_manifest
 from simdata.prior import load_prior, subsample_prior
 from simdata.utils.atomic import TMP_SUFFIX, atomic_write_json, atomic_write_text
-from simdata.utils.checks import check_choice, check_integer
+from simdata.utils.checks import check_choice, check_fits_memory, check_integer
 from simdata.utils.config import bounded, check_bounds
 from simdata.utils.lock import exclusive_lock
 from ssp_pose.checkpoint import (CHECKPOINT_VERSION, atomic_torch_save, config_diff, init_weights,
@@ -142,7 +142,7 @@ class TrainOptions:
     max_steps: int | None = bounded(None, lo=1, integer=True, optional=True)
     resume: bool = False
     init: str | os.PathLike | None = None
-    num_workers: int | None = bounded(None, lo=0, integer=True, optional=True)
+    num_workers: int | None = bounded(None, lo=0, hi=4 * (os.cpu_count() or 1), integer=True, optional=True)
     device: str = "auto"
     log_every: int = bounded(10, lo=1, integer=True)
     ckpt_every: int | None = bounded(None, lo=0, integer=True, optional=True)
@@ -324,6 +324,9 @@ def train(cfg: Config, options: TrainOptions) -> TrainResult:
         raise ValueError(f"cfg: expected a Config, got {type(cfg).__name__}")
     if not isinstance(options, TrainOptions):
         raise ValueError(f"options: expected TrainOptions, got {type(options).__name__}")
+    check_fits_memory(cfg.model.step_memory_bytes(cfg.train.batch_size),
+                      f"model.n_points={cfg.model.n_points}, model.n_prior_points={cfg.model.n_prior_points} at "
+                      f"train.batch_size={cfg.train.batch_size} (a training step)")
     use_cuda = options.device == "cuda" or (options.device == "auto" and torch.cuda.is_available())
     dd = _init_distributed(use_cuda)
     try:

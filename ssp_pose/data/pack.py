@@ -337,6 +337,18 @@ def read_manifest(root) -> dict:
     shards = manifest["shards"]
     if not isinstance(shards, list) or not shards or not all(isinstance(s, dict) and "file" in s for s in shards):
         raise ValueError(f"{path}: 'shards' must be a non-empty list of {{'file': ...}} entries")
+    for s in shards:  # shards live in the pack folder: no path may lead out of it
+        f = s["file"]
+        if not isinstance(f, str) or not f or Path(f).name != f or f in (".", "..") or "\\" in f:
+            raise ValueError(f"{path}: shard file {f!r} is not a file name in the pack folder (no folders, "
+                             "no absolute paths, no '..')")
+    size = manifest["image_size"]
+    if not (isinstance(size, list) and len(size) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 16384 for v in size)):
+        raise ValueError(f"{path}: 'image_size' must be [height, width], two integers in [1, 16384], got {size!r}")
+    pool = manifest["pool"]
+    if isinstance(pool, bool) or not isinstance(pool, int) or pool < 1:
+        raise ValueError(f"{path}: 'pool' must be a positive integer, got {pool!r}")
     return manifest
 
 
