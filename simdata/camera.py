@@ -29,6 +29,12 @@ REAL275_K.setflags(write=False)
 _FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
+#: The largest focal length or principal-point coordinate (pixels) :func:`check_intrinsics` takes:
+#: beyond it projections overflow the image arithmetic (OpenCV's int coordinates) long before any
+#: camera is that narrow.
+MAX_INTRINSIC_PX = 1e6
+
+
 def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
     """Return ``K`` as a (3, 3) float64 array; ``ValueError`` if it is not a pinhole matrix."""
     K = check_array(K, name, (3, 3))
@@ -36,6 +42,9 @@ def check_intrinsics(K: np.ndarray, name: str = "K") -> np.ndarray:
         raise ValueError(f"{name} must have positive focal lengths, got {K.tolist()}")
     if K[0, 1] != 0 or np.any(K[2] != (0.0, 0.0, 1.0)) or K[1, 0] != 0:
         raise ValueError(f"{name} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    if max(K[0, 0], K[1, 1], abs(K[0, 2]), abs(K[1, 2])) > MAX_INTRINSIC_PX:
+        raise ValueError(f"{name}: fx, fy, cx, cy must be at most {MAX_INTRINSIC_PX:g} pixels (a real camera's "
+                         f"are thousands at most), got {K[0, 0]:g}, {K[1, 1]:g}, {K[0, 2]:g}, {K[1, 2]:g}")
     return K
 
 

@@ -319,7 +319,11 @@ def check_run_matches(root: Path, split: str, run: dict[str, Any], resume: bool)
     try:
         meta = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path} is unreadable ({e}): repair or remove it, or choose another --out") from e
+        raise ValueError(f"{path} is unreadable ({e}): repair or remove it, or choose another --out") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("splits", {}), dict) \
+            or not all(isinstance(v, dict) for v in meta.get("splits", {}).values()):
+        raise ValueError(f"{path}: not a meta.json of this generator (expected an object with a 'splits' object "
+                         f"of run records, got a JSON {type(meta).__name__}): choose another --out")
     new = json.loads(json.dumps(run))  # tuples -> lists, as stored
     old = meta.get("splits", {}).get(split)
     if resume and old is not None:

@@ -153,7 +153,7 @@ def read_sidecar(mesh_path: str | os.PathLike) -> dict[str, Any]:
         if not isinstance(v, list) or not v:
             raise ValueError(f"{path}: 'handle_faces' must be a non-empty list of face indices, got {v!r}")
         for i in v:
-            check_integer(i, f"{path}: 'handle_faces' entry", lo=0)
+            check_integer(i, f"{path}: 'handle_faces' entry", lo=0, hi=2**31 - 1)
     return data
 
 
@@ -168,15 +168,28 @@ def load_mesh(path: str | os.PathLike, category: str, split: str = "train",
     """One mesh file as a NOCS-frame :class:`ShapeInstance` of ``category`` (module docstring).
 
     ``root`` only shapes the model id's digest (the path relative to it), so a folder gives the
-    same ids wherever it is mounted.
+    same ids wherever it is mounted. A mesh the geometry cannot use (flat: no volume for a hull
+    or a collision shape) raises a one-line ValueError naming the file, as every other bad file.
     """
-    path = Path(path)
+    try:
+        return _load_mesh(Path(path), category, split, root)
+    except ValueError:
+        raise
+    except Exception as e:  # noqa: BLE001 - qhull / V-HACD / trimesh on a degenerate mesh
+        text = " ".join(str(e).split())
+        raise ValueError(f"{path}: a mesh without volume (flat or degenerate?): its convex hull or collision "
+                         f"shape cannot be built ({type(e).__name__}: {text[:200]})") from None
+
+
+def _load_mesh(path: Path, category: str, split: str, root) -> ShapeInstance:
     if category not in FOLDER_CATEGORIES:
         raise ValueError(f"{path}: unknown category {category!r}; expected one of {list(FOLDER_CATEGORIES)}")
     side = read_sidecar(path)
     mesh = _read(path)
     handle = _handle_mask_from_sidecar(path, side, len(mesh.faces)) if category == "mug" else None
     convex_hull_only = _make_watertight(mesh, path)
+    if not abs(float(mesh.convex_hull.volume)) > 0:  # no hull, no collision shape, no mass
+        raise ValueError(f"{path}: a flat mesh (its convex hull has no volume): a physics body needs a solid")
     if handle is not None and len(mesh.faces) > len(handle):  # faces added by hole filling: body
         handle = np.r_[handle, np.zeros(len(mesh.faces) - len(handle), dtype=bool)]
 

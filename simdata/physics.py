@@ -156,7 +156,8 @@ def mass_properties(shape: ShapeInstance, density: float | None = None):
         coms.append(m.center_mass)
         inertias.append(np.asarray(m.moment_inertia) * np.sign(m.volume))  # density 1
     if not vols:
-        raise ValueError(f"shape {shape.instance_id}: no convex piece has a volume")
+        source = shape.params.get("source_file") if isinstance(shape.params, dict) else None
+        raise ValueError(f"{source or 'shape ' + shape.instance_id}: no convex piece has a volume")
     vols = np.array(vols)
     coms = np.array(coms)
     com = (vols[:, None] * coms).sum(0) / vols.sum()

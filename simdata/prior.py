@@ -36,9 +36,19 @@ def load_prior(path: str | os.PathLike | None = None) -> np.ndarray:
     path = Path(path) if path is not None else PRIOR_PATH
     if not path.exists():
         raise FileNotFoundError(f"shape prior {path} is missing: run scripts/compute_prior.py")
-    prior = np.load(path)
+    try:
+        prior = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as e:  # not .npy, truncated, an object (pickled) array
+        reason = "an object array (pickled Python objects)" if "allow_pickle" in str(e) else \
+            (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise ValueError(f"shape prior {path}: not a .npy array of (6, 1024, 3) floats ({reason})") from None
+    if not isinstance(prior, np.ndarray) or prior.dtype.kind not in "fiu":
+        raise ValueError(f"shape prior {path}: expected a (6, 1024, 3) float array, got "
+                         f"{getattr(prior, 'dtype', type(prior).__name__)}")
     if prior.shape != (categories.NUM_CATEGORIES, N_PRIOR_POINTS, 3):
         raise ValueError(f"shape prior {path} has shape {prior.shape}, expected (6, 1024, 3)")
+    if not np.isfinite(prior).all():
+        raise ValueError(f"shape prior {path}: holds NaN or infinite coordinates")
     return prior.astype(np.float32)
 
 

@@ -124,4 +124,12 @@ def init_weights(path, cfg: Config, model: torch.nn.Module, device) -> dict:
     if diff:
         raise ValueError(f"--init {path}: its model config differs ({'; '.join(diff)})")
     reference = model.state_dict()
-    return {k: v.to(reference[k].dtype) if k in reference else v for k, v in ckpt["model"].items()}
+    state = ckpt["model"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"--init {path}: 'model' is not a state dict of tensors")
+    wrong = [f"{k} {tuple(v.shape)} (model: {tuple(reference[k].shape)})" for k, v in state.items()
+             if k in reference and v.shape != reference[k].shape]
+    if wrong:
+        raise ValueError(f"--init {path}: its state dict does not fit the model: tensor shapes differ: "
+                         f"{'; '.join(wrong[:3])}{' ...' if len(wrong) > 3 else ''}")
+    return {k: v.to(reference[k].dtype) if k in reference else v for k, v in state.items()}

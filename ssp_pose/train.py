@@ -452,7 +452,11 @@ def _build_model(cfg: Config, options: TrainOptions, dd: _Dist, device):
         torch.manual_seed(int(np.random.SeedSequence([tc.seed, dd.rank]).generate_state(1)[0]))
     optimizer = build_optimizer(model, tc)
     if options.init is not None and not options.resume:
-        model.load_state_dict(init_weights(options.init, cfg, model, device))
+        try:
+            model.load_state_dict(init_weights(options.init, cfg, model, device))
+        except RuntimeError as e:  # keys or shapes that do not fit this model
+            raise ValueError(f"--init {options.init}: its state dict does not fit the model "
+                             f"({' '.join(str(e).split())[:300]})") from None
     return model, optimizer
 
 
