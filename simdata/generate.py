@@ -485,6 +485,12 @@ def run(
     check_fits_memory(num_scenes * (len(json.dumps(config.to_dict())) + 512.0)
                       + num_scenes * frames_per_scene * 256.0, f"--num-scenes {num_scenes}")
     root = Path(out)
+    with _ray_connection(ray_address):
+        return _run(root, num_scenes, frames_per_scene, seed, split, workers, resume, ray_address, config, progress)
+
+
+def _run(root: Path, num_scenes: int, frames_per_scene: int, seed: int, split: str, workers: int, resume: bool,
+         ray_address: str | None, config: GenerateConfig, progress: bool) -> dict[str, Any]:
     missing = [p for p in [root, *root.parents] if not p.exists()]
     check_output_dir(root, split, resume)  # bad folders refused before the lock is taken
     run_info = {"seed": seed, "num_scenes": num_scenes, "frames_per_scene": frames_per_scene,
@@ -627,7 +633,14 @@ def _execute(tasks, workers: int, ray_address: str | None, progress: bool):
         bar.close()
 
 
-def _execute_ray(tasks, address: str, bar):
+@contextlib.contextmanager
+def _ray_connection(address: str | None):
+    """Ray started or joined for the run (``--ray local`` / ``HOST:PORT``), before anything is
+    written: an address it cannot start or reach is a one-line ValueError naming it. A Ray this
+    process did not start is left running."""
+    if not address:
+        yield
+        return
     import ray
 
     started_here = not ray.is_initialized()
@@ -638,12 +651,18 @@ def _execute_ray(tasks, address: str, bar):
         except Exception as e:  # whatever Ray raises for a bad address: one line naming it
             raise ValueError(f"--ray {address}: cannot start or reach Ray ({type(e).__name__}: {first_line(e)})") from None
     try:
-        remote = ray.remote(_worker_task)
-        pending = [remote.remote(t) for t in tasks]
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            yield ray.get(done[0])
-            bar.update()
+        yield
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _execute_ray(tasks, address: str, bar):
+    import ray
+
+    remote = ray.remote(_worker_task)
+    pending = [remote.remote(t) for t in tasks]
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(done[0])
+        bar.update()
