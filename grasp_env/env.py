@@ -145,8 +145,8 @@ class CategoryGraspEnv(gym.Env):
             (render_height, render_width, 3) uint8 image) or ``"rgb_array_list"`` (the views since
             the last reset or render: one every ``1 / render_fps`` s of simulated time during the
             motions, so a grasp step yields its whole motion). The view needs pybullet visual
-            meshes, which pybullet never frees (about 0.25 MB a 1,400-face can per episode): watch
-            with it, run long soaks and benchmarks without.
+            meshes, built once per mesh (``simdata.physics``), so memory stays flat over episodes
+            with it too.
         render_width, render_height: size of the third-person view.
         control_mode: ``"grasp"``, ``"grasp_normalised"`` or ``"ee_delta"`` (Action Space).
         max_attempts: grasp mode: grasps per episode before it is truncated.

@@ -1,9 +1,12 @@
 """Test helpers: import a command of scripts/ (or bench/) as a module (they are files, not a
-package); generate a few small frames with the real generator."""
+package); generate a few small frames with the real generator; one torch thread per test module
+(``from _scripts import one_torch_thread``: an autouse fixture)."""
 import importlib.util
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -27,3 +30,14 @@ def generate_frames(root: Path, split: str, scenes: int, frames: int, seed: int)
                     "--num-scenes", str(scenes), "--frames-per-scene", str(frames), "--seed", str(seed),
                     "--split", split, "--config", str(cfg), "--quiet"], check=True, capture_output=True)
     return root / "data"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One torch thread for the module's tests: the CPU is shared, and more threads only contend."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

@@ -13,7 +13,7 @@ import torch
 
 from simdata import nocs_io
 from _bad_input import expect_refusal  # noqa: E402
-from _scripts import generate_frames, load_script  # noqa: E402
+from _scripts import generate_frames, load_script, one_torch_thread  # noqa: E402,F401
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"

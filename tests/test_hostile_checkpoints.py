@@ -15,7 +15,7 @@ import torch
 from ssp_pose.config import Config
 from ssp_pose.infer import Predictor
 from ssp_pose.model import SSPPose
-from _scripts import generate_frames, load_script  # noqa: E402
+from _scripts import generate_frames, load_script, one_torch_thread  # noqa: E402,F401
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from simdata.utils.lock import exclusive_lock
-from _scripts import generate_frames, load_script  # noqa: E402
+from _scripts import generate_frames, load_script, one_torch_thread  # noqa: E402,F401
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = REPO / "configs" / "tiny.yaml"

@@ -28,7 +28,7 @@ from ssp_pose.data.dataset import MixedSampler, PoseDataset, collate
 from simdata.prior import load_prior
 from ssp_pose.model import SSPPose
 from ssp_pose.train import EpochBatchSampler, build_optimizer, load_config, subsample_prior
-from _scripts import generate_frames, load_script  # noqa: E402
+from _scripts import generate_frames, load_script, one_torch_thread  # noqa: E402,F401
 
 REPO = Path(__file__).resolve().parents[1]
 train_cli = load_script("train", "scripts_train")
@@ -37,14 +37,8 @@ TINY = REPO / "configs" / "tiny.yaml"
 # Small enough for ~0.3 s a step on one core: 128 observed points, 256 prior points.
 SMALL = ["model.n_points=128", "model.n_prior_points=256"]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Module scope: also the module-scoped runs below use it (bit-identity needs the same threads).
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# one_torch_thread (autouse, module scope): also the module-scoped runs below use it (bit-identity
+# needs the same threads).
 
 
 @pytest.fixture(scope="module")
