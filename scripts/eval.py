@@ -258,6 +258,7 @@ def run_checkpoint(args) -> dict:
           f"{'; rotation search' if args.rotation_search else ''}"
           f"{f'; {args.resamples} point draws averaged' if args.resamples > 1 else ''}", flush=True)
     K = load_intrinsics(data, args.source, None)
+    encoded = not nocs_io.written_by_simdata(data)  # CAMERA25's 3-channel depth; ours is 16-bit
     entries = frame_entries(data, args.source, args.split, args.limit)
     results, files, n_inst, n_invalid, t_predict = [], {}, 0, 0, 0.0
     from tqdm import tqdm  # off with --quiet or when the output is not a terminal
@@ -267,7 +268,7 @@ def run_checkpoint(args) -> dict:
         prefix = data / args.source / entry
         label = nocs_io.read_label(f"{prefix}_label.pkl")
         result = ground_truth_from_label(label, f"{prefix}_label.pkl")  # a bad label is the label's fault
-        depth = nocs_io.read_depth(f"{prefix}_depth.png")
+        depth = nocs_io.read_depth(f"{prefix}_depth.png", encoded)
         mask_img = nocs_io.read_mask(f"{prefix}_mask.png")
         rgb = read_color(Path(f"{prefix}_color.png"))
         if depth.shape != mask_img.shape or rgb.shape[:2] != depth.shape:

@@ -384,7 +384,7 @@ def write_dataset_meta(root: Path, split: str, run: dict[str, Any]) -> None:
     path = root / "meta.json"
     with root_lock(root):
         meta = json.loads(path.read_text()) if path.exists() else {}
-        meta.setdefault("format", "NOCS CAMERA25 layout with SPD labels (simdata)")
+        meta.setdefault("format", nocs_io.SIMDATA_FORMAT)
         meta["code_version"] = code_version()
         meta.setdefault("splits", {})[split] = run
         cfg = run["config"]["scene"]

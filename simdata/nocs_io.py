@@ -37,6 +37,7 @@ Facts taken from the public readers, where they decide details the contract leav
 from __future__ import annotations
 
 import io
+import json
 import os
 import pickle
 import pickletools
@@ -141,13 +142,31 @@ def write_pickle(path: PathLike, obj: Any) -> None:
 
 # ----------------------------------------------------------------------------- depth
 
-def read_depth(path: PathLike) -> np.ndarray:
+#: ``meta.json`` "format" of a root this project's generator wrote (its depth: 16-bit single-channel).
+SIMDATA_FORMAT = "NOCS CAMERA25 layout with SPD labels (simdata)"
+
+
+def written_by_simdata(root: PathLike) -> bool:
+    """Whether ``root/meta.json`` says this project's generator wrote the root."""
+    try:
+        meta = json.loads((Path(root) / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("format") == SIMDATA_FORMAT
+
+
+def read_depth(path: PathLike, encoded: bool = True) -> np.ndarray:
     """Read a depth PNG as (H, W) uint16 millimetres (0 = no measurement).
 
-    Accepts uint16 single-channel PNGs and CAMERA's 3-channel 8-bit encoding
+    Accepts uint16 single-channel PNGs and, with ``encoded``, CAMERA's 3-channel 8-bit encoding
     (``img[:, :, 1] * 256 + img[:, :, 2]`` of the OpenCV array, 32001 -> 0, as SPD's load_depth).
+    ``encoded=False`` (a root :func:`written_by_simdata`, which never writes that encoding) refuses a
+    3-channel image: a colour PNG in a depth file's place would decode to nonsense distances.
     """
     img = _imread(path, cv2.IMREAD_UNCHANGED)
+    if img.ndim == 3 and not encoded:
+        raise ValueError(f"{path}: a {img.shape[2]}-channel {img.dtype} image (a colour picture?) where this "
+                         "dataset holds 16-bit single-channel depth (its meta.json names this generator)")
     if img.ndim == 3 and img.dtype == np.uint8 and img.shape[2] >= 3:
         depth = img[:, :, 1].astype(np.uint16) * np.uint16(256) + img[:, :, 2].astype(np.uint16)
         depth[depth == DEPTH_ENCODED_INVALID] = 0

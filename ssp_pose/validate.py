@@ -40,7 +40,7 @@ class ValidationSet:
         for entry in entries:
             prefix = self.root / source / entry
             label = nocs_io.read_label(f"{prefix}_label.pkl")
-            depth = nocs_io.read_depth(f"{prefix}_depth.png")
+            depth = nocs_io.read_depth(f"{prefix}_depth.png", not nocs_io.written_by_simdata(self.root))
             mask = nocs_io.read_mask(f"{prefix}_mask.png")
             ids = [int(i) for i in label["instance_ids"]]
             masks = np.stack([mask == i for i in ids]) if ids else np.zeros((0,) + mask.shape, bool)

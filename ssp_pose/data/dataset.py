@@ -247,6 +247,7 @@ class PoseDataset(Dataset):
         # The index counts pixels on the image every draw may read (the sensor's, for "mixed").
         self._depth_suffix = "_depth_clean.png" if depth == "clean" else "_depth.png"
         self.K = load_intrinsics(self.root, source, intrinsics)
+        self._depth_encoded = not nocs_io.written_by_simdata(self.root)  # our roots: 16-bit depth only
 
         if mask_mode == "perturbed":
             from ssp_pose.data.masks import MaskPerturbConfig, perturb_mask
@@ -327,7 +328,7 @@ class PoseDataset(Dataset):
     def _valid_counts(self, f: int, instance_ids) -> list[int]:
         prefix = self.root / self.frames[f]
         mask = nocs_io.read_mask(f"{prefix}_mask.png")
-        depth = nocs_io.read_depth(f"{prefix}{self._depth_suffix}")
+        depth = nocs_io.read_depth(f"{prefix}{self._depth_suffix}", self._depth_encoded)
         return [int(np.count_nonzero((mask == int(i)) & (depth > 0))) for i in instance_ids]
 
     def _sample_depth_suffix(self, index: int) -> str:
@@ -352,7 +353,7 @@ class PoseDataset(Dataset):
         inst_id, class_id = int(gt["instance_id"]), int(gt["class_id"])
         model_id = self.model_ids[int(gt["model"])]
 
-        depth_mm = nocs_io.read_depth(f"{prefix}{self._sample_depth_suffix(index)}")
+        depth_mm = nocs_io.read_depth(f"{prefix}{self._sample_depth_suffix(index)}", self._depth_encoded)
         mask_img = nocs_io.read_mask(f"{prefix}_mask.png")
         h, w = mask_img.shape
         if depth_mm.shape != (h, w):
