@@ -581,33 +581,51 @@ class _Undo:
 
     def refused(self) -> None:
         """A run refused before it wrote anything: the (empty) folders it made go again."""
-        if self.created is not None:
-            shutil.rmtree(self.created, ignore_errors=True)
-            return
-        for path in self.mine:
-            if path.is_dir() and not any(path.rglob("*")):
-                path.rmdir()
+        self._remove_empty_folders()
 
     def __call__(self, run_info: dict, resume: bool, error: BaseException) -> None:
         if resume:
             write_dataset_meta(self.root, self.split, {**run_info, "status": "failed",
                                                        "error": f"{type(error).__name__}: {first_line(error)}"})
             return
-        if self.created is not None:
-            shutil.rmtree(self.created, ignore_errors=True)
-            return
-        split_dir = self.root / "CAMERA" / self.split
-        for path in self.mine + [split_dir]:  # a fresh run's split folder held no file when it started
-            if path.is_dir():
-                shutil.rmtree(path, ignore_errors=True)
-            else:
+        root, split = self.root, self.split
+        with root_lock(root):  # the shared files: another split's writer may be at work beside this one
+            path = root / "meta.json"
+            try:
+                meta = json.loads(path.read_text()) if path.is_file() else {}
+            except (OSError, ValueError):
+                meta = {}
+            others = sorted(k for k in (meta.get("splits") or {}) if k != split) if isinstance(meta, dict) else []
+            # this split's own files (a fresh run's split folder held no file when it started)
+            for own in (root / "CAMERA" / split, root / "obj_models" / split):
+                shutil.rmtree(own, ignore_errors=True)
+            for own in (root / "CAMERA" / f"{split}_list.txt", root / "obj_models" / f"camera_{split}.pkl"):
+                if own in self.mine:
+                    own.unlink(missing_ok=True)
+            mug_meta = root / "obj_models" / "mug_meta.pkl"
+            if mug_meta in self.mine and not others:
+                mug_meta.unlink(missing_ok=True)
+            if others:  # keep the other splits' records; drop this one's
+                meta["splits"].pop(split, None)
+                atomic_write_json(path, meta, indent=1, sort_keys=True)
+            elif self.meta is None:
                 path.unlink(missing_ok=True)
-        if split_dir not in self.mine:
-            split_dir.mkdir()  # the empty folder it found
-        if self.meta is None:
-            (self.root / "meta.json").unlink(missing_ok=True)
-        else:
-            atomic_write_bytes(self.root / "meta.json", self.meta)
+            else:
+                atomic_write_bytes(path, self.meta)
+        if root / "CAMERA" / split not in self.mine:
+            (root / "CAMERA" / split).mkdir(parents=True, exist_ok=True)  # the empty folder it found
+        self._remove_empty_folders()
+
+    def _remove_empty_folders(self) -> None:
+        """The folders this run made, where they are empty again (the root and its parents too)."""
+        folders = [p for p in self.mine if p.suffix == ""]  # CAMERA/<split>, obj_models/<split>, CAMERA, obj_models
+        if self.created is not None:
+            folders += [self.root, *[p for p in self.root.parents if p == self.created or self.created in p.parents]]
+        for folder in folders:
+            try:
+                folder.rmdir()
+            except OSError:  # not empty (another writer's files), or gone already
+                pass
 
 
 def _execute(tasks, workers: int, ray_address: str | None, progress: bool):
