@@ -147,7 +147,7 @@ def read_checkpoint(path: Path, what: str) -> dict:
 
 def check_metrics(metrics: dict, flag: str, path: Path, full: bool = True) -> None:
     """What the card reads of an eval.py ``metrics.json``, checked before anything is written:
-    ``mean`` and each ``per_class`` row (a dict, or null for an absent class) with a number for
+    ``mean`` and each ``per_class`` row (a dict, or ``"absent"`` / null for a class without objects) with a number for
     every metric; with ``full`` also ``data`` (a folder), ``split``, ``n_images`` and ``n_gt``."""
     def numbers(row, where):
         bad = [m for m in METRICS if not isinstance(row.get(m), (int, float)) or isinstance(row.get(m), bool)]
@@ -159,9 +159,9 @@ def check_metrics(metrics: dict, flag: str, path: Path, full: bool = True) -> No
     if not isinstance(metrics.get("per_class"), dict):
         raise ValueError(f"{flag} {path}: 'per_class' is not an object of classes")
     for name, row in metrics["per_class"].items():
-        if row is not None:
+        if row is not None and row != "absent":  # a class without objects in the split
             if not isinstance(row, dict):
-                raise ValueError(f"{flag} {path}: per_class {name!r} is neither an object nor null")
+                raise ValueError(f"{flag} {path}: per_class {name!r} is neither an object of metrics nor 'absent'")
             numbers(row, f"per_class {name!r}")
     if not full:
         return

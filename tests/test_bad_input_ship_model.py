@@ -36,7 +36,7 @@ def inputs(tmp_path):
     ev.mkdir()
     row = {m: 10.0 for m in METRICS}
     (ev / "metrics.json").write_text(json.dumps({"data": str(data), "split": "test", "n_images": 1, "n_gt": {"can": 1},
-                                                 "mean": row, "per_class": {"can": row, "mug": None}}))
+                                                 "mean": row, "per_class": {"can": row, "mug": "absent"}}))
     out = tmp_path / "shipped"
     out.mkdir()
     for name in ("ssp_pose_d_cpu.pt", "MODEL_CARD.md", "curves.png"):
