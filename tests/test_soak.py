@@ -62,7 +62,7 @@ def test_rendering_episodes_keep_memory_flat():
     the growth per episode after the warm-up stays far below the ~1.2 MB of the uncached build (three
     cans an episode; measured 0.2 MB with the cache, in this file's order)."""
     env = gym.make(grasp_env.ENV_ID, categories=("can",), num_objects=(3, 3), image_width=64, image_height=48,
-                   shadows=False, render_mode="rgb_array")
+                   shadows=False, render_mode="rgb_array", render_width=64, render_height=48)
     try:
         for i in range(30):
             env.reset(seed=i)
