@@ -28,6 +28,7 @@ import dataclasses
 import fcntl
 import json
 import os
+import shutil
 import subprocess
 import time
 from collections import deque
@@ -39,8 +40,10 @@ from typing import Any
 import numpy as np
 
 from simdata import categories, nocs_io, shapes
-from simdata.utils.atomic import atomic_write_json
+from simdata.utils.atomic import TMP_SUFFIX, atomic_write_bytes, atomic_write_json
+from simdata.utils.checks import check_fits_memory, check_workers
 from simdata.utils.cli import first_line
+from simdata.utils.lock import exclusive_lock
 from simdata.noise import DepthNoiseConfig, add_depth_noise
 from simdata.scene import SceneConfig, mesh_pool, sample_camera_poses, sample_scene
 
@@ -316,7 +319,11 @@ def check_run_matches(root: Path, split: str, run: dict[str, Any], resume: bool)
     try:
         meta = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path} is unreadable ({e}): repair or remove it, or choose another --out") from e
+        raise ValueError(f"{path} is unreadable ({e}): repair or remove it, or choose another --out") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("splits", {}), dict) \
+            or not all(isinstance(v, dict) for v in meta.get("splits", {}).values()):
+        raise ValueError(f"{path}: not a meta.json of this generator (expected an object with a 'splits' object "
+                         f"of run records, got a JSON {type(meta).__name__}): choose another --out")
     new = json.loads(json.dumps(run))  # tuples -> lists, as stored
     old = meta.get("splits", {}).get(split)
     if resume and old is not None:
@@ -377,7 +384,7 @@ def write_dataset_meta(root: Path, split: str, run: dict[str, Any]) -> None:
     path = root / "meta.json"
     with root_lock(root):
         meta = json.loads(path.read_text()) if path.exists() else {}
-        meta.setdefault("format", "NOCS CAMERA25 layout with SPD labels (simdata)")
+        meta.setdefault("format", nocs_io.SIMDATA_FORMAT)
         meta["code_version"] = code_version()
         meta.setdefault("splits", {})[split] = run
         cfg = run["config"]["scene"]
@@ -467,31 +474,56 @@ def run(
         raise ValueError(f"--num-scenes must be at least 1, got {num_scenes}")
     if not 1 <= frames_per_scene <= MAX_FRAMES_PER_SCENE:
         raise ValueError(f"--frames-per-scene must be in 1..{MAX_FRAMES_PER_SCENE} (the public loaders' limit), got {frames_per_scene}")
-    if workers < 1:
-        raise ValueError(f"--workers must be at least 1, got {workers}")
+    check_workers(workers, "--workers")
     if seed < 0:
         raise ValueError(f"--seed must be non-negative, got {seed}")
     config = config or GenerateConfig()
     mesh_pool(config.scene, split)  # a bad meshes folder fails here, before anything is written
     if not str(out).strip():
         raise ValueError("--out: an empty path (name the dataset root folder)")
+    # The run's bookkeeping (a task and a record per scene, the finished frames' list) before any of it.
+    check_fits_memory(num_scenes * (len(json.dumps(config.to_dict())) + 512.0)
+                      + num_scenes * frames_per_scene * 256.0, f"--num-scenes {num_scenes}")
     root = Path(out)
-    check_output_dir(root, split, resume)
+    with _ray_connection(ray_address):
+        return _run(root, num_scenes, frames_per_scene, seed, split, workers, resume, ray_address, config, progress)
+
+
+def _run(root: Path, num_scenes: int, frames_per_scene: int, seed: int, split: str, workers: int, resume: bool,
+         ray_address: str | None, config: GenerateConfig, progress: bool) -> dict[str, Any]:
+    missing = [p for p in [root, *root.parents] if not p.exists()]
+    check_output_dir(root, split, resume)  # bad folders refused before the lock is taken
     run_info = {"seed": seed, "num_scenes": num_scenes, "frames_per_scene": frames_per_scene,
                 "config": config.to_dict(), "status": "running"}
-    check_run_matches(root, split, run_info, resume)
-    write_dataset_meta(root, split, run_info)
-    todo = [i for i in range(num_scenes) if not (resume and scene_complete(root, split, i, frames_per_scene))]
-    tasks = [(str(root), split, i, seed, frames_per_scene, config.to_dict()) for i in todo]
-    start = time.perf_counter()
-    stats = list(_execute(tasks, workers, ray_address, progress))
-    wall = time.perf_counter() - start
-    models = {k: v for st in stats for k, v in st.pop("models").items()}
-    counts = finalize(root, split, num_scenes, frames_per_scene, config, models)
-    written = sum(s["frames_written"] for s in stats)
-    breakdown = {k: sum(s[k] for s in stats) for k in ("physics", "render", "noise", "write")}
-    run_info.update(status="complete", **counts)
-    write_dataset_meta(root, split, run_info)
+    undo = _Undo(root, split, missing[-1] if missing else None)
+    split_dir = root / "CAMERA" / split
+    split_dir.mkdir(parents=True, exist_ok=True)
+    # One writer per split for the whole run, on the split's folder (no lock file in the dataset).
+    with exclusive_lock(split_dir, f"--out {root} --split {split}"):
+        try:  # again under the lock: a writer that finished meanwhile left scenes this run must not mix with
+            check_output_dir(root, split, resume)
+            check_run_matches(root, split, run_info, resume)
+        except ValueError:
+            undo.refused()
+            raise
+        if resume:
+            _remove_stray_temporaries(root, split)
+        try:
+            write_dataset_meta(root, split, run_info)
+            todo = [i for i in range(num_scenes) if not (resume and scene_complete(root, split, i, frames_per_scene))]
+            tasks = [(str(root), split, i, seed, frames_per_scene, config.to_dict()) for i in todo]
+            start = time.perf_counter()
+            stats = list(_execute(tasks, workers, ray_address, progress))
+            wall = time.perf_counter() - start
+            models = {k: v for st in stats for k, v in st.pop("models").items()}
+            counts = finalize(root, split, num_scenes, frames_per_scene, config, models)
+        except Exception as e:
+            undo(run_info, resume, e)
+            raise
+        written = sum(s["frames_written"] for s in stats)
+        breakdown = {k: sum(s[k] for s in stats) for k in ("physics", "render", "noise", "write")}
+        run_info.update(status="complete", **counts)
+        write_dataset_meta(root, split, run_info)
     return {"frames_written": written, "scenes_done": len(stats), "wall_s": wall,
             "fps": written / wall if wall > 0 else 0.0, "breakdown_s": breakdown, **counts}
 
@@ -517,6 +549,85 @@ def _init_worker(threads: int) -> None:
     apply_caps(threads)
 
 
+def _remove_stray_temporaries(root: Path, split: str) -> None:
+    """The atomic writers' temporaries of the root's own files that a killed run left
+    (``.meta.json.{random}.tmp`` ...; a frame's are its scene's business: ``nocs_io``). The shared
+    files are written under :func:`root_lock`, so holding it no other split's write is in flight."""
+    with root_lock(root):
+        for folder, name in ((root, "meta.json"), (root / "CAMERA", f"{split}_list.txt"),
+                             (root / "obj_models", f"camera_{split}.pkl"), (root / "obj_models", "mug_meta.pkl")):
+            for tmp in folder.glob(f".{name}.*{TMP_SUFFIX}") if folder.is_dir() else []:
+                tmp.unlink(missing_ok=True)
+
+
+class _Undo:
+    """What a failed run does to the root it found (the state is read when the run starts).
+
+    A fresh split's run that fails (a corrupt background image, a mesh of the wrong unit, an
+    unreachable Ray address) takes back everything it wrote: its scene folder, list file and model
+    pickle, ``meta.json`` as it was (or none), and the root itself when the run made it. A
+    ``--resume`` keeps its complete frames for the next resume and records ``status: failed``
+    with the reason in the split's ``meta.json`` record. An interrupted run (Ctrl-C, SIGKILL)
+    stays ``running``: ``--resume`` completes it.
+    """
+
+    def __init__(self, root: Path, split: str, created: Path | None):
+        self.root, self.split, self.created = root, split, created
+        self.meta = (root / "meta.json").read_bytes() if (root / "meta.json").is_file() else None
+        self.mine = [root / "CAMERA" / split, root / "CAMERA" / f"{split}_list.txt",
+                     root / "obj_models" / f"camera_{split}.pkl", root / "obj_models" / "mug_meta.pkl",
+                     root / "obj_models" / split, root / "CAMERA", root / "obj_models"]
+        self.mine = [p for p in self.mine if not p.exists()]  # what this run will have made
+
+    def refused(self) -> None:
+        """A run refused before it wrote anything: the (empty) folders it made go again."""
+        self._remove_empty_folders()
+
+    def __call__(self, run_info: dict, resume: bool, error: BaseException) -> None:
+        if resume:
+            write_dataset_meta(self.root, self.split, {**run_info, "status": "failed",
+                                                       "error": f"{type(error).__name__}: {first_line(error)}"})
+            return
+        root, split = self.root, self.split
+        with root_lock(root):  # the shared files: another split's writer may be at work beside this one
+            path = root / "meta.json"
+            try:
+                meta = json.loads(path.read_text()) if path.is_file() else {}
+            except (OSError, ValueError):
+                meta = {}
+            others = sorted(k for k in (meta.get("splits") or {}) if k != split) if isinstance(meta, dict) else []
+            # this split's own files (a fresh run's split folder held no file when it started)
+            for own in (root / "CAMERA" / split, root / "obj_models" / split):
+                shutil.rmtree(own, ignore_errors=True)
+            for own in (root / "CAMERA" / f"{split}_list.txt", root / "obj_models" / f"camera_{split}.pkl"):
+                if own in self.mine:
+                    own.unlink(missing_ok=True)
+            mug_meta = root / "obj_models" / "mug_meta.pkl"
+            if mug_meta in self.mine and not others:
+                mug_meta.unlink(missing_ok=True)
+            if others:  # keep the other splits' records; drop this one's
+                meta["splits"].pop(split, None)
+                atomic_write_json(path, meta, indent=1, sort_keys=True)
+            elif self.meta is None:
+                path.unlink(missing_ok=True)
+            else:
+                atomic_write_bytes(path, self.meta)
+        if root / "CAMERA" / split not in self.mine:
+            (root / "CAMERA" / split).mkdir(parents=True, exist_ok=True)  # the empty folder it found
+        self._remove_empty_folders()
+
+    def _remove_empty_folders(self) -> None:
+        """The folders this run made, where they are empty again (the root and its parents too)."""
+        folders = [p for p in self.mine if p.suffix == ""]  # CAMERA/<split>, obj_models/<split>, CAMERA, obj_models
+        if self.created is not None:
+            folders += [self.root, *[p for p in self.root.parents if p == self.created or self.created in p.parents]]
+        for folder in folders:
+            try:
+                folder.rmdir()
+            except OSError:  # not empty (another writer's files), or gone already
+                pass
+
+
 def _execute(tasks, workers: int, ray_address: str | None, progress: bool):
     from tqdm import tqdm
 
@@ -540,7 +651,14 @@ def _execute(tasks, workers: int, ray_address: str | None, progress: bool):
         bar.close()
 
 
-def _execute_ray(tasks, address: str, bar):
+@contextlib.contextmanager
+def _ray_connection(address: str | None):
+    """Ray started or joined for the run (``--ray local`` / ``HOST:PORT``), before anything is
+    written: an address it cannot start or reach is a one-line ValueError naming it. A Ray this
+    process did not start is left running."""
+    if not address:
+        yield
+        return
     import ray
 
     started_here = not ray.is_initialized()
@@ -551,12 +669,18 @@ def _execute_ray(tasks, address: str, bar):
         except Exception as e:  # whatever Ray raises for a bad address: one line naming it
             raise ValueError(f"--ray {address}: cannot start or reach Ray ({type(e).__name__}: {first_line(e)})") from None
     try:
-        remote = ray.remote(_worker_task)
-        pending = [remote.remote(t) for t in tasks]
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            yield ray.get(done[0])
-            bar.update()
+        yield
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _execute_ray(tasks, address: str, bar):
+    import ray
+
+    remote = ray.remote(_worker_task)
+    pending = [remote.remote(t) for t in tasks]
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(done[0])
+        bar.update()

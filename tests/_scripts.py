@@ -1,9 +1,12 @@
 """Test helpers: import a command of scripts/ (or bench/) as a module (they are files, not a
-package); generate a few small frames with the real generator."""
+package); generate a few small frames with the real generator; one torch thread per test module
+(``from _scripts import one_torch_thread``: an autouse fixture)."""
 import importlib.util
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -46,3 +49,14 @@ def write_tiny_detector(path: Path, class_id: int, width: int = 4) -> Path:
         last.bias[-1] = 2.2  # predicted mask IoU ~0.9
     torch.save({"width": width, "model": model.state_dict()}, path)
     return path
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """One torch thread for the module's tests: the CPU is shared, and more threads only contend."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

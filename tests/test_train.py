@@ -28,7 +28,7 @@ from ssp_pose.data.dataset import MixedSampler, PoseDataset, collate
 from simdata.prior import load_prior
 from ssp_pose.model import SSPPose
 from ssp_pose.train import EpochBatchSampler, build_optimizer, load_config, subsample_prior
-from _scripts import generate_frames, load_script  # noqa: E402
+from _scripts import generate_frames, load_script, one_torch_thread  # noqa: E402,F401
 
 REPO = Path(__file__).resolve().parents[1]
 train_cli = load_script("train", "scripts_train")
@@ -37,14 +37,8 @@ TINY = REPO / "configs" / "tiny.yaml"
 # Small enough for ~0.3 s a step on one core: 128 observed points, 256 prior points.
 SMALL = ["model.n_points=128", "model.n_prior_points=256"]
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # Module scope: also the module-scoped runs below use it (bit-identity needs the same threads).
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# one_torch_thread (autouse, module scope): also the module-scoped runs below use it (bit-identity
+# needs the same threads).
 
 
 @pytest.fixture(scope="module")
@@ -478,7 +472,7 @@ def _bn_reference(model: SSPPose, batches: list[dict]) -> dict[tuple[str, bool],
     return {k: tuple(torch.stack(v).mean(0)) for k, v in calls.items()}
 
 
-def test_reship_a_shipped_checkpoint_from_its_history(straight_run, data_root, tmp_path):
+def test_reship_a_shipped_checkpoint_from_its_history(straight_run, data_root, tmp_path, capsys):
     """ship_model.py --checkpoint re-ships a shipped checkpoint without the run folders: the stages
     from its history, the training data from its record (or, for a file without the record, counted
     from --data with --instances or --frames); bad input is refused with the argument named."""
@@ -503,14 +497,14 @@ def test_reship_a_shipped_checkpoint_from_its_history(straight_run, data_root, t
     # a shipped file from before the training_data record needs --instances
     old = tmp_path / "old.pt"
     torch.save({k: v for k, v in a.items() if k != "training_data"}, old)
-    with pytest.raises(SystemExit, match="--instances"):
-        ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out)])
-    with pytest.raises(SystemExit, match="--instances must be at least 1"):
-        ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
-                       "--instances", "0"])
-    with pytest.raises(SystemExit, match="fewer than --frames 7"):
-        ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
-                       "--frames", "7"])
+    assert ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out)]) == 2
+    assert "--instances" in capsys.readouterr().err
+    assert ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
+                          "--instances", "0"]) == 2
+    assert "--instances must be at least 1" in capsys.readouterr().err
+    assert ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
+                          "--frames", "7"]) == 2
+    assert "fewer than --frames 7" in capsys.readouterr().err
     ship_cli.main(["--checkpoint", str(old), "--data", str(data_root), "--eval", str(ev), "--out", str(out),
                    "--frames", "4"])
     assert torch.load(out / "ssp_pose_d_cpu.pt", weights_only=True)["training_data"]["frames"] == 4
