@@ -26,6 +26,7 @@ ours) of one unsure instance at batch 1 beside the plain direct path, for each `
 at batch 1: K draws through one forward plus their average, against one draw. ``--refine DATA``
 times the whole pose path of the shipped checkpoint per instance, batch 1 (one mask a call), one
 thread, without and with the depth refinement (``Predictor(..., refine="icp")``, ``ssp_pose.refine``),
+each with and without the rotation search (the Predictor's default: on),
 on the first ``--refine-frames`` frames of ``DATA/CAMERA/{--refine-split}`` with their GT masks: the
 median wall and CPU (process) seconds per instance of each path (target: refined <= 0.1 s).
 """
@@ -303,8 +304,10 @@ def refine_speed(data: Path, split: str, n_frames: int, repeats: int) -> dict:
         rgb = np.zeros(depth.shape + (3,), np.uint8)
         frames += [(rgb, depth, (mask == i)[None], np.array([c])) for i, c in zip(label["instance_ids"], label["class_ids"])]
     out = {"data": str(data), "split": split, "frames": n_frames, "instances": len(frames)}
-    for mode in ("none", "icp"):
-        predictor = Predictor.from_checkpoint(SHIPPED_CHECKPOINT, refine=mode)
+    paths = {"none_no_search": ("none", False), "none": ("none", None), "icp_no_search": ("icp", False),
+             "icp": ("icp", None)}  # None: the Predictor's default rotation search (on)
+    for mode, (refine, search) in paths.items():
+        predictor = Predictor.from_checkpoint(SHIPPED_CHECKPOINT, refine=refine, rotation_search=search)
         predictor.predict(*frames[0][:4], K)  # warm-up
         wall, cpu = [], []
         for rgb, depth, masks, ids in frames:
@@ -316,10 +319,12 @@ def refine_speed(data: Path, split: str, n_frames: int, repeats: int) -> dict:
                 c.append(time.process_time() - c0)
             wall.append(min(w))
             cpu.append(min(c))
-        out[mode] = {"median_wall_s": statistics.median(wall), "median_cpu_s": statistics.median(cpu)}
-        print(f"pose path, refine {mode}: {out[mode]['median_wall_s'] * 1000:.1f} ms wall, "
-              f"{out[mode]['median_cpu_s'] * 1000:.1f} ms CPU per instance (median of {len(frames)}, batch 1, "
-              f"{torch.get_num_threads()} thread(s))", flush=True)
+        out[mode] = {"median_wall_s": statistics.median(wall), "median_cpu_s": statistics.median(cpu),
+                     "mean_wall_s": statistics.fmean(wall), "mean_cpu_s": statistics.fmean(cpu)}
+        print(f"pose path, refine {refine}, rotation search {'on' if predictor.rotation_search else 'off'}: "
+              f"{out[mode]['median_wall_s'] * 1000:.1f} ms wall, {out[mode]['median_cpu_s'] * 1000:.1f} ms CPU "
+              f"per instance (median of {len(frames)}; mean {out[mode]['mean_wall_s'] * 1000:.1f} wall, "
+              f"{out[mode]['mean_cpu_s'] * 1000:.1f} CPU; batch 1, {torch.get_num_threads()} thread(s))", flush=True)
     for clock in ("wall", "cpu"):  # on a shared machine wall time is CPU time times the load
         v = out["icp"][f"median_{clock}_s"]
         print(f"  refined path {v:.3f} s/instance {clock} (target <= {TARGET_REFINED_S} s): "

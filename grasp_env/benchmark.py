@@ -62,8 +62,9 @@ class RolloutConfig:
     sweep_trans_cm: tuple[float, ...] = SWEEP_TRANS_CM
     #: the camera's depth as a sensor measures it (the env's ``depth_noise``); False: exact depth
     depth_noise: bool = True
-    #: ssp policy: the predictor's rotation search of unsure estimates (ssp_pose.search)
-    rotation_search: bool = False
+    #: ssp policy: the predictor's rotation search of unsure estimates (ssp_pose.search); None:
+    #: the Predictor's default (on with the pose head)
+    rotation_search: bool | None = None
     #: ssp policy: point draws per instance the predictor averages (ssp_pose.ensemble)
     resamples: int = 1
     #: the env's target_in_view: targets never cut off by the image border

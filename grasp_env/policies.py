@@ -317,7 +317,8 @@ class SSPPosePolicy(_PlannerPolicy):
             that does not refine itself gets the same stage (``ssp_pose.infer.refine_predictions``).
         masks: where the masks come from (``MASK_SOURCES``, :func:`observed_masks`).
         rotation_search: the checkpoint's predictor searches the rotation of unsure estimates
-            (``ssp_pose.search``); with ``predictor``, set it on the predictor instead (an error here).
+            (``ssp_pose.search``; None: the Predictor's default, on with the pose head); with
+            ``predictor``, set it on the predictor instead (an error here).
         resamples: the checkpoint's predictor averages this many point draws per instance
             (``ssp_pose.ensemble``); with ``predictor``, likewise set it on the predictor.
         detector: with ``masks="detect"``: a :class:`ssp_pose.detect.Detector` (default the
@@ -327,7 +328,7 @@ class SSPPosePolicy(_PlannerPolicy):
 
     def __init__(self, checkpoint: str | None = None, device: str = "cpu", mug_frame: str = "body",
                  planner: GraspPlanner | None = None, predictor=None, refine: str = "none", masks: str = "gt",
-                 rotation_search: bool = False, resamples: int = 1, detector=None):
+                 rotation_search: bool | None = None, resamples: int = 1, detector=None):
         super().__init__(planner)
         self.masks = masks
         self.detector = _detector_for(masks, detector)
@@ -340,8 +341,8 @@ class SSPPosePolicy(_PlannerPolicy):
                              "mug_frame='body'")
         self.refine = refine
         self._prior = None
-        if predictor is not None and (rotation_search or resamples != 1):
-            what = "rotation_search" if rotation_search else "resamples"
+        if predictor is not None and (rotation_search is not None or resamples != 1):
+            what = "rotation_search" if rotation_search is not None else "resamples"
             raise ValueError(f"{what}: applies to a checkpoint's predictor; with predictor=..., "
                              f"build it with ssp_pose.Predictor(..., {what}=...) instead")
         if predictor is None:
@@ -495,7 +496,7 @@ POLICIES = ("gt", "ssp", "heuristic", "noisy", "estimator", "replay")
 
 def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float = 0.0, noise_trans_cm: float = 0.0,
                 noise_size_frac: float = 0.0, seed: int = 0, device: str = "cpu", refine: str = "none",
-                masks: str = "gt", noise_axis: str = "random", rotation_search: bool = False,
+                masks: str = "gt", noise_axis: str = "random", rotation_search: bool | None = None,
                 resamples: int = 1, estimator=None, poses: str | None = None):
     """A policy by name (``POLICIES``); ``masks`` applies to the vision policies (ssp, heuristic,
     estimator, replay), ``refine``, ``rotation_search`` and ``resamples`` to ssp, ``estimator`` (a

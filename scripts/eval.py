@@ -3,7 +3,7 @@
 
     python scripts/eval.py --checkpoint CKPT --data DIR --out OUT [--masks {gt,perturbed,detect,FILE}]
         [--split test] [--source CAMERA|Real] [--iou-mode nocs|per_axis] [--limit N] [--overlays N]
-        [--rotation-search] [--resamples K] [--refine {none,icp}] [--quiet]
+        [--[no-]rotation-search] [--resamples K] [--refine {none,icp}] [--quiet]
     python scripts/eval.py --results DIR_OR_FILES... --out OUT [--iou-mode nocs|per_axis]
 
 Writes
@@ -275,7 +275,7 @@ def run_checkpoint(args) -> dict:
                                           refine=args.refine)
     print(f"config {predictor.config.name}: direct={predictor.direct} "
           f"n_points={predictor.n_points}; masks: {args.masks}; refine: {args.refine}"
-          f"{'; rotation search' if args.rotation_search else ''}"
+          f"{'; rotation search' if predictor.rotation_search else ''}"
           f"{f'; {args.resamples} point draws averaged' if args.resamples > 1 else ''}", flush=True)
     K = load_intrinsics(data, args.source, None)
     encoded = not nocs_io.written_by_simdata(data)  # CAMERA25's 3-channel depth; ours is 16-bit
@@ -332,7 +332,7 @@ def run_checkpoint(args) -> dict:
         mode, f"detections from {args.masks}")
     extra = {"masks": args.masks, "checkpoint": str(args.checkpoint), "config": predictor.config.name,
              "data": str(data), "source": args.source, "split": args.split,
-             "rotation_search": args.rotation_search, "resamples": args.resamples, "refine": args.refine,
+             "rotation_search": predictor.rotation_search, "resamples": args.resamples, "refine": args.refine,
              "instances": n_inst, "instances_too_few_points": n_invalid,
              "predict_s_per_image": t_predict / len(entries)}
     detection = None
@@ -375,8 +375,9 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (1 per free core; on a busy machine 1 is often fastest)")
-    ap.add_argument("--rotation-search", action="store_true",
-                    help="search the rotation of unsure estimates (ssp_pose.search; ours, not the paper's)")
+    ap.add_argument("--rotation-search", action=argparse.BooleanOptionalAction, default=None,
+                    help="search the rotation of unsure estimates (ssp_pose.search; ours, not the paper's); "
+                         "default: the Predictor's (on with the pose head); --no-rotation-search: off")
     ap.add_argument("--resamples", type=int, default=1, metavar="K",
                     help="draw each instance's points K times and average the answers (ssp_pose.ensemble; "
                          "ours, not the paper's; default 1)")
@@ -394,7 +395,7 @@ def main(argv=None) -> int:
             raise ValueError(f"--overlays must be >= 0, got {args.overlays}")
         if args.threads is not None and args.threads < 1:
             raise ValueError(f"--threads must be at least 1, got {args.threads}")
-        if args.rotation_search and not args.checkpoint:
+        if args.rotation_search is not None and not args.checkpoint:
             raise ValueError("--rotation-search applies to --checkpoint only (--results are scored as they are)")
         if args.resamples < 1:
             raise ValueError(f"--resamples must be at least 1, got {args.resamples}")

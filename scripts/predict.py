@@ -25,8 +25,9 @@ Inputs
   --detector FILE     with ``detect``: default the shipped detector (ssp_pose/checkpoints/detector.pt).
   --checkpoint FILE   default: the shipped model (ssp_pose/checkpoints/ssp_pose_d_cpu.pt), read with
                       torch.load(weights_only=True).
-  --rotation-search   search the rotation of unsure estimates again (ssp_pose.search; ours, not the
-                      paper's): toppled bottles, cans, mugs.
+  --[no-]rotation-search  search the rotation of unsure estimates again (ssp_pose.search; ours, not
+                      the paper's): toppled bottles, cans, mugs. Default: on (the Predictor's default
+                      with the pose head); --no-rotation-search turns it off.
   --resamples K       draw each instance's points K times and average the K answers
                       (ssp_pose.ensemble; ours, not the paper's): K times the network's work, steadier
                       rotations (docs/RESULTS.md). Default 1.
@@ -451,7 +452,7 @@ def predict(args) -> Path:
     meta = {"image_size": [int(depth.shape[1]), int(depth.shape[0])],
             "intrinsics": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]},
             "checkpoint": str(checkpoint), "config": predictor.config.name,
-            "rotation_search": args.rotation_search, "resamples": args.resamples, "refine": args.refine,
+            "rotation_search": predictor.rotation_search, "resamples": args.resamples, "refine": args.refine,
             "inputs": {"rgb": str(args.rgb), "depth": str(args.depth), "masks": str(args.masks)}}
     if args.masks == DETECT:
         meta["detector"] = str(args.detector or "shipped")
@@ -480,8 +481,9 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--seed", type=int, default=0, help="point sampling seed")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    ap.add_argument("--rotation-search", action="store_true",
-                    help="search the rotation of unsure estimates (ssp_pose.search; ours, not the paper's)")
+    ap.add_argument("--rotation-search", action=argparse.BooleanOptionalAction, default=None,
+                    help="search the rotation of unsure estimates (ssp_pose.search; ours, not the paper's); "
+                         "default: the Predictor's (on with the pose head); --no-rotation-search: off")
     ap.add_argument("--resamples", type=int, default=1, metavar="K",
                     help="average K point draws per instance (ssp_pose.ensemble; ours, not the paper's)")
     ap.add_argument("--refine", default=DEFAULT_REFINE, choices=REFINE_MODES,

@@ -151,8 +151,9 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
     ap.add_argument("--image-size", type=image_size, default="640x480", help="WxH")
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--failure-images", type=int, default=3, help="failure pictures saved per category")
-    ap.add_argument("--rotation-search", action="store_true",
-                    help="ssp policy: search the rotation of unsure estimates (ssp_pose.search; ours, not the paper's)")
+    ap.add_argument("--rotation-search", action=argparse.BooleanOptionalAction, default=None,
+                    help="ssp policy: search the rotation of unsure estimates (ssp_pose.search; ours, not the "
+                         "paper's); default: the Predictor's (on); --no-rotation-search: off")
     ap.add_argument("--resamples", type=int, default=1, metavar="K",
                     help="ssp policy: average K point draws per instance (ssp_pose.ensemble; ours, not the "
                          "paper's; default 1)")
@@ -187,7 +188,7 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
         ap.error("--sweep needs --policy noisy")
     if a.refine != "none" and a.policy != "ssp":
         ap.error("--refine applies to --policy ssp only")
-    if a.rotation_search and a.policy != "ssp":
+    if a.rotation_search is not None and a.policy != "ssp":
         ap.error("--rotation-search applies to --policy ssp only")
     if a.resamples < 1:
         ap.error(f"--resamples must be at least 1, got {a.resamples}")
@@ -318,7 +319,7 @@ def main(argv=None) -> dict:
     else:
         benchmark.plot_success(summary, out / "success.png", f"policy {cfg.policy}, masks {cfg.masks}" +
                                (f", refine {cfg.refine}" if cfg.refine != "none" else "") +
-                               (", rotation search" if cfg.rotation_search else "") +
+                               (", no rotation search" if cfg.rotation_search is False and cfg.policy == "ssp" else "") +
                                (f", {cfg.resamples} point draws" if cfg.resamples > 1 else "") +
                                (", target in view" if cfg.target_in_view else ""))
     atomic_write_json(out / "summary.json", summary, indent=2)

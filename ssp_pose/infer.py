@@ -11,8 +11,8 @@ branch is needed at inference". For the rows without it (A2, B1) the encoder run
 and the category prior, the deformation and matching heads give NOCS coordinates, and the pose is
 solved by Umeyama + RANSAC (:meth:`~ssp_pose.model.SSPPose.solve_pose_from_nocs`, SPD's
 post-processing). All instances of a call go through one batched forward. With
-``rotation_search=True`` (ours, not the paper's; off by default) the unsure estimates of the pose
-head are searched again over turned copies of their points (:mod:`ssp_pose.search`); with
+``rotation_search`` (ours, not the paper's; on by default where the pose head answers) the unsure
+estimates of the pose head are searched again over turned copies of their points (:mod:`ssp_pose.search`); with
 ``resamples=K`` (ours too, default 1) each instance's points are drawn K times and the K answers
 averaged (:mod:`ssp_pose.ensemble`), every draw through the same batched forward. With
 ``refine="icp"`` (ours, the default) each pose is then refined on its mask's depth points
@@ -61,7 +61,7 @@ from ssp_pose.config import Config
 from ssp_pose.ensemble import average_draws
 from ssp_pose.model import SSPPose
 from ssp_pose.refine import DEFAULT_REFINE, REFINE_MODES, fit_table_plane, refine_pose
-from ssp_pose.search import search_uncertain
+from ssp_pose.search import DEFAULT_ROTATION_SEARCH, search_uncertain
 
 #: SPD's evaluate.py gives detections with fewer foreground points than this an identity pose.
 MIN_POINTS = 32
@@ -228,6 +228,8 @@ class Predictor:
             estimate is unsure (:mod:`ssp_pose.search`; ours, not the paper's): two more pose-head
             forwards (24 turned copies of each such instance in one batch, then the refining turn)
             and, with the prior branch (``model.prior``), the matching branch once for the end.
+            None (default): ``ssp_pose.search.DEFAULT_ROTATION_SEARCH`` (on) where the
+            configuration has the pose head (``model.direct``), off on the NOCS path.
         resamples: point sets drawn per instance, their answers averaged (:mod:`ssp_pose.ensemble`;
             ours, not the paper's): K times the network's work; 1 (default) is the plain prediction.
         refine: ``"icp"`` refines each valid pose on its mask's depth points after the network
@@ -241,13 +243,15 @@ class Predictor:
     def __init__(self, model: SSPPose, config: Config, device="cpu", seed: int = 0,
                  min_points: int = MIN_POINTS, prior: np.ndarray | None = None,
                  num_threads: int | None = None, n_points: int | None = None,
-                 rotation_search: bool = False, resamples: int = 1, refine: str = DEFAULT_REFINE):
+                 rotation_search: bool | None = None, resamples: int = 1, refine: str = DEFAULT_REFINE):
         if not isinstance(model, SSPPose):
             raise ValueError(f"model: expected an SSPPose, got {type(model).__name__}")
         if not isinstance(config, Config):
             raise ValueError(f"config: expected a Config, got {type(config).__name__}")
+        if rotation_search is None:  # the default: searched wherever the pose head answers
+            rotation_search = DEFAULT_ROTATION_SEARCH and bool(config.model.direct)
         if not isinstance(rotation_search, bool):
-            raise ValueError(f"rotation_search: expected True or False, got {rotation_search!r}")
+            raise ValueError(f"rotation_search: expected True, False or None, got {rotation_search!r}")
         if rotation_search and not config.model.direct:
             raise ValueError("rotation_search: needs the pose head (model.direct: true); this "
                              "configuration solves poses from NOCS")

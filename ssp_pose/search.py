@@ -50,6 +50,9 @@ from simdata import categories
 from simdata.utils.checks import check_integer
 from ssp_pose.geometry import CATEGORY_IS_ROTATIONAL, rotation_onto
 
+#: The Predictor searches by default (pose-head configurations; ``rotation_search=None``): on
+#: val it raised every mean, with the refinement and without (docs/RESULTS.md, *Pose refinement*).
+DEFAULT_ROTATION_SEARCH = True
 #: First-pass ``conf_y`` below which an instance is searched.
 CONF_BELOW = 0.5
 #: Candidate axis lines of the search.

@@ -69,12 +69,18 @@ def test_results_do_not_depend_on_the_worker_count():
 def test_rotation_search_reaches_the_config(tmp_path):
     cfg = _rollout_module().parse_args(["--policy", "ssp", "--rotation-search", "--out", str(tmp_path / "o")])
     assert cfg.rotation_search is True and cfg.depth_noise is True and cfg.refine == "none"
-    assert _rollout_module().parse_args(["--policy", "gt", "--out", str(tmp_path / "p")]).rotation_search is False
+    assert _rollout_module().parse_args(["--policy", "gt", "--out", str(tmp_path / "p")]).rotation_search is None
     cfg = _rollout_module().parse_args(["--policy", "ssp", "--resamples", "4", "--out", str(tmp_path / "q")])
-    assert cfg.resamples == 4 and cfg.rotation_search is False
+    assert cfg.resamples == 4 and cfg.rotation_search is None  # the Predictor's default
     policy = benchmark.build_policy(cfg, {})  # the shipped checkpoint's predictor gets the draws
     try:
-        assert policy.predictor.resamples == 4 and policy.predictor.rotation_search is False
+        assert policy.predictor.resamples == 4 and policy.predictor.rotation_search is True
+    finally:
+        policy.close()
+    cfg = _rollout_module().parse_args(["--policy", "ssp", "--no-rotation-search", "--out", str(tmp_path / "s")])
+    policy = benchmark.build_policy(cfg, {})
+    try:
+        assert cfg.rotation_search is False and policy.predictor.rotation_search is False
     finally:
         policy.close()
     assert _rollout_module().parse_args(["--policy", "ssp", "--out", str(tmp_path / "r")]).resamples == 1
@@ -103,6 +109,7 @@ def test_target_in_view_reaches_the_environment(tmp_path):
     (["--policy", "gt", "--num-objects", "3,1"], "--num-objects"),
     (["--policy", "gt", "--masks", "segment"], "--masks"),
     (["--policy", "gt", "--rotation-search"], "--rotation-search"),
+    (["--policy", "gt", "--no-rotation-search"], "--rotation-search"),
     (["--policy", "gt", "--resamples", "4"], "--resamples"),
     (["--policy", "ssp", "--resamples", "0"], "--resamples"),
     (["--policy", "ssp", "--checkpoint", "/nonexistent/model.pt"], "--checkpoint"),

@@ -244,6 +244,10 @@ def test_rotation_search_is_recorded(data, checkpoint, tmp_path):
     assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
                              "--limit", "1", "--overlays", "0", "--rotation-search"]) == 0
     assert json.loads((out / "metrics.json").read_text())["rotation_search"] is True
+    off = tmp_path / "no_rs"
+    assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(off),
+                             "--limit", "1", "--overlays", "0", "--no-rotation-search"]) == 0
+    assert json.loads((off / "metrics.json").read_text())["rotation_search"] is False
     assert eval_script.main(["--results", str(out / "results"), "--out", str(tmp_path / "scored"),
                              "--rotation-search"]) == 2  # a search needs the network, not pickles
 
@@ -253,7 +257,7 @@ def test_resamples_are_recorded(data, checkpoint, tmp_path):
     assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(out),
                              "--limit", "1", "--overlays", "0", "--resamples", "2"]) == 0
     doc = json.loads((out / "metrics.json").read_text())
-    assert doc["resamples"] == 2 and doc["rotation_search"] is False
+    assert doc["resamples"] == 2 and doc["rotation_search"] is True  # the Predictor's default
     one = tmp_path / "r1"
     assert eval_script.main(["--checkpoint", str(checkpoint), "--data", str(data), "--out", str(one),
                              "--limit", "1", "--overlays", "0"]) == 0

@@ -3,6 +3,7 @@ checkpoints), the training dataset's point sampling, batching, both pose paths, 
 interchange arrays, and bad input / bad checkpoints."""
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import cv2
@@ -17,6 +18,7 @@ from ssp_pose.data.dataset import PoseDataset
 from simdata.generate import GenerateConfig, run
 from ssp_pose.config import Config
 from ssp_pose.evaluate import get_3d_bbox, transform_coordinates_3d
+from ssp_pose import ensemble, infer
 from ssp_pose.infer import Predictor, predictions_to_nocs, sample_points
 from ssp_pose.model import SSPPose
 
@@ -307,7 +309,7 @@ def test_rotation_search_changes_only_unsure_instances(data, tiny, monkeypatch):
         conf_row.weight[0] = 1e6 * torch.randn(conf_row.weight.shape[1], generator=torch.Generator().manual_seed(3))
         conf_row.bias[0] = 0.4  # some instances above the search threshold, some below
     rgb, depth, masks, ids, _, _ = load_frame(data)
-    plain = Predictor.from_model(model, cfg).predict(rgb, depth, masks, ids, K)
+    plain = Predictor.from_model(model, cfg, rotation_search=False).predict(rgb, depth, masks, ids, K)
     calls, real = [], infer_module.search_uncertain
 
     def spy(*args, **kwargs):
@@ -335,8 +337,11 @@ def test_rotation_search_changes_only_unsure_instances(data, tiny, monkeypatch):
         np.testing.assert_allclose(a["size"], b["size"], atol=1e-6)
 
 
-def test_rotation_search_needs_the_pose_head(tiny_nocs_path):
+def test_rotation_search_needs_the_pose_head(tiny, tiny_nocs_path):
+    assert Predictor.from_model(*tiny).rotation_search is True  # the default with the pose head
+    assert Predictor.from_model(*tiny, rotation_search=False).rotation_search is False
     model, cfg = tiny_nocs_path
+    assert Predictor.from_model(model, cfg).rotation_search is False  # and without it
     with pytest.raises(ValueError, match="rotation_search"):
         Predictor.from_model(model, cfg, rotation_search=True)
     with pytest.raises(ValueError, match="rotation_search"):
@@ -389,10 +394,13 @@ def test_resamples_average_the_draws_of_one_forward(data, tiny, monkeypatch):
             np.testing.assert_allclose(single[key], three[k][key], atol=1e-5)
 
 
-def test_resamples_on_the_nocs_path_and_bad_values(data, tiny, tiny_nocs_path):
+def test_resamples_on_the_nocs_path_and_bad_values(data, tiny, tiny_nocs_path, monkeypatch):
     model, cfg = tiny_nocs_path
     rgb, depth, masks, ids, _, _ = load_frame(data)
     plain = Predictor.from_model(model, cfg, refine="none").predict(rgb, depth, masks, ids, K)
+    # Two draws of a random-init model disagree by more than the inlier angle: the medoid, the first
+    # draw, is then kept alone, the plain answer. Every draw kept, the answers are the draws' means.
+    monkeypatch.setattr(infer, "average_draws", functools.partial(ensemble.average_draws, inlier_deg=180.0))
     out = Predictor.from_model(model, cfg, resamples=2, refine="none").predict(rgb, depth, masks, ids, K)
     for r, p in zip(out, plain):
         check_rotation(r["R"])

@@ -183,11 +183,11 @@ def test_segment_mode_picks_the_segment_under_each_point(default_run, tmp_path):
 
 def test_inference_options_reach_the_predictor_and_poses_json(default_run, tmp_path):
     _, doc = default_run
-    assert doc["rotation_search"] is False and doc["resamples"] == 1
+    assert doc["rotation_search"] is True and doc["resamples"] == 1  # the Predictor's defaults
     out = tmp_path / "r3"
     assert run_predict(out, **{"--resamples": 3}) == 0
     doc3 = json.loads((out / "poses.json").read_text())
-    assert doc3["rotation_search"] is False and doc3["resamples"] == 3
+    assert doc3["rotation_search"] is True and doc3["resamples"] == 3
     moved = [not np.allclose(a["T_cam_obj"], b["T_cam_obj"], atol=1e-6)
              for a, b in zip(doc["instances"], doc3["instances"])]
     assert any(moved)  # three draws averaged are not the single draw
@@ -198,6 +198,8 @@ def test_inference_options_reach_the_predictor_and_poses_json(default_run, tmp_p
     assert not (tmp_path / "bad").exists()  # refused before anything is read or written
     assert run_predict(tmp_path / "rs", **{"--rotation-search": []}) == 0
     assert json.loads((tmp_path / "rs" / "poses.json").read_text())["rotation_search"] is True
+    assert run_predict(tmp_path / "no_rs", **{"--no-rotation-search": []}) == 0
+    assert json.loads((tmp_path / "no_rs" / "poses.json").read_text())["rotation_search"] is False
 
 
 def test_refine_icp_writes_the_refine_field_and_keeps_poses_on_the_objects(default_run, tmp_path):
