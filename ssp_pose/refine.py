@@ -23,6 +23,10 @@ y-symmetric categories), all in the camera frame (OpenCV: x right, y down, z for
   (2 cm). A local fit is a precision step; bounded so, it cannot make a pose worse by more than
   that (the rotation and translation errors change by at most the correction), and the mean
   prior's shape, which differs from the instance's, cannot drag a pose away;
+* kept axes: for bowls and cans (:data:`KEEP_AXIS`) the fit keeps the estimate's symmetry axis
+  and refines translation, size and the (meaningless) turn about it: the mean prior's shape, not
+  the instance's, is what tilted their fitted axes (bowls' 5°2cm fell from 66 to 46 on val); a
+  bottle's long body holds its axis and the fit corrects it;
 * hypotheses: a category-level estimate of a y-symmetric object is sometimes off by a quarter or
   half turn (a lying bottle taken for standing, a bottle upside down) which no local fit undoes;
   where the unturned fit leaves the view badly explained (below ``TRY_TURNS_BELOW``), the fit also
@@ -74,6 +78,13 @@ _UP_TURNS = ((None, 0.0), ("x", 180.0), ("x", 90.0), ("x", -90.0), ("z", 90.0), 
 #: none: on val their turned fits (quarter and half turns about y) won by the view's evidence were
 #: wrong as often as right (cameras: 7 of 7 wrong).
 HYPOTHESES = {c: tuple((turn, 0.0) for turn in _UP_TURNS) for c in ("bottle", "bowl", "can")}
+#: Categories whose axis the fit keeps (``keep_axis``): the unturned fit refines their translation,
+#: size and turn about the axis only. On val the fitted mean prior tilted bowls' axes by a few
+#: degrees (5°2cm 66 -> 46) and cans' a little, while it corrected bottles'.
+KEEP_AXIS = ("bowl", "can")
+#: Weight of the soft prior on tilting a kept axis (``rot_weight`` holds the other turns): so
+#: strong that the fit does not tilt it.
+AXIS_WEIGHT = 1000.0
 #: Bound of the fit's per-axis log-scale change.
 MAX_LOG_SCALE = np.log(1.5)
 
@@ -179,11 +190,15 @@ class _Fit:
     y-symmetric categories), correspondences renewed each iteration."""
 
     def __init__(self, model, points, tie_xz, rot_weight, scale_weight, support_weight, viewpoint, supported,
-                 max_turn, max_shift):
+                 max_turn, max_shift, axis_weight=None):
         self.max_turn, self.max_shift = max_turn, max_shift
         self.model, self.points, self.tie_xz, self.viewpoint = model, points, tie_xz, viewpoint
         self.obs_tree = cKDTree(points)
         self.rot_weight, self.scale_weight, self.support_weight = rot_weight, scale_weight, support_weight
+        # the rotation prior per object axis: a y-symmetric body's tilts (about x and z) by axis_weight
+        self.rot_weights = np.full(3, float(rot_weight))
+        if tie_xz and axis_weight is not None:
+            self.rot_weights[[0, 2]] = axis_weight
         self.supported = supported
         self.n = len(points)
         self.n_low = max(1, len(model) // 100)  # the lowest 1 % of model points stand for its bottom
@@ -237,7 +252,7 @@ class _Fit:
                 g = np.einsum("n,nip,ni->p", w, J, r)
                 rv = Rotation.from_matrix(R_start.T @ R).as_rotvec()
                 pri = np.zeros(6 + self.n_scale)
-                pri[:3], pri[6:] = (k * self.rot_weight) ** 2, (k * self.scale_weight) ** 2
+                pri[:3], pri[6:] = (k * self.rot_weights) ** 2, (k * self.scale_weight) ** 2
                 H += np.diag(pri)
                 g[:3] += pri[:3] * rv
                 g[6:] += pri[6:] * ls
@@ -309,7 +324,7 @@ def refine_pose(category, R, t, size, points: np.ndarray, prior: np.ndarray, *, 
                 K=None, max_points: int = 300, iterations: int = 6, max_turn_deg: float = 5.0,
                 max_shift_m: float = 0.02, rot_weight: float = 0.3, scale_weight: float = 5.0, support_weight: float = 5.0, hypotheses: tuple | None = None,
                 switch_margin: float = 0.5, keep_margin: float = 0.0, min_explained: float = 0.2,
-                min_box_iou: float = 0.85, seed: int = 0) -> RefineResult:
+                min_box_iou: float = 0.85, keep_axis: bool | None = None, seed: int = 0) -> RefineResult:
     """Refine the camera-frame pose (R, t, size) of one object on its observed depth points.
 
     Args:
@@ -326,6 +341,9 @@ def refine_pose(category, R, t, size, points: np.ndarray, prior: np.ndarray, *, 
         max_turn_deg, max_shift_m: the trust region of a fit around its start.
         rot_weight, scale_weight: strength of the soft priors keeping the fit near the estimate
             (a large ``scale_weight`` keeps the estimated size).
+        keep_axis: keep the estimate's symmetry axis (y-symmetric categories): the fits refine
+            translation, size and the turn about the axis only (tilts held by ``AXIS_WEIGHT``).
+            Default: the category is in ``KEEP_AXIS``.
         hypotheses: starting turns (default ``HYPOTHESES[category]``), each
             ``((axis or None, degrees), yaw_degrees)``; the first is the identity.
         switch_margin: a turned fit must beat the unturned fit's evidence by this much.
@@ -368,8 +386,9 @@ def refine_pose(category, R, t, size, points: np.ndarray, prior: np.ndarray, *, 
         pts = pts[np.random.default_rng(seed).choice(len(pts), max_points, replace=False)]
     model = _model_points(prior, size0)
     tie = categories.is_y_symmetric(name)
+    keep_axis = tie and (name in KEEP_AXIS if keep_axis is None else bool(keep_axis))
     fit = _Fit(model, pts @ A.T + b, tie, rot_weight, scale_weight, support_weight, b.copy(), supported,
-               np.deg2rad(max_turn_deg), max_shift_m)
+               np.deg2rad(max_turn_deg), max_shift_m, AXIS_WEIGHT if keep_axis else None)
     Rs0, ts0 = A @ R0, A @ t0 + b
 
     def to_camera(Rf, tf, ls):

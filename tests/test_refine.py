@@ -174,3 +174,27 @@ def test_the_predictor_refines_as_its_stage_and_says_so(frames):
         assert np.allclose(b["R"] @ b["R"].T, np.eye(3), atol=1e-5)
     with pytest.raises(ValueError, match="refine"):
         Predictor(model, cfg, refine="magic")
+
+
+def test_a_kept_axis_is_not_tilted_and_the_rest_is_refined():
+    """For the categories of KEEP_AXIS (bowls, cans) the fit refines translation and size but keeps
+    the estimate's symmetry axis; ``keep_axis=False`` lets the same fit tilt it toward the view."""
+    from ssp_pose.refine import KEEP_AXIS
+
+    assert "bowl" in KEEP_AXIS and "can" in KEEP_AXIS and "bottle" not in KEEP_AXIS
+    prior = PRIOR[categories.get("can").class_id - 1]
+    size = np.array([0.07, 0.14, 0.07])
+    R_true, t_true = Rotation.from_euler("x", 30, degrees=True).as_matrix(), np.array([0.02, -0.01, 0.6])
+    model = prior * (size / (2 * np.abs(prior).max(0)))
+    cam = model @ R_true.T + t_true
+    facing = (cam - t_true) @ (-t_true / np.linalg.norm(t_true)) > -0.01  # the side the camera sees
+    pts = cam[facing]
+    R0 = Rotation.from_euler("z", 4, degrees=True).as_matrix() @ R_true
+    t0 = t_true + np.array([0.008, 0.0, 0.0])
+    kept = refine_pose("can", R0, t0, size, pts, prior, keep_axis=True)
+    free = refine_pose("can", R0, t0, size, pts, prior, keep_axis=False)
+    axis = lambda R: R[:, 1]
+    tilt = lambda R, ref: np.degrees(np.arccos(np.clip(axis(R) @ axis(ref), -1, 1)))
+    assert kept.accepted and tilt(kept.R, R0) < 0.05, tilt(kept.R, R0)
+    assert np.linalg.norm(kept.t - t_true) < 0.5 * np.linalg.norm(t0 - t_true)
+    assert free.accepted and tilt(free.R, R_true) < tilt(R0, R_true) - 1, (tilt(free.R, R_true), tilt(R0, R_true))
