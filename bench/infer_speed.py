@@ -99,7 +99,7 @@ def bench_pair(direct_cfg: Config, nocs_cfg: Config, batches, repeats: int, devi
     dev = torch.device(device)
     sync = _sync(dev)
     torch.manual_seed(0)
-    direct = Predictor.from_model(SSPPose(direct_cfg), direct_cfg, device=dev)
+    direct = Predictor.from_model(SSPPose(direct_cfg), direct_cfg, device=dev, rotation_search=False)  # the network alone
     umeyama = Predictor.from_model(SSPPose(nocs_cfg), nocs_cfg, device=dev)
     rows = []
     for b in batches:
@@ -264,7 +264,7 @@ def resample_speed(cfg: Config, ks: list[int], repeats: int) -> dict:
     from ssp_pose.ensemble import average_draws
 
     torch.manual_seed(0)
-    predictor = Predictor(SSPPose(cfg), cfg)
+    predictor = Predictor(SSPPose(cfg), cfg, rotation_search=False, refine="none")  # the network alone
     row = {"config": cfg.name, "ms": {}}
     n = cfg.model.n_points
     cloud, _ = object_clouds(1, 4 * n)  # one object's pixels; each draw takes n of them

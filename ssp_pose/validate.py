@@ -56,7 +56,7 @@ class ValidationSet:
         from ssp_pose.infer import Predictor, predictions_to_nocs
 
         was_training = model.training
-        predictor = Predictor.from_model(model, cfg, seed=seed)
+        predictor = Predictor.from_model(model, cfg, seed=seed, rotation_search=False, refine="none")  # the network alone
         results = []
         try:
             with torch.no_grad():
