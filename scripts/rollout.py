@@ -5,7 +5,7 @@
     python scripts/rollout.py --policy ssp --masks segment --episodes 24 --out out/grasp_ssp_seg
     python scripts/rollout.py --policy ssp --masks detect --episodes 24 --out out/grasp_ssp_det  # category only
     python scripts/rollout.py --policy ssp --refine icp --episodes 24 --out out/grasp_ssp_icp
-    python scripts/rollout.py --policy ssp --rotation-search --episodes 24 --out out/grasp_ssp_rs
+    python scripts/rollout.py --policy ssp --no-rotation-search --episodes 24 --out out/grasp_ssp_no_rs  # the search is on by default
     python scripts/rollout.py --policy ssp --resamples 4 --episodes 24 --out out/grasp_ssp_r4  # 4 draws averaged
     python scripts/rollout.py --policy heuristic --masks segment --episodes 24 --out out/grasp_heur_seg
     python scripts/rollout.py --policy noisy --noise-rot 10 --noise-trans 1 --episodes 10 --out out/n
