@@ -50,7 +50,7 @@ class RolloutConfig:
     image_width: int = 640
     image_height: int = 480
     device: str = "cpu"
-    refine: str = "none"
+    refine: str = "icp"
     masks: str = "gt"
     workers: int = 1
     #: failed episodes whose diagnosis image is saved, per category

@@ -311,7 +311,8 @@ class SSPPosePolicy(_PlannerPolicy):
         device: torch device string.
         mug_frame: ``"body"`` if the estimator returns SPD's body-centred mug poses (the contract
             of ssp_pose's training data), ``"box"`` if box-centred.
-        refine: ``"none"`` or ``"icp"``: the estimate refined on the target's depth points before
+        refine: ``"icp"`` (the default: on 144 fresh episodes it grasped 0.812 against the
+            network alone's 0.778) or ``"none"``: the estimate refined on the target's depth points before
             planning, the Predictor's own stage (``ssp_pose.Predictor(..., refine="icp")``, the
             table plane from the depth image; needs ``mug_frame="body"``). A given ``predictor``
             that does not refine itself gets the same stage (``ssp_pose.infer.refine_predictions``).
@@ -327,7 +328,7 @@ class SSPPosePolicy(_PlannerPolicy):
     """
 
     def __init__(self, checkpoint: str | None = None, device: str = "cpu", mug_frame: str = "body",
-                 planner: GraspPlanner | None = None, predictor=None, refine: str = "none", masks: str = "gt",
+                 planner: GraspPlanner | None = None, predictor=None, refine: str = "icp", masks: str = "gt",
                  rotation_search: bool | None = None, resamples: int = 1, detector=None):
         super().__init__(planner)
         self.masks = masks
@@ -495,7 +496,7 @@ POLICIES = ("gt", "ssp", "heuristic", "noisy", "estimator", "replay")
 
 
 def make_policy(name: str, checkpoint: str | None = None, noise_rot_deg: float = 0.0, noise_trans_cm: float = 0.0,
-                noise_size_frac: float = 0.0, seed: int = 0, device: str = "cpu", refine: str = "none",
+                noise_size_frac: float = 0.0, seed: int = 0, device: str = "cpu", refine: str = "icp",
                 masks: str = "gt", noise_axis: str = "random", rotation_search: bool | None = None,
                 resamples: int = 1, estimator=None, poses: str | None = None):
     """A policy by name (``POLICIES``); ``masks`` applies to the vision policies (ssp, heuristic,

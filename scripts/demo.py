@@ -7,8 +7,8 @@
    layout, and a preview image (colour, depth, mask and NOCS side by side for a few frames).
 3. Pose: the shipped SSP-Pose checkpoint evaluated on that set with the NOCS protocol
    (scripts/eval.py: metrics table, precision plots, overlays).
-4. Grasping: a few episodes of the gt, ssp, ssp + depth refinement (``--refine icp``) and
-   heuristic policies (scripts/rollout.py).
+4. Grasping: a few episodes of the gt, ssp (refined on the depth image), ssp without refinement
+   (``--refine none``) and heuristic policies (scripts/rollout.py).
 5. A report: OUT/report.md and OUT/report.html (one self-contained page, images embedded) with the
    contact sheet, the scene preview, the metric table, the precision plot, overlays, the grasp
    table and success plots, and what each shows.
@@ -214,8 +214,9 @@ def report_sections(out: Path, metrics: dict | None, rollouts: dict[str, dict], 
         sections.append(Section(
             "Grasping (grasp_env/CategoryGrasp-v0)",
             "Grasp success of a Franka Panda in pybullet: the object lifted at least 10 cm and held for "
-            "1 s. Policies: gt plans from the true pose, ssp from the SSP-Pose estimate, ssp+icp from "
-            "that estimate refined on the depth image, heuristic a top-down grasp at the centroid of "
+            "1 s. Policies: gt plans from the true pose, ssp from the SSP-Pose estimate refined on the "
+            "depth image (the default), ssp+none from the network's estimate alone, heuristic a "
+            "top-down grasp at the centroid of "
             "the target's depth points (no pose). Brackets: 95 % Wilson interval over n episodes; the "
             "plots show success per category with the same intervals.",
             table=grasp_table(rollouts),
@@ -339,7 +340,7 @@ def main(argv=None) -> None:
     if checkpoint.exists():
         _script("eval.py", "--checkpoint", checkpoint, "--data", data, "--split", "test", "--out", out / "eval")
         metrics = json.loads((out / "eval" / "metrics.json").read_text())
-        policies[1:1] = ["ssp", "ssp+icp"]
+        policies[1:1] = ["ssp", "ssp+none"]
     else:
         print(f"[pose] no checkpoint at {checkpoint}: skipping the pose evaluation and the ssp policy")
     rollouts = {}

@@ -157,9 +157,9 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
     ap.add_argument("--resamples", type=int, default=1, metavar="K",
                     help="ssp policy: average K point draws per instance (ssp_pose.ensemble; ours, not the "
                          "paper's; default 1)")
-    ap.add_argument("--refine", default="none", choices=REFINE_MODES,
+    ap.add_argument("--refine", default=None, choices=REFINE_MODES,
                     help="ssp policy: refine the estimate on the depth image before planning "
-                         "(icp: the Predictor's refinement, ssp_pose.refine)")
+                         "(icp, the default: the Predictor's refinement, ssp_pose.refine; none: the network alone)")
     ap.add_argument("--depth", default="sensor", choices=("sensor", "exact"),
                     help="the camera's depth: as an RGB-D sensor measures it (simdata.noise, the noise "
                          "of the training data; default) or the exact rendered depth")
@@ -186,7 +186,7 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
         ap.error(f"--categories: {', '.join(twice)} given twice (its episodes would be counted twice)")
     if a.sweep and a.policy != "noisy":
         ap.error("--sweep needs --policy noisy")
-    if a.refine != "none" and a.policy != "ssp":
+    if a.refine is not None and a.policy != "ssp":
         ap.error("--refine applies to --policy ssp only")
     if a.rotation_search is not None and a.policy != "ssp":
         ap.error("--rotation-search applies to --policy ssp only")
@@ -253,7 +253,7 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
         _check_out(ap, a.export, "--export")
     cfg = benchmark.RolloutConfig(
         a.policy, a.episodes, a.seed, a.out, cats, a.checkpoint, a.noise_rot, a.noise_trans, a.noise_size, a.sweep,
-        (lo, hi), w, h, a.device, a.refine, a.masks, a.workers, a.failure_images,
+        (lo, hi), w, h, a.device, a.refine or "icp", a.masks, a.workers, a.failure_images,
         a.noise_axis if a.policy == "noisy" else "random", sweep_pts[0], sweep_pts[1], a.depth == "sensor",
         a.rotation_search, a.resamples, a.target_in_view, a.estimator, a.poses, a.export)
     return cfg, a

@@ -68,7 +68,7 @@ def test_results_do_not_depend_on_the_worker_count():
 
 def test_rotation_search_reaches_the_config(tmp_path):
     cfg = _rollout_module().parse_args(["--policy", "ssp", "--rotation-search", "--out", str(tmp_path / "o")])
-    assert cfg.rotation_search is True and cfg.depth_noise is True and cfg.refine == "none"
+    assert cfg.rotation_search is True and cfg.depth_noise is True and cfg.refine == "icp"
     assert _rollout_module().parse_args(["--policy", "gt", "--out", str(tmp_path / "p")]).rotation_search is None
     cfg = _rollout_module().parse_args(["--policy", "ssp", "--resamples", "4", "--out", str(tmp_path / "q")])
     assert cfg.resamples == 4 and cfg.rotation_search is None  # the Predictor's default

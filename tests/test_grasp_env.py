@@ -355,7 +355,7 @@ def test_ssp_policy_maps_camera_estimates_to_the_world(category):
     e = gym.make(grasp_env.ENV_ID, categories=(category,), **SMALL)
     try:
         obs, info = e.reset(seed=0)
-        policy = SSPPosePolicy(predictor=_OraclePredictor(info, obs))
+        policy = SSPPosePolicy(predictor=_OraclePredictor(info, obs), refine="none")  # the mapping alone
         action, meta = policy.act(obs, info)
         tgt = _target(info)
         assert np.allclose(meta["pose_R"], tgt["pose_world"][:3, :3], atol=1e-9)
