@@ -253,7 +253,7 @@ def _parse(argv=None) -> tuple[benchmark.RolloutConfig, argparse.Namespace]:
         _check_out(ap, a.export, "--export")
     cfg = benchmark.RolloutConfig(
         a.policy, a.episodes, a.seed, a.out, cats, a.checkpoint, a.noise_rot, a.noise_trans, a.noise_size, a.sweep,
-        (lo, hi), w, h, a.device, a.refine or "icp", a.masks, a.workers, a.failure_images,
+        (lo, hi), w, h, a.device, a.refine or benchmark.RolloutConfig.refine, a.masks, a.workers, a.failure_images,
         a.noise_axis if a.policy == "noisy" else "random", sweep_pts[0], sweep_pts[1], a.depth == "sensor",
         a.rotation_search, a.resamples, a.target_in_view, a.estimator, a.poses, a.export)
     return cfg, a
